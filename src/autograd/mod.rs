@@ -1,0 +1,177 @@
+//! Reverse-mode automatic differentiation over a dynamic graph.
+//!
+//! Every op that has an input requiring grad records a [`GradFn`]: its inputs and a backward closure that maps
+//! the output gradient to input gradients. [`Tensor::backward`] walks the graph in reverse topological order,
+//! accumulates gradients where a value is used more than once, stores them on leaves, and releases each node's
+//! closure (and the buffers it saved) as soon as it has run. Tensors built from inputs that need no gradient
+//! (frozen parameters, data) carry no node and cost no backward work.
+
+pub mod gradcheck;
+
+use std::cell::Cell;
+use std::collections::{HashMap, HashSet};
+use std::sync::Mutex;
+
+use crate::tensor::{Float, Tensor};
+
+/// The backward closure of one op: `(grad_output, needs_grad_per_input) -> grad per input`.
+pub type BackwardFn<T> = Box<dyn FnOnce(&Tensor<T>, &[bool]) -> Vec<Option<Tensor<T>>> + Send>;
+
+/// The recorded history of one op result.
+pub struct GradFn<T: Float> {
+    /// The op's name (for error messages and traces).
+    pub name: &'static str,
+    inputs: Vec<Tensor<T>>,
+    backward: BackwardFn<T>,
+}
+
+impl<T: Float> GradFn<T> {
+    pub(crate) fn new(
+        name: &'static str,
+        inputs: Vec<Tensor<T>>,
+        backward: impl FnOnce(&Tensor<T>, &[bool]) -> Vec<Option<Tensor<T>>> + Send + 'static,
+    ) -> Self {
+        Self { name, inputs, backward: Box::new(backward) }
+    }
+}
+
+/// The graph part of a tensor: an op's history (released after backward) or a leaf's gradient slot.
+pub(crate) struct Node<T: Float> {
+    pub(crate) grad_fn: Mutex<Option<GradFn<T>>>,
+    pub(crate) grad: Mutex<Option<Tensor<T>>>,
+    pub(crate) is_leaf: bool,
+}
+
+impl<T: Float> Node<T> {
+    pub(crate) fn leaf() -> Self {
+        Self { grad_fn: Mutex::new(None), grad: Mutex::new(None), is_leaf: true }
+    }
+    pub(crate) fn op(f: GradFn<T>) -> Self {
+        Self { grad_fn: Mutex::new(Some(f)), grad: Mutex::new(None), is_leaf: false }
+    }
+}
+
+thread_local! {
+    static NO_GRAD_DEPTH: Cell<usize> = const { Cell::new(0) };
+}
+
+/// True unless the current thread is inside a [`no_grad`] scope.
+pub fn is_grad_enabled() -> bool {
+    NO_GRAD_DEPTH.with(|d| d.get() == 0)
+}
+
+/// Guard that disables gradient recording on this thread until dropped.
+pub struct NoGradGuard(());
+
+impl NoGradGuard {
+    /// Enters a no-grad scope.
+    pub fn new() -> Self {
+        NO_GRAD_DEPTH.with(|d| d.set(d.get() + 1));
+        Self(())
+    }
+}
+
+impl Default for NoGradGuard {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Drop for NoGradGuard {
+    fn drop(&mut self) {
+        NO_GRAD_DEPTH.with(|d| d.set(d.get() - 1));
+    }
+}
+
+/// Runs `f` with gradient recording disabled on this thread (like `torch.no_grad()`).
+pub fn no_grad<R>(f: impl FnOnce() -> R) -> R {
+    let _g = NoGradGuard::new();
+    f()
+}
+
+/// Adds two gradients of the same shape (no graph).
+pub(crate) fn add_grads<T: Float>(a: &Tensor<T>, b: &Tensor<T>) -> Tensor<T> {
+    assert_eq!(a.shape(), b.shape(), "gradient shape mismatch in accumulation");
+    let data = crate::ops::par_zip_map(a.data(), b.data(), |x, y| x + y);
+    Tensor::from_vec(data, a.shape())
+}
+
+impl<T: Float> Tensor<T> {
+    /// Back-propagates from this scalar: every leaf that requires grad and contributed to it receives
+    /// d(self)/d(leaf), added to any gradient it already holds. The graph is released as it is walked, so
+    /// calling backward twice through the same ops panics.
+    pub fn backward(&self) {
+        assert_eq!(self.numel(), 1, "backward() needs a scalar, got shape {:?}", self.shape());
+        self.backward_with(Tensor::ones(self.shape()));
+    }
+
+    /// Back-propagates a given output gradient (same shape as `self`).
+    pub fn backward_with(&self, seed: Tensor<T>) {
+        assert_eq!(seed.shape(), self.shape(), "backward seed shape mismatch");
+        if !self.requires_grad() {
+            return;
+        }
+        let _guard = NoGradGuard::new();
+        let mut order = topo_order(self);
+        let mut grads: HashMap<u64, Tensor<T>> = HashMap::new();
+        grads.insert(self.id(), seed);
+        // pop from the back: each tensor handle is dropped as soon as it has been processed
+        while let Some(t) = order.pop() {
+            let Some(g) = grads.remove(&t.id()) else { continue };
+            let node = t.inner.node.as_ref().expect("graph tensor without node");
+            if node.is_leaf {
+                let mut slot = node.grad.lock().unwrap();
+                *slot = Some(match slot.take() {
+                    Some(old) => add_grads(&old, &g),
+                    None => g,
+                });
+                continue;
+            }
+            let f = node.grad_fn.lock().unwrap().take().unwrap_or_else(|| {
+                panic!("backward through a released graph (was backward() already called on it?)")
+            });
+            let needs: Vec<bool> = f.inputs.iter().map(|i| i.requires_grad()).collect();
+            let inputs = f.inputs;
+            let name = f.name;
+            let in_grads = (f.backward)(&g, &needs);
+            assert_eq!(in_grads.len(), inputs.len(), "op {name} returned the wrong number of gradients");
+            for ((inp, ig), need) in inputs.iter().zip(in_grads).zip(&needs) {
+                let (Some(ig), true) = (ig, *need) else { continue };
+                assert_eq!(ig.shape(), inp.shape(), "op {name} returned a gradient of the wrong shape");
+                let e = grads.remove(&inp.id());
+                grads.insert(inp.id(), match e {
+                    Some(old) => add_grads(&old, &ig),
+                    None => ig,
+                });
+            }
+        }
+    }
+}
+
+/// Tensors reachable from `root` through recorded ops, in topological order (inputs before outputs).
+fn topo_order<T: Float>(root: &Tensor<T>) -> Vec<Tensor<T>> {
+    let mut order = Vec::new();
+    let mut visited = HashSet::new();
+    // iterative DFS: (tensor, children_pushed)
+    let mut stack: Vec<(Tensor<T>, bool)> = vec![(root.clone(), false)];
+    while let Some((t, expanded)) = stack.pop() {
+        if expanded {
+            order.push(t);
+            continue;
+        }
+        if !visited.insert(t.id()) {
+            continue;
+        }
+        let inputs: Vec<Tensor<T>> = match &t.inner.node {
+            Some(n) => n.grad_fn.lock().unwrap().as_ref().map(|f| f.inputs.clone()).unwrap_or_default(),
+            None => vec![],
+        };
+        stack.push((t, true));
+        for i in inputs {
+            if i.requires_grad() && !visited.contains(&i.id()) {
+                stack.push((i, false));
+            }
+        }
+    }
+    order
+}

@@ -1,0 +1,355 @@
+//! Convolutions as tiled im2col + faer GEMM (2D is 3D with a depth of 1), and transposed convolutions as the
+//! adjoint of the same geometry.
+//!
+//! For each batch item the output columns P = Do·Ho·Wo are processed in tiles so that the im2col workspace
+//! (K = Cin·kd·kh·kw rows × tile columns) stays below [`IM2COL_BUDGET_BYTES`]. Forward: Y[:, tile] = W · col.
+//! Backward: dW += dY[:, tile] · colᵀ (tiles and batch items accumulate in a fixed order) and
+//! dX += col2im(Wᵀ · dY[:, tile]) (col2im is parallel over input channels, which write disjoint planes).
+//! Pointwise convs (1x1x1, stride 1, no padding) skip im2col entirely.
+
+use faer::linalg::matmul::matmul;
+use faer::mat::{MatMut, MatRef};
+use faer::Accum;
+use rayon::prelude::*;
+
+use crate::kernels::gemm::gemm_par;
+use crate::tensor::{Float, Tensor};
+
+/// Upper bound on one im2col (or col2im) tile buffer, in bytes.
+pub const IM2COL_BUDGET_BYTES: usize = 64 << 20;
+
+/// The geometry of a 3D convolution over (N, Cin, D, H, W) to (N, Cout, Do, Ho, Wo).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ConvGeom {
+    /// Batch size.
+    pub n: usize,
+    /// Input channels.
+    pub cin: usize,
+    /// Output channels.
+    pub cout: usize,
+    /// Input spatial size (D, H, W).
+    pub ins: [usize; 3],
+    /// Kernel size.
+    pub k: [usize; 3],
+    /// Stride.
+    pub stride: [usize; 3],
+    /// Zero padding on both sides.
+    pub pad: [usize; 3],
+    /// Output spatial size.
+    pub outs: [usize; 3],
+}
+
+impl ConvGeom {
+    /// Geometry with the output size given by PyTorch's formula floor((n + 2p - k) / s) + 1.
+    pub fn new(n: usize, cin: usize, cout: usize, ins: [usize; 3], k: [usize; 3], stride: [usize; 3], pad: [usize; 3]) -> Self {
+        let mut outs = [0; 3];
+        for i in 0..3 {
+            assert!(stride[i] > 0, "conv stride must be positive");
+            assert!(ins[i] + 2 * pad[i] >= k[i], "conv: input {:?} padded by {:?} is smaller than kernel {:?}", ins, pad, k);
+            outs[i] = (ins[i] + 2 * pad[i] - k[i]) / stride[i] + 1;
+        }
+        Self { n, cin, cout, ins, k, stride, pad, outs }
+    }
+    fn kk(&self) -> usize {
+        self.k.iter().product()
+    }
+    /// Rows of the im2col matrix (Cin·kd·kh·kw).
+    pub fn kdim(&self) -> usize {
+        self.cin * self.kk()
+    }
+    /// Input positions per channel.
+    pub fn p_in(&self) -> usize {
+        self.ins.iter().product()
+    }
+    /// Output positions per channel.
+    pub fn p_out(&self) -> usize {
+        self.outs.iter().product()
+    }
+    fn pointwise(&self) -> bool {
+        self.k == [1, 1, 1] && self.stride == [1, 1, 1] && self.pad == [0, 0, 0]
+    }
+    /// Columns per im2col tile for element type T.
+    pub fn tile_cols<T>(&self) -> usize {
+        let per_col = self.kdim() * std::mem::size_of::<T>();
+        (IM2COL_BUDGET_BYTES / per_col.max(1)).clamp(32, self.p_out().max(1)).min(self.p_out().max(1))
+    }
+    /// Multiply-adds ×2 of the forward pass.
+    pub fn flops(&self) -> f64 {
+        2.0 * (self.n * self.cout * self.p_out() * self.kdim()) as f64
+    }
+}
+
+/// Visits output positions p0..p0+cols with their input coordinate for kernel offset (kz, ky, kx):
+/// `f(j, Some(input_offset))` when inside the input, `f(j, None)` in the padding.
+#[inline]
+fn walk_tile(g: &ConvGeom, p0: usize, cols: usize, kz: usize, ky: usize, kx: usize, mut f: impl FnMut(usize, Option<usize>)) {
+    let [_, ho, wo] = g.outs;
+    let [di, hi, wi] = g.ins;
+    let [sz, sy, sx] = g.stride;
+    let [pz, py, px] = g.pad;
+    let mut ox = p0 % wo;
+    let mut oy = (p0 / wo) % ho;
+    let mut oz = p0 / (wo * ho);
+    let mut j = 0;
+    while j < cols {
+        let iz = (oz * sz + kz) as isize - pz as isize;
+        let iy = (oy * sy + ky) as isize - py as isize;
+        let run = (wo - ox).min(cols - j);
+        if iz < 0 || iz >= di as isize || iy < 0 || iy >= hi as isize {
+            for t in 0..run {
+                f(j + t, None);
+            }
+        } else {
+            let base = (iz as usize * hi + iy as usize) * wi;
+            for t in 0..run {
+                let ix = ((ox + t) * sx + kx) as isize - px as isize;
+                if ix < 0 || ix >= wi as isize { f(j + t, None) } else { f(j + t, Some(base + ix as usize)) }
+            }
+        }
+        j += run;
+        ox = 0;
+        oy += 1;
+        if oy == ho {
+            oy = 0;
+            oz += 1;
+        }
+    }
+}
+
+fn kernel_offsets(g: &ConvGeom, rem: usize) -> (usize, usize, usize) {
+    let [_, k1, k2] = g.k;
+    (rem / (k1 * k2), (rem / k2) % k1, rem % k2)
+}
+
+/// Fills `col` (kdim × cols) with the im2col columns p0..p0+cols of one batch item `x` (cin × p_in).
+fn im2col<T: Float>(x: &[T], g: &ConvGeom, p0: usize, cols: usize, col: &mut [T]) {
+    let kk = g.kk();
+    let pin = g.p_in();
+    col.par_chunks_mut(cols).enumerate().for_each(|(r, row)| {
+        let (c, rem) = (r / kk, r % kk);
+        let (kz, ky, kx) = kernel_offsets(g, rem);
+        let xc = &x[c * pin..(c + 1) * pin];
+        walk_tile(g, p0, cols, kz, ky, kx, |j, off| row[j] = off.map_or(T::zero(), |o| xc[o]));
+    });
+}
+
+/// Adds the columns `dcol` (kdim × cols) back into the input gradient `dx` (cin × p_in) of one batch item.
+fn col2im_add<T: Float>(dcol: &[T], g: &ConvGeom, p0: usize, cols: usize, dx: &mut [T]) {
+    let kk = g.kk();
+    dx.par_chunks_mut(g.p_in()).enumerate().for_each(|(c, dxc)| {
+        for rem in 0..kk {
+            let row = &dcol[(c * kk + rem) * cols..(c * kk + rem + 1) * cols];
+            let (kz, ky, kx) = kernel_offsets(g, rem);
+            walk_tile(g, p0, cols, kz, ky, kx, |j, off| {
+                if let Some(o) = off {
+                    dxc[o] += row[j];
+                }
+            });
+        }
+    });
+}
+
+fn rm<T: Float>(s: &[T], rows: usize, cols: usize, ld: usize) -> MatRef<'_, T> {
+    MatRef::from_row_major_slice_with_stride(&s[..if rows == 0 { 0 } else { (rows - 1) * ld + cols }], rows, cols, ld)
+}
+
+fn rm_mut<T: Float>(s: &mut [T], rows: usize, cols: usize, ld: usize) -> MatMut<'_, T> {
+    let len = if rows == 0 { 0 } else { (rows - 1) * ld + cols };
+    MatMut::from_row_major_slice_with_stride_mut(&mut s[..len], rows, cols, ld)
+}
+
+/// Forward convolution: x (n, cin, p_in), w (cout, kdim), optional bias (cout) -> y (n, cout, p_out).
+pub fn conv_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom) -> Vec<T> {
+    let (p, pin, kd) = (g.p_out(), g.p_in(), g.kdim());
+    assert_eq!(x.len(), g.n * g.cin * pin, "conv input size");
+    assert_eq!(w.len(), g.cout * kd, "conv weight size");
+    let mut y = vec![T::zero(); g.n * g.cout * p];
+    let par = gemm_par();
+    let tile = g.tile_cols::<T>();
+    let mut col = if g.pointwise() { Vec::new() } else { vec![T::zero(); kd * tile] };
+    let wm = rm(w, g.cout, kd, kd);
+    for b in 0..g.n {
+        let xb = &x[b * g.cin * pin..(b + 1) * g.cin * pin];
+        let yb = &mut y[b * g.cout * p..(b + 1) * g.cout * p];
+        if g.pointwise() {
+            matmul(rm_mut(yb, g.cout, p, p), Accum::Replace, wm, rm(xb, kd, p, p), T::one(), par);
+        } else {
+            for p0 in (0..p).step_by(tile) {
+                let cols = tile.min(p - p0);
+                let cb = &mut col[..kd * cols];
+                im2col(xb, g, p0, cols, cb);
+                matmul(rm_mut(&mut yb[p0..], g.cout, cols, p), Accum::Replace, wm, rm(cb, kd, cols, cols), T::one(), par);
+            }
+        }
+        if let Some(bias) = bias {
+            yb.par_chunks_mut(p).zip(bias.par_iter()).for_each(|(r, &bv)| r.iter_mut().for_each(|v| *v += bv));
+        }
+    }
+    y
+}
+
+/// Input gradient of a convolution (also the forward of a transposed convolution): dy (n, cout, p_out) ->
+/// dx (n, cin, p_in).
+pub fn conv_backward_data<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Vec<T> {
+    let (p, pin, kd) = (g.p_out(), g.p_in(), g.kdim());
+    assert_eq!(dy.len(), g.n * g.cout * p, "conv output-gradient size");
+    let mut dx = vec![T::zero(); g.n * g.cin * pin];
+    let par = gemm_par();
+    let tile = g.tile_cols::<T>();
+    let mut dcol = if g.pointwise() { Vec::new() } else { vec![T::zero(); kd * tile] };
+    let wt = rm(w, g.cout, kd, kd).transpose();
+    for b in 0..g.n {
+        let dyb = &dy[b * g.cout * p..(b + 1) * g.cout * p];
+        let dxb = &mut dx[b * g.cin * pin..(b + 1) * g.cin * pin];
+        if g.pointwise() {
+            matmul(rm_mut(dxb, kd, p, p), Accum::Replace, wt, rm(dyb, g.cout, p, p), T::one(), par);
+        } else {
+            for p0 in (0..p).step_by(tile) {
+                let cols = tile.min(p - p0);
+                let cb = &mut dcol[..kd * cols];
+                matmul(rm_mut(cb, kd, cols, cols), Accum::Replace, wt, rm(&dyb[p0..], g.cout, cols, p), T::one(), par);
+                col2im_add(cb, g, p0, cols, dxb);
+            }
+        }
+    }
+    dx
+}
+
+/// Weight gradient of a convolution: dW (cout, kdim) = Σ_b Σ_tiles dY[:, tile] · col(x)ᵀ, in a fixed order.
+pub fn conv_backward_weight<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Vec<T> {
+    let (p, pin, kd) = (g.p_out(), g.p_in(), g.kdim());
+    let mut dw = vec![T::zero(); g.cout * kd];
+    let par = gemm_par();
+    let tile = g.tile_cols::<T>();
+    let mut col = if g.pointwise() { Vec::new() } else { vec![T::zero(); kd * tile] };
+    for b in 0..g.n {
+        let xb = &x[b * g.cin * pin..(b + 1) * g.cin * pin];
+        let dyb = &dy[b * g.cout * p..(b + 1) * g.cout * p];
+        if g.pointwise() {
+            matmul(rm_mut(&mut dw, g.cout, kd, kd), Accum::Add, rm(dyb, g.cout, p, p), rm(xb, kd, p, p).transpose(), T::one(), par);
+        } else {
+            for p0 in (0..p).step_by(tile) {
+                let cols = tile.min(p - p0);
+                let cb = &mut col[..kd * cols];
+                im2col(xb, g, p0, cols, cb);
+                matmul(
+                    rm_mut(&mut dw, g.cout, kd, kd),
+                    Accum::Add,
+                    rm(&dyb[p0..], g.cout, cols, p),
+                    rm(cb, kd, cols, cols).transpose(),
+                    T::one(),
+                    par,
+                );
+            }
+        }
+    }
+    dw
+}
+
+/// Per-channel sums of dy (n, c, p) -> (c), in a fixed order (the bias gradient).
+pub fn channel_sums<T: Float>(dy: &[T], n: usize, c: usize, p: usize) -> Vec<T> {
+    (0..c)
+        .into_par_iter()
+        .map(|ch| {
+            let mut acc = T::zero();
+            for b in 0..n {
+                acc += dy[(b * c + ch) * p..(b * c + ch + 1) * p].iter().fold(T::zero(), |a, &v| a + v);
+            }
+            acc
+        })
+        .collect()
+}
+
+fn spatial3(shape: &[usize], rank: usize) -> [usize; 3] {
+    match rank {
+        2 => [1, shape[2], shape[3]],
+        3 => [shape[2], shape[3], shape[4]],
+        _ => unreachable!(),
+    }
+}
+
+impl<T: Float> Tensor<T> {
+    fn conv_nd(&self, w: &Tensor<T>, bias: Option<&Tensor<T>>, k: [usize; 3], stride: [usize; 3], pad: [usize; 3], rank: usize) -> Tensor<T> {
+        assert_eq!(self.rank(), rank + 2, "conv{rank}d input must be (N, C, spatial...), got {:?}", self.shape());
+        assert_eq!(w.rank(), rank + 2, "conv{rank}d weight must be (Cout, Cin, k...), got {:?}", w.shape());
+        let (n, cin, cout) = (self.dim(0), self.dim(1), w.dim(0));
+        assert_eq!(w.dim(1), cin, "conv: input has {cin} channels, weight expects {}", w.dim(1));
+        let g = ConvGeom::new(n, cin, cout, spatial3(self.shape(), rank), k, stride, pad);
+        if let Some(b) = bias {
+            assert_eq!(b.shape(), [cout], "conv bias must be (Cout)");
+        }
+        let y = conv_forward(self.data(), w.data(), bias.map(|b| b.data()), &g);
+        let mut oshape = vec![n, cout];
+        oshape.extend_from_slice(&g.outs[3 - rank..]);
+        let mut inputs = vec![self.clone(), w.clone()];
+        inputs.extend(bias.cloned());
+        let (x, wt) = (self.clone(), w.clone());
+        Tensor::from_op(y, oshape, if rank == 2 { "conv2d" } else { "conv3d" }, inputs, move |gy, needs| {
+            let dx = needs[0].then(|| Tensor::from_vec(conv_backward_data(gy.data(), wt.data(), &g), x.shape()));
+            let dw = needs[1].then(|| Tensor::from_vec(conv_backward_weight(x.data(), gy.data(), &g), wt.shape()));
+            let mut r = vec![dx, dw];
+            if needs.len() == 3 {
+                r.push(needs[2].then(|| Tensor::from_vec(channel_sums(gy.data(), g.n, g.cout, g.p_out()), &[g.cout])));
+            }
+            r
+        })
+    }
+
+    /// 2D convolution (PyTorch `conv2d`, no dilation/groups): x (N, Cin, H, W), w (Cout, Cin, kh, kw).
+    pub fn conv2d(&self, w: &Tensor<T>, bias: Option<&Tensor<T>>, stride: [usize; 2], pad: [usize; 2]) -> Tensor<T> {
+        self.conv_nd(w, bias, [1, w.dim(2), w.dim(3)], [1, stride[0], stride[1]], [0, pad[0], pad[1]], 2)
+    }
+
+    /// 3D convolution: x (N, Cin, D, H, W), w (Cout, Cin, kd, kh, kw).
+    pub fn conv3d(&self, w: &Tensor<T>, bias: Option<&Tensor<T>>, stride: [usize; 3], pad: [usize; 3]) -> Tensor<T> {
+        self.conv_nd(w, bias, [w.dim(2), w.dim(3), w.dim(4)], stride, pad, 3)
+    }
+
+    /// 3D transposed convolution (PyTorch `conv_transpose3d`): x (N, Cin, D, H, W), w (Cin, Cout, kd, kh, kw);
+    /// output size (n - 1)·s - 2p + k + output_padding. Computed as the adjoint of the matching convolution.
+    pub fn conv_transpose3d(
+        &self,
+        w: &Tensor<T>,
+        bias: Option<&Tensor<T>>,
+        stride: [usize; 3],
+        pad: [usize; 3],
+        output_padding: [usize; 3],
+    ) -> Tensor<T> {
+        assert_eq!(self.rank(), 5, "conv_transpose3d input must be (N, C, D, H, W)");
+        assert_eq!(w.rank(), 5, "conv_transpose3d weight must be (Cin, Cout, kd, kh, kw)");
+        let (n, cin_t, cout_t) = (self.dim(0), self.dim(1), w.dim(1));
+        assert_eq!(w.dim(0), cin_t, "conv_transpose3d: input has {cin_t} channels, weight expects {}", w.dim(0));
+        let k = [w.dim(2), w.dim(3), w.dim(4)];
+        let ins_t = [self.dim(2), self.dim(3), self.dim(4)];
+        let mut outs_t = [0; 3];
+        for i in 0..3 {
+            assert!(output_padding[i] < stride[i].max(1), "output_padding must be smaller than stride");
+            outs_t[i] = (ins_t[i] - 1) * stride[i] + k[i] + output_padding[i] - 2 * pad[i];
+        }
+        // the convolution that maps the transposed output back to the transposed input
+        let g = ConvGeom::new(n, cout_t, cin_t, outs_t, k, stride, pad);
+        assert_eq!(g.outs, ins_t, "conv_transpose3d geometry mismatch");
+        let mut y = conv_backward_data(self.data(), w.data(), &g);
+        let pt = g.p_in();
+        if let Some(b) = bias {
+            assert_eq!(b.shape(), [cout_t], "conv_transpose3d bias must be (Cout)");
+            y.par_chunks_mut(pt).enumerate().for_each(|(i, r)| {
+                let bv = b.data()[i % cout_t];
+                r.iter_mut().for_each(|v| *v += bv);
+            });
+        }
+        let oshape = vec![n, cout_t, outs_t[0], outs_t[1], outs_t[2]];
+        let mut inputs = vec![self.clone(), w.clone()];
+        inputs.extend(bias.cloned());
+        let (x, wt) = (self.clone(), w.clone());
+        Tensor::from_op(y, oshape, "conv_transpose3d", inputs, move |gy, needs| {
+            let dx = needs[0].then(|| Tensor::from_vec(conv_forward(gy.data(), wt.data(), None, &g), x.shape()));
+            let dw = needs[1].then(|| Tensor::from_vec(conv_backward_weight(gy.data(), x.data(), &g), wt.shape()));
+            let mut r = vec![dx, dw];
+            if needs.len() == 3 {
+                r.push(needs[2].then(|| Tensor::from_vec(channel_sums(gy.data(), n, cout_t, pt), &[cout_t])));
+            }
+            r
+        })
+    }
+}

@@ -1,0 +1,13 @@
+//! go-n3rdet: a pure-Rust, CPU-only implementation of GO-N3RDet (CVPR 2025), the NeRF-enhanced multi-view indoor
+//! 3D object detector, on an in-house tensor type with reverse-mode autodiff.
+//!
+//! Data flows one way: [`tensor`] values and [`autograd`] graphs, [`ops`] and [`kernels`] that compute on them.
+
+pub mod autograd;
+pub mod kernels;
+pub mod ops;
+pub mod sysinfo;
+pub mod tensor;
+
+pub use autograd::{NoGradGuard, no_grad};
+pub use tensor::{Float, SeededRng, Tensor};

@@ -1,0 +1,184 @@
+//! Reductions over axes: sum, mean, max and min (the latter pass the gradient to the arg-extremum, ties to the
+//! lowest index). Every sum runs in a fixed order, independent of the thread count.
+
+use rayon::prelude::*;
+
+use crate::tensor::shape::{norm_axis, numel, split_at_axis};
+use crate::tensor::{Float, Tensor};
+
+/// Block length for splitting one long sum into partial sums (combined in order).
+const SUM_BLOCK: usize = 1 << 13;
+
+/// Sums `data` (shape `shape`) over `axis`, returning the data of shape with that axis removed.
+pub(crate) fn sum_axis_raw<T: Float>(data: &[T], shape: &[usize], axis: usize) -> Vec<T> {
+    let (outer, len, inner) = split_at_axis(shape, axis);
+    if inner == 1 {
+        let mut out = vec![T::zero(); outer];
+        if outer == 1 && len > SUM_BLOCK {
+            let partial: Vec<T> =
+                data.par_chunks(SUM_BLOCK).map(|c| c.iter().fold(T::zero(), |a, &b| a + b)).collect();
+            out[0] = partial.iter().fold(T::zero(), |a, &b| a + b);
+        } else {
+            out.par_iter_mut().with_min_len(64).enumerate().for_each(|(o, r)| {
+                *r = data[o * len..(o + 1) * len].iter().fold(T::zero(), |a, &b| a + b);
+            });
+        }
+        return out;
+    }
+    let mut out = vec![T::zero(); outer * inner];
+    out.par_chunks_mut(inner).enumerate().for_each(|(o, row)| {
+        for k in 0..len {
+            let src = &data[(o * len + k) * inner..(o * len + k + 1) * inner];
+            row.iter_mut().zip(src).for_each(|(r, &s)| *r += s);
+        }
+    });
+    out
+}
+
+/// Sums a gradient of shape `from` down to the broadcast-compatible shape `to` (undoes broadcasting).
+pub(crate) fn sum_to_shape<T: Float>(data: &[T], from: &[usize], to: &[usize]) -> Vec<T> {
+    if from == to {
+        return data.to_vec();
+    }
+    let off = from.len() - to.len();
+    let mut cur = data.to_vec();
+    let mut shape = from.to_vec();
+    // reduce from the last axis backwards so axis indices stay valid
+    for ax in (0..from.len()).rev() {
+        let target = if ax < off { 1 } else { to[ax - off] };
+        if shape[ax] != target {
+            assert_eq!(target, 1, "sum_to_shape: {from:?} cannot reduce to {to:?}");
+            cur = sum_axis_raw(&cur, &shape, ax);
+            shape[ax] = 1;
+        }
+    }
+    assert_eq!(cur.len(), numel(to));
+    cur
+}
+
+impl<T: Float> Tensor<T> {
+    /// Sum of all elements (a scalar).
+    pub fn sum_all(&self) -> Tensor<T> {
+        let flat = self.reshape(&[self.numel()]);
+        flat.sum_axis(0, false)
+    }
+
+    /// Mean of all elements (a scalar).
+    pub fn mean_all(&self) -> Tensor<T> {
+        let n = self.numel().max(1);
+        self.sum_all().mul_scalar(1.0 / n as f64)
+    }
+
+    /// Sum over one axis.
+    pub fn sum_axis(&self, axis: isize, keepdim: bool) -> Tensor<T> {
+        let ax = norm_axis(axis, self.rank());
+        let in_shape = self.shape().to_vec();
+        let out = sum_axis_raw(self.data(), &in_shape, ax);
+        let mut kshape = in_shape.clone();
+        kshape[ax] = 1;
+        let oshape = out_shape(&in_shape, ax, keepdim);
+        Tensor::from_op(out, oshape, "sum", vec![self.clone()], move |g, _| {
+            let e = super::elementwise::expand_raw(g.data(), &kshape, &in_shape);
+            vec![Some(Tensor::from_vec(e, &in_shape))]
+        })
+    }
+
+    /// Sum over several axes.
+    pub fn sum_axes(&self, axes: &[isize], keepdim: bool) -> Tensor<T> {
+        let mut ax: Vec<usize> = axes.iter().map(|&a| norm_axis(a, self.rank())).collect();
+        ax.sort_unstable();
+        ax.dedup();
+        let mut t = self.clone();
+        for &a in ax.iter().rev() {
+            t = t.sum_axis(a as isize, keepdim);
+        }
+        t
+    }
+
+    /// Mean over one axis.
+    pub fn mean_axis(&self, axis: isize, keepdim: bool) -> Tensor<T> {
+        let n = self.dim(axis).max(1);
+        self.sum_axis(axis, keepdim).mul_scalar(1.0 / n as f64)
+    }
+
+    /// Mean over several axes.
+    pub fn mean_axes(&self, axes: &[isize], keepdim: bool) -> Tensor<T> {
+        let n: usize = axes.iter().map(|&a| self.dim(a)).product();
+        self.sum_axes(axes, keepdim).mul_scalar(1.0 / n.max(1) as f64)
+    }
+
+    /// Maximum over an axis; the gradient goes to the first index attaining it.
+    pub fn max_axis(&self, axis: isize, keepdim: bool) -> Tensor<T> {
+        self.extremum_axis(axis, keepdim, true)
+    }
+
+    /// Minimum over an axis; the gradient goes to the first index attaining it.
+    pub fn min_axis(&self, axis: isize, keepdim: bool) -> Tensor<T> {
+        self.extremum_axis(axis, keepdim, false)
+    }
+
+    /// Index of the maximum over an axis (first on ties), as usize values.
+    pub fn argmax_axis(&self, axis: isize) -> Vec<usize> {
+        let ax = norm_axis(axis, self.rank());
+        arg_extremum(self.data(), self.shape(), ax, true)
+    }
+
+    fn extremum_axis(&self, axis: isize, keepdim: bool, is_max: bool) -> Tensor<T> {
+        let ax = norm_axis(axis, self.rank());
+        let in_shape = self.shape().to_vec();
+        let (_, len, inner) = split_at_axis(&in_shape, ax);
+        assert!(len > 0, "max/min over an empty axis");
+        let idx = arg_extremum(self.data(), &in_shape, ax, is_max);
+        let d = self.data();
+        let vals: Vec<T> = idx
+            .iter()
+            .enumerate()
+            .map(|(j, &k)| {
+                let (o, i) = (j / inner, j % inner);
+                d[(o * len + k) * inner + i]
+            })
+            .collect();
+        let oshape = out_shape(&in_shape, ax, keepdim);
+        Tensor::from_op(vals, oshape, if is_max { "max" } else { "min" }, vec![self.clone()], move |g, _| {
+            let mut gx = vec![T::zero(); numel(&in_shape)];
+            for (j, &k) in idx.iter().enumerate() {
+                let (o, i) = (j / inner, j % inner);
+                gx[(o * len + k) * inner + i] = g.data()[j];
+            }
+            vec![Some(Tensor::from_vec(gx, &in_shape))]
+        })
+    }
+}
+
+fn out_shape(shape: &[usize], ax: usize, keepdim: bool) -> Vec<usize> {
+    let mut s = shape.to_vec();
+    if keepdim {
+        s[ax] = 1;
+    } else {
+        s.remove(ax);
+    }
+    s
+}
+
+/// Arg-max (or arg-min) over `ax` for every outer/inner position; ties resolve to the lowest index, NaN wins.
+pub(crate) fn arg_extremum<T: Float>(d: &[T], shape: &[usize], ax: usize, is_max: bool) -> Vec<usize> {
+    let (outer, len, inner) = split_at_axis(shape, ax);
+    let mut idx = vec![0usize; outer * inner];
+    idx.par_iter_mut().with_min_len(256).enumerate().for_each(|(j, r)| {
+        let (o, i) = (j / inner, j % inner);
+        let mut best = d[o * len * inner + i];
+        let mut bi = 0;
+        for k in 1..len {
+            let v = d[(o * len + k) * inner + i];
+            if best.is_nan() {
+                break;
+            }
+            if v.is_nan() || (is_max && v > best) || (!is_max && v < best) {
+                best = v;
+                bi = k;
+            }
+        }
+        *r = bi;
+    });
+    idx
+}
