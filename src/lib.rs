@@ -3,6 +3,8 @@
 //!
 //! Data flows one way: [`tensor`] values and [`autograd`] graphs, [`ops`] and [`kernels`] that compute on them.
 
+#![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
+
 pub mod autograd;
 pub mod kernels;
 pub mod ops;

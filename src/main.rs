@@ -3,7 +3,11 @@
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "go-n3rdet", version, about = "GO-N3RDet multi-view indoor 3D object detection, pure Rust on the CPU")]
+#[command(
+    name = "go-n3rdet",
+    version,
+    about = "GO-N3RDet multi-view indoor 3D object detection, pure Rust on the CPU"
+)]
 struct Cli {
     /// Worker threads (default: all cores).
     #[arg(long, global = true)]
@@ -20,11 +24,13 @@ enum Cmd {
 
 fn main() {
     let cli = Cli::parse();
-    if let Some(t) = cli.threads {
-        if let Err(e) = rayon::ThreadPoolBuilder::new().num_threads(t).build_global() {
-            eprintln!("error: could not start {t} threads: {e}");
-            std::process::exit(2);
-        }
+    if let Some(t) = cli.threads
+        && let Err(e) = rayon::ThreadPoolBuilder::new()
+            .num_threads(t)
+            .build_global()
+    {
+        eprintln!("error: could not start {t} threads: {e}");
+        std::process::exit(2);
     }
     match cli.cmd {
         Cmd::Info => {

@@ -27,7 +27,11 @@ pub fn simd_level() -> &'static str {
 
 /// "release" or "debug".
 pub fn build_profile() -> &'static str {
-    if cfg!(debug_assertions) { "debug" } else { "release" }
+    if cfg!(debug_assertions) {
+        "debug"
+    } else {
+        "release"
+    }
 }
 
 /// Peak resident memory of this process in bytes (Linux `VmHWM`), if available.

@@ -20,7 +20,13 @@ pub struct GradcheckOpts {
 
 impl Default for GradcheckOpts {
     fn default() -> Self {
-        Self { eps: 1e-6, atol: 1e-6, rtol: 1e-5, seed: 7, max_elems: 400 }
+        Self {
+            eps: 1e-6,
+            atol: 1e-6,
+            rtol: 1e-5,
+            seed: 7,
+            max_elems: 400,
+        }
     }
 }
 
@@ -65,7 +71,11 @@ pub fn gradcheck(
     loss.backward();
     let analytic: Vec<Vec<f64>> = leaves
         .iter()
-        .map(|l| l.grad().map(|g| g.to_vec()).unwrap_or_else(|| vec![0.0; l.numel()]))
+        .map(|l| {
+            l.grad()
+                .map(|g| g.to_vec())
+                .unwrap_or_else(|| vec![0.0; l.numel()])
+        })
         .collect();
     let eval = |xs: &[Tensor<f64>]| no_grad(|| f(xs).mul(&w).sum_all().item());
     for (ii, inp) in inputs.iter().enumerate() {
@@ -84,9 +94,42 @@ pub fn gradcheck(
             let a = analytic[ii][e];
             let tol = opts.atol + opts.rtol * a.abs().max(numeric.abs());
             if (a - numeric).abs() > tol || a.is_nan() != numeric.is_nan() {
-                return Err(GradMismatch { input: ii, element: e, analytic: a, numeric });
+                return Err(GradMismatch {
+                    input: ii,
+                    element: e,
+                    analytic: a,
+                    numeric,
+                });
             }
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn catches_a_wrong_backward_rule() {
+        let x = Tensor::<f64>::from_f64s(&[0.3, -1.2, 2.0], &[3]);
+        // right rule passes
+        assert!(
+            gradcheck(
+                |t| t[0].unary_op("sq", |v| v * v, |v, _| 2.0 * v),
+                std::slice::from_ref(&x),
+                GradcheckOpts::default()
+            )
+            .is_ok()
+        );
+        // a rule off by a factor is reported with the element
+        let e = gradcheck(
+            |t| t[0].unary_op("sq_bad", |v| v * v, |v, _| 2.1 * v),
+            &[x],
+            GradcheckOpts::default(),
+        );
+        let e = e.expect_err("wrong rule must fail");
+        assert_eq!(e.input, 0);
+        assert!((e.analytic - e.numeric).abs() > 1e-3);
+    }
 }

@@ -31,7 +31,11 @@ impl<T: Float> GradFn<T> {
         inputs: Vec<Tensor<T>>,
         backward: impl FnOnce(&Tensor<T>, &[bool]) -> Vec<Option<Tensor<T>>> + Send + 'static,
     ) -> Self {
-        Self { name, inputs, backward: Box::new(backward) }
+        Self {
+            name,
+            inputs,
+            backward: Box::new(backward),
+        }
     }
 }
 
@@ -44,10 +48,18 @@ pub(crate) struct Node<T: Float> {
 
 impl<T: Float> Node<T> {
     pub(crate) fn leaf() -> Self {
-        Self { grad_fn: Mutex::new(None), grad: Mutex::new(None), is_leaf: true }
+        Self {
+            grad_fn: Mutex::new(None),
+            grad: Mutex::new(None),
+            is_leaf: true,
+        }
     }
     pub(crate) fn op(f: GradFn<T>) -> Self {
-        Self { grad_fn: Mutex::new(Some(f)), grad: Mutex::new(None), is_leaf: false }
+        Self {
+            grad_fn: Mutex::new(Some(f)),
+            grad: Mutex::new(None),
+            is_leaf: false,
+        }
     }
 }
 
@@ -91,7 +103,11 @@ pub fn no_grad<R>(f: impl FnOnce() -> R) -> R {
 
 /// Adds two gradients of the same shape (no graph).
 pub(crate) fn add_grads<T: Float>(a: &Tensor<T>, b: &Tensor<T>) -> Tensor<T> {
-    assert_eq!(a.shape(), b.shape(), "gradient shape mismatch in accumulation");
+    assert_eq!(
+        a.shape(),
+        b.shape(),
+        "gradient shape mismatch in accumulation"
+    );
     let data = crate::ops::par_zip_map(a.data(), b.data(), |x, y| x + y);
     Tensor::from_vec(data, a.shape())
 }
@@ -101,7 +117,12 @@ impl<T: Float> Tensor<T> {
     /// d(self)/d(leaf), added to any gradient it already holds. The graph is released as it is walked, so
     /// calling backward twice through the same ops panics.
     pub fn backward(&self) {
-        assert_eq!(self.numel(), 1, "backward() needs a scalar, got shape {:?}", self.shape());
+        assert_eq!(
+            self.numel(),
+            1,
+            "backward() needs a scalar, got shape {:?}",
+            self.shape()
+        );
         self.backward_with(Tensor::ones(self.shape()));
     }
 
@@ -117,7 +138,9 @@ impl<T: Float> Tensor<T> {
         grads.insert(self.id(), seed);
         // pop from the back: each tensor handle is dropped as soon as it has been processed
         while let Some(t) = order.pop() {
-            let Some(g) = grads.remove(&t.id()) else { continue };
+            let Some(g) = grads.remove(&t.id()) else {
+                continue;
+            };
             let node = t.inner.node.as_ref().expect("graph tensor without node");
             if node.is_leaf {
                 let mut slot = node.grad.lock().unwrap();
@@ -134,15 +157,28 @@ impl<T: Float> Tensor<T> {
             let inputs = f.inputs;
             let name = f.name;
             let in_grads = (f.backward)(&g, &needs);
-            assert_eq!(in_grads.len(), inputs.len(), "op {name} returned the wrong number of gradients");
+            assert_eq!(
+                in_grads.len(),
+                inputs.len(),
+                "op {name} returned the wrong number of gradients"
+            );
             for ((inp, ig), need) in inputs.iter().zip(in_grads).zip(&needs) {
-                let (Some(ig), true) = (ig, *need) else { continue };
-                assert_eq!(ig.shape(), inp.shape(), "op {name} returned a gradient of the wrong shape");
+                let (Some(ig), true) = (ig, *need) else {
+                    continue;
+                };
+                assert_eq!(
+                    ig.shape(),
+                    inp.shape(),
+                    "op {name} returned a gradient of the wrong shape"
+                );
                 let e = grads.remove(&inp.id());
-                grads.insert(inp.id(), match e {
-                    Some(old) => add_grads(&old, &ig),
-                    None => ig,
-                });
+                grads.insert(
+                    inp.id(),
+                    match e {
+                        Some(old) => add_grads(&old, &ig),
+                        None => ig,
+                    },
+                );
             }
         }
     }
@@ -163,7 +199,13 @@ fn topo_order<T: Float>(root: &Tensor<T>) -> Vec<Tensor<T>> {
             continue;
         }
         let inputs: Vec<Tensor<T>> = match &t.inner.node {
-            Some(n) => n.grad_fn.lock().unwrap().as_ref().map(|f| f.inputs.clone()).unwrap_or_default(),
+            Some(n) => n
+                .grad_fn
+                .lock()
+                .unwrap()
+                .as_ref()
+                .map(|f| f.inputs.clone())
+                .unwrap_or_default(),
             None => vec![],
         };
         stack.push((t, true));

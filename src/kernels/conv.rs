@@ -7,9 +7,9 @@
 //! dX += col2im(Wᵀ · dY[:, tile]) (col2im is parallel over input channels, which write disjoint planes).
 //! Pointwise convs (1x1x1, stride 1, no padding) skip im2col entirely.
 
+use faer::Accum;
 use faer::linalg::matmul::matmul;
 use faer::mat::{MatMut, MatRef};
-use faer::Accum;
 use rayon::prelude::*;
 
 use crate::kernels::gemm::gemm_par;
@@ -17,6 +17,22 @@ use crate::tensor::{Float, Tensor};
 
 /// Upper bound on one im2col (or col2im) tile buffer, in bytes.
 pub const IM2COL_BUDGET_BYTES: usize = 64 << 20;
+
+thread_local! {
+    static BUDGET_OVERRIDE: std::cell::Cell<Option<usize>> = const { std::cell::Cell::new(None) };
+}
+
+/// Overrides the im2col tile budget for convolutions called from this thread (tests use it to force many
+/// tiles on small inputs); `None` restores [`IM2COL_BUDGET_BYTES`].
+pub fn set_thread_im2col_budget(bytes: Option<usize>) {
+    BUDGET_OVERRIDE.with(|b| b.set(bytes));
+}
+
+fn im2col_budget() -> usize {
+    BUDGET_OVERRIDE
+        .with(|b| b.get())
+        .unwrap_or(IM2COL_BUDGET_BYTES)
+}
 
 /// The geometry of a 3D convolution over (N, Cin, D, H, W) to (N, Cout, Do, Ho, Wo).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -41,14 +57,37 @@ pub struct ConvGeom {
 
 impl ConvGeom {
     /// Geometry with the output size given by PyTorch's formula floor((n + 2p - k) / s) + 1.
-    pub fn new(n: usize, cin: usize, cout: usize, ins: [usize; 3], k: [usize; 3], stride: [usize; 3], pad: [usize; 3]) -> Self {
+    pub fn new(
+        n: usize,
+        cin: usize,
+        cout: usize,
+        ins: [usize; 3],
+        k: [usize; 3],
+        stride: [usize; 3],
+        pad: [usize; 3],
+    ) -> Self {
         let mut outs = [0; 3];
         for i in 0..3 {
             assert!(stride[i] > 0, "conv stride must be positive");
-            assert!(ins[i] + 2 * pad[i] >= k[i], "conv: input {:?} padded by {:?} is smaller than kernel {:?}", ins, pad, k);
+            assert!(
+                ins[i] + 2 * pad[i] >= k[i],
+                "conv: input {:?} padded by {:?} is smaller than kernel {:?}",
+                ins,
+                pad,
+                k
+            );
             outs[i] = (ins[i] + 2 * pad[i] - k[i]) / stride[i] + 1;
         }
-        Self { n, cin, cout, ins, k, stride, pad, outs }
+        Self {
+            n,
+            cin,
+            cout,
+            ins,
+            k,
+            stride,
+            pad,
+            outs,
+        }
     }
     fn kk(&self) -> usize {
         self.k.iter().product()
@@ -71,7 +110,9 @@ impl ConvGeom {
     /// Columns per im2col tile for element type T.
     pub fn tile_cols<T>(&self) -> usize {
         let per_col = self.kdim() * std::mem::size_of::<T>();
-        (IM2COL_BUDGET_BYTES / per_col.max(1)).clamp(32, self.p_out().max(1)).min(self.p_out().max(1))
+        (im2col_budget() / per_col.max(1))
+            .max(1)
+            .min(self.p_out().max(1))
     }
     /// Multiply-adds ×2 of the forward pass.
     pub fn flops(&self) -> f64 {
@@ -82,7 +123,15 @@ impl ConvGeom {
 /// Visits output positions p0..p0+cols with their input coordinate for kernel offset (kz, ky, kx):
 /// `f(j, Some(input_offset))` when inside the input, `f(j, None)` in the padding.
 #[inline]
-fn walk_tile(g: &ConvGeom, p0: usize, cols: usize, kz: usize, ky: usize, kx: usize, mut f: impl FnMut(usize, Option<usize>)) {
+fn walk_tile(
+    g: &ConvGeom,
+    p0: usize,
+    cols: usize,
+    kz: usize,
+    ky: usize,
+    kx: usize,
+    mut f: impl FnMut(usize, Option<usize>),
+) {
     let [_, ho, wo] = g.outs;
     let [di, hi, wi] = g.ins;
     let [sz, sy, sx] = g.stride;
@@ -103,7 +152,11 @@ fn walk_tile(g: &ConvGeom, p0: usize, cols: usize, kz: usize, ky: usize, kx: usi
             let base = (iz as usize * hi + iy as usize) * wi;
             for t in 0..run {
                 let ix = ((ox + t) * sx + kx) as isize - px as isize;
-                if ix < 0 || ix >= wi as isize { f(j + t, None) } else { f(j + t, Some(base + ix as usize)) }
+                if ix < 0 || ix >= wi as isize {
+                    f(j + t, None)
+                } else {
+                    f(j + t, Some(base + ix as usize))
+                }
             }
         }
         j += run;
@@ -129,33 +182,41 @@ fn im2col<T: Float>(x: &[T], g: &ConvGeom, p0: usize, cols: usize, col: &mut [T]
         let (c, rem) = (r / kk, r % kk);
         let (kz, ky, kx) = kernel_offsets(g, rem);
         let xc = &x[c * pin..(c + 1) * pin];
-        walk_tile(g, p0, cols, kz, ky, kx, |j, off| row[j] = off.map_or(T::zero(), |o| xc[o]));
+        walk_tile(g, p0, cols, kz, ky, kx, |j, off| {
+            row[j] = off.map_or(T::zero(), |o| xc[o])
+        });
     });
 }
 
 /// Adds the columns `dcol` (kdim × cols) back into the input gradient `dx` (cin × p_in) of one batch item.
 fn col2im_add<T: Float>(dcol: &[T], g: &ConvGeom, p0: usize, cols: usize, dx: &mut [T]) {
     let kk = g.kk();
-    dx.par_chunks_mut(g.p_in()).enumerate().for_each(|(c, dxc)| {
-        for rem in 0..kk {
-            let row = &dcol[(c * kk + rem) * cols..(c * kk + rem + 1) * cols];
-            let (kz, ky, kx) = kernel_offsets(g, rem);
-            walk_tile(g, p0, cols, kz, ky, kx, |j, off| {
-                if let Some(o) = off {
-                    dxc[o] += row[j];
-                }
-            });
-        }
-    });
+    dx.par_chunks_mut(g.p_in())
+        .enumerate()
+        .for_each(|(c, dxc)| {
+            for rem in 0..kk {
+                let row = &dcol[(c * kk + rem) * cols..(c * kk + rem + 1) * cols];
+                let (kz, ky, kx) = kernel_offsets(g, rem);
+                walk_tile(g, p0, cols, kz, ky, kx, |j, off| {
+                    if let Some(o) = off {
+                        dxc[o] += row[j];
+                    }
+                });
+            }
+        });
 }
 
 fn rm<T: Float>(s: &[T], rows: usize, cols: usize, ld: usize) -> MatRef<'_, T> {
-    MatRef::from_row_major_slice_with_stride(&s[..if rows == 0 { 0 } else { (rows - 1) * ld + cols }], rows, cols, ld)
+    MatRef::from_row_major_slice_with_stride(
+        &s[..if rows == 0 { 0 } else { (rows - 1) * ld + cols }],
+        rows,
+        cols,
+        ld,
+    )
 }
 
 fn rm_mut<T: Float>(s: &mut [T], rows: usize, cols: usize, ld: usize) -> MatMut<'_, T> {
-    let len = if rows == 0 { 0 } else { (rows - 1) * ld + cols };
-    MatMut::from_row_major_slice_with_stride_mut(&mut s[..len], rows, cols, ld)
+    crate::kernels::gemm::row_major_mut(s, rows, cols, ld)
 }
 
 /// Forward convolution: x (n, cin, p_in), w (cout, kdim), optional bias (cout) -> y (n, cout, p_out).
@@ -166,23 +227,43 @@ pub fn conv_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom
     let mut y = vec![T::zero(); g.n * g.cout * p];
     let par = gemm_par();
     let tile = g.tile_cols::<T>();
-    let mut col = if g.pointwise() { Vec::new() } else { vec![T::zero(); kd * tile] };
+    let mut col = if g.pointwise() {
+        Vec::new()
+    } else {
+        vec![T::zero(); kd * tile]
+    };
     let wm = rm(w, g.cout, kd, kd);
     for b in 0..g.n {
         let xb = &x[b * g.cin * pin..(b + 1) * g.cin * pin];
         let yb = &mut y[b * g.cout * p..(b + 1) * g.cout * p];
         if g.pointwise() {
-            matmul(rm_mut(yb, g.cout, p, p), Accum::Replace, wm, rm(xb, kd, p, p), T::one(), par);
+            matmul(
+                rm_mut(yb, g.cout, p, p),
+                Accum::Replace,
+                wm,
+                rm(xb, kd, p, p),
+                T::one(),
+                par,
+            );
         } else {
             for p0 in (0..p).step_by(tile) {
                 let cols = tile.min(p - p0);
                 let cb = &mut col[..kd * cols];
                 im2col(xb, g, p0, cols, cb);
-                matmul(rm_mut(&mut yb[p0..], g.cout, cols, p), Accum::Replace, wm, rm(cb, kd, cols, cols), T::one(), par);
+                matmul(
+                    rm_mut(&mut yb[p0..], g.cout, cols, p),
+                    Accum::Replace,
+                    wm,
+                    rm(cb, kd, cols, cols),
+                    T::one(),
+                    par,
+                );
             }
         }
         if let Some(bias) = bias {
-            yb.par_chunks_mut(p).zip(bias.par_iter()).for_each(|(r, &bv)| r.iter_mut().for_each(|v| *v += bv));
+            yb.par_chunks_mut(p)
+                .zip(bias.par_iter())
+                .for_each(|(r, &bv)| r.iter_mut().for_each(|v| *v += bv));
         }
     }
     y
@@ -196,18 +277,36 @@ pub fn conv_backward_data<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Vec<T> {
     let mut dx = vec![T::zero(); g.n * g.cin * pin];
     let par = gemm_par();
     let tile = g.tile_cols::<T>();
-    let mut dcol = if g.pointwise() { Vec::new() } else { vec![T::zero(); kd * tile] };
+    let mut dcol = if g.pointwise() {
+        Vec::new()
+    } else {
+        vec![T::zero(); kd * tile]
+    };
     let wt = rm(w, g.cout, kd, kd).transpose();
     for b in 0..g.n {
         let dyb = &dy[b * g.cout * p..(b + 1) * g.cout * p];
         let dxb = &mut dx[b * g.cin * pin..(b + 1) * g.cin * pin];
         if g.pointwise() {
-            matmul(rm_mut(dxb, kd, p, p), Accum::Replace, wt, rm(dyb, g.cout, p, p), T::one(), par);
+            matmul(
+                rm_mut(dxb, kd, p, p),
+                Accum::Replace,
+                wt,
+                rm(dyb, g.cout, p, p),
+                T::one(),
+                par,
+            );
         } else {
             for p0 in (0..p).step_by(tile) {
                 let cols = tile.min(p - p0);
                 let cb = &mut dcol[..kd * cols];
-                matmul(rm_mut(cb, kd, cols, cols), Accum::Replace, wt, rm(&dyb[p0..], g.cout, cols, p), T::one(), par);
+                matmul(
+                    rm_mut(cb, kd, cols, cols),
+                    Accum::Replace,
+                    wt,
+                    rm(&dyb[p0..], g.cout, cols, p),
+                    T::one(),
+                    par,
+                );
                 col2im_add(cb, g, p0, cols, dxb);
             }
         }
@@ -221,12 +320,23 @@ pub fn conv_backward_weight<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Vec<T>
     let mut dw = vec![T::zero(); g.cout * kd];
     let par = gemm_par();
     let tile = g.tile_cols::<T>();
-    let mut col = if g.pointwise() { Vec::new() } else { vec![T::zero(); kd * tile] };
+    let mut col = if g.pointwise() {
+        Vec::new()
+    } else {
+        vec![T::zero(); kd * tile]
+    };
     for b in 0..g.n {
         let xb = &x[b * g.cin * pin..(b + 1) * g.cin * pin];
         let dyb = &dy[b * g.cout * p..(b + 1) * g.cout * p];
         if g.pointwise() {
-            matmul(rm_mut(&mut dw, g.cout, kd, kd), Accum::Add, rm(dyb, g.cout, p, p), rm(xb, kd, p, p).transpose(), T::one(), par);
+            matmul(
+                rm_mut(&mut dw, g.cout, kd, kd),
+                Accum::Add,
+                rm(dyb, g.cout, p, p),
+                rm(xb, kd, p, p).transpose(),
+                T::one(),
+                par,
+            );
         } else {
             for p0 in (0..p).step_by(tile) {
                 let cols = tile.min(p - p0);
@@ -253,7 +363,9 @@ pub fn channel_sums<T: Float>(dy: &[T], n: usize, c: usize, p: usize) -> Vec<T> 
         .map(|ch| {
             let mut acc = T::zero();
             for b in 0..n {
-                acc += dy[(b * c + ch) * p..(b * c + ch + 1) * p].iter().fold(T::zero(), |a, &v| a + v);
+                acc += dy[(b * c + ch) * p..(b * c + ch + 1) * p]
+                    .iter()
+                    .fold(T::zero(), |a, &v| a + v);
             }
             acc
         })
@@ -269,11 +381,34 @@ fn spatial3(shape: &[usize], rank: usize) -> [usize; 3] {
 }
 
 impl<T: Float> Tensor<T> {
-    fn conv_nd(&self, w: &Tensor<T>, bias: Option<&Tensor<T>>, k: [usize; 3], stride: [usize; 3], pad: [usize; 3], rank: usize) -> Tensor<T> {
-        assert_eq!(self.rank(), rank + 2, "conv{rank}d input must be (N, C, spatial...), got {:?}", self.shape());
-        assert_eq!(w.rank(), rank + 2, "conv{rank}d weight must be (Cout, Cin, k...), got {:?}", w.shape());
+    fn conv_nd(
+        &self,
+        w: &Tensor<T>,
+        bias: Option<&Tensor<T>>,
+        k: [usize; 3],
+        stride: [usize; 3],
+        pad: [usize; 3],
+        rank: usize,
+    ) -> Tensor<T> {
+        assert_eq!(
+            self.rank(),
+            rank + 2,
+            "conv{rank}d input must be (N, C, spatial...), got {:?}",
+            self.shape()
+        );
+        assert_eq!(
+            w.rank(),
+            rank + 2,
+            "conv{rank}d weight must be (Cout, Cin, k...), got {:?}",
+            w.shape()
+        );
         let (n, cin, cout) = (self.dim(0), self.dim(1), w.dim(0));
-        assert_eq!(w.dim(1), cin, "conv: input has {cin} channels, weight expects {}", w.dim(1));
+        assert_eq!(
+            w.dim(1),
+            cin,
+            "conv: input has {cin} channels, weight expects {}",
+            w.dim(1)
+        );
         let g = ConvGeom::new(n, cin, cout, spatial3(self.shape(), rank), k, stride, pad);
         if let Some(b) = bias {
             assert_eq!(b.shape(), [cout], "conv bias must be (Cout)");
@@ -284,24 +419,55 @@ impl<T: Float> Tensor<T> {
         let mut inputs = vec![self.clone(), w.clone()];
         inputs.extend(bias.cloned());
         let (x, wt) = (self.clone(), w.clone());
-        Tensor::from_op(y, oshape, if rank == 2 { "conv2d" } else { "conv3d" }, inputs, move |gy, needs| {
-            let dx = needs[0].then(|| Tensor::from_vec(conv_backward_data(gy.data(), wt.data(), &g), x.shape()));
-            let dw = needs[1].then(|| Tensor::from_vec(conv_backward_weight(x.data(), gy.data(), &g), wt.shape()));
-            let mut r = vec![dx, dw];
-            if needs.len() == 3 {
-                r.push(needs[2].then(|| Tensor::from_vec(channel_sums(gy.data(), g.n, g.cout, g.p_out()), &[g.cout])));
-            }
-            r
-        })
+        Tensor::from_op(
+            y,
+            oshape,
+            if rank == 2 { "conv2d" } else { "conv3d" },
+            inputs,
+            move |gy, needs| {
+                let dx = needs[0].then(|| {
+                    Tensor::from_vec(conv_backward_data(gy.data(), wt.data(), &g), x.shape())
+                });
+                let dw = needs[1].then(|| {
+                    Tensor::from_vec(conv_backward_weight(x.data(), gy.data(), &g), wt.shape())
+                });
+                let mut r = vec![dx, dw];
+                if needs.len() == 3 {
+                    r.push(needs[2].then(|| {
+                        Tensor::from_vec(channel_sums(gy.data(), g.n, g.cout, g.p_out()), &[g.cout])
+                    }));
+                }
+                r
+            },
+        )
     }
 
     /// 2D convolution (PyTorch `conv2d`, no dilation/groups): x (N, Cin, H, W), w (Cout, Cin, kh, kw).
-    pub fn conv2d(&self, w: &Tensor<T>, bias: Option<&Tensor<T>>, stride: [usize; 2], pad: [usize; 2]) -> Tensor<T> {
-        self.conv_nd(w, bias, [1, w.dim(2), w.dim(3)], [1, stride[0], stride[1]], [0, pad[0], pad[1]], 2)
+    pub fn conv2d(
+        &self,
+        w: &Tensor<T>,
+        bias: Option<&Tensor<T>>,
+        stride: [usize; 2],
+        pad: [usize; 2],
+    ) -> Tensor<T> {
+        self.conv_nd(
+            w,
+            bias,
+            [1, w.dim(2), w.dim(3)],
+            [1, stride[0], stride[1]],
+            [0, pad[0], pad[1]],
+            2,
+        )
     }
 
     /// 3D convolution: x (N, Cin, D, H, W), w (Cout, Cin, kd, kh, kw).
-    pub fn conv3d(&self, w: &Tensor<T>, bias: Option<&Tensor<T>>, stride: [usize; 3], pad: [usize; 3]) -> Tensor<T> {
+    pub fn conv3d(
+        &self,
+        w: &Tensor<T>,
+        bias: Option<&Tensor<T>>,
+        stride: [usize; 3],
+        pad: [usize; 3],
+    ) -> Tensor<T> {
         self.conv_nd(w, bias, [w.dim(2), w.dim(3), w.dim(4)], stride, pad, 3)
     }
 
@@ -315,15 +481,31 @@ impl<T: Float> Tensor<T> {
         pad: [usize; 3],
         output_padding: [usize; 3],
     ) -> Tensor<T> {
-        assert_eq!(self.rank(), 5, "conv_transpose3d input must be (N, C, D, H, W)");
-        assert_eq!(w.rank(), 5, "conv_transpose3d weight must be (Cin, Cout, kd, kh, kw)");
+        assert_eq!(
+            self.rank(),
+            5,
+            "conv_transpose3d input must be (N, C, D, H, W)"
+        );
+        assert_eq!(
+            w.rank(),
+            5,
+            "conv_transpose3d weight must be (Cin, Cout, kd, kh, kw)"
+        );
         let (n, cin_t, cout_t) = (self.dim(0), self.dim(1), w.dim(1));
-        assert_eq!(w.dim(0), cin_t, "conv_transpose3d: input has {cin_t} channels, weight expects {}", w.dim(0));
+        assert_eq!(
+            w.dim(0),
+            cin_t,
+            "conv_transpose3d: input has {cin_t} channels, weight expects {}",
+            w.dim(0)
+        );
         let k = [w.dim(2), w.dim(3), w.dim(4)];
         let ins_t = [self.dim(2), self.dim(3), self.dim(4)];
         let mut outs_t = [0; 3];
         for i in 0..3 {
-            assert!(output_padding[i] < stride[i].max(1), "output_padding must be smaller than stride");
+            assert!(
+                output_padding[i] < stride[i].max(1),
+                "output_padding must be smaller than stride"
+            );
             outs_t[i] = (ins_t[i] - 1) * stride[i] + k[i] + output_padding[i] - 2 * pad[i];
         }
         // the convolution that maps the transposed output back to the transposed input
@@ -343,11 +525,18 @@ impl<T: Float> Tensor<T> {
         inputs.extend(bias.cloned());
         let (x, wt) = (self.clone(), w.clone());
         Tensor::from_op(y, oshape, "conv_transpose3d", inputs, move |gy, needs| {
-            let dx = needs[0].then(|| Tensor::from_vec(conv_forward(gy.data(), wt.data(), None, &g), x.shape()));
-            let dw = needs[1].then(|| Tensor::from_vec(conv_backward_weight(gy.data(), x.data(), &g), wt.shape()));
+            let dx = needs[0]
+                .then(|| Tensor::from_vec(conv_forward(gy.data(), wt.data(), None, &g), x.shape()));
+            let dw = needs[1].then(|| {
+                Tensor::from_vec(conv_backward_weight(gy.data(), x.data(), &g), wt.shape())
+            });
             let mut r = vec![dx, dw];
             if needs.len() == 3 {
-                r.push(needs[2].then(|| Tensor::from_vec(channel_sums(gy.data(), n, cout_t, pt), &[cout_t])));
+                r.push(
+                    needs[2].then(|| {
+                        Tensor::from_vec(channel_sums(gy.data(), n, cout_t, pt), &[cout_t])
+                    }),
+                );
             }
             r
         })

@@ -43,10 +43,25 @@ pub fn gemm<T: Float>(
         }
         return;
     }
-    let am = if ta { MatRef::from_row_major_slice(a, k, m).transpose() } else { MatRef::from_row_major_slice(a, m, k) };
-    let bm = if tb { MatRef::from_row_major_slice(b, n, k).transpose() } else { MatRef::from_row_major_slice(b, k, n) };
+    let am = if ta {
+        MatRef::from_row_major_slice(a, k, m).transpose()
+    } else {
+        MatRef::from_row_major_slice(a, m, k)
+    };
+    let bm = if tb {
+        MatRef::from_row_major_slice(b, n, k).transpose()
+    } else {
+        MatRef::from_row_major_slice(b, k, n)
+    };
     let cm = MatMut::from_row_major_slice_mut(c, m, n);
-    matmul(cm, if acc { Accum::Add } else { Accum::Replace }, am, bm, alpha, par);
+    matmul(
+        cm,
+        if acc { Accum::Add } else { Accum::Replace },
+        am,
+        bm,
+        alpha,
+        par,
+    );
 }
 
 /// Strided variant: `c` is an (m x n) block with row stride `ldc` (columns contiguous), e.g. a column tile of a
@@ -65,12 +80,94 @@ pub fn gemm_into_strided<T: Float>(
     acc: bool,
     par: Par,
 ) {
-    assert!(m == 0 || c.len() >= (m - 1) * ldc + n, "gemm_into_strided: dst too small");
+    assert!(
+        m == 0 || c.len() >= (m - 1) * ldc + n,
+        "gemm_into_strided: dst too small"
+    );
     if m == 0 || n == 0 {
         return;
     }
-    let am = if ta { MatRef::from_row_major_slice(a, k, m).transpose() } else { MatRef::from_row_major_slice(a, m, k) };
-    let bm = if tb { MatRef::from_row_major_slice(b, n, k).transpose() } else { MatRef::from_row_major_slice(b, k, n) };
-    let cm = MatMut::from_row_major_slice_with_stride_mut(c, m, n, ldc);
-    matmul(cm, if acc { Accum::Add } else { Accum::Replace }, am, bm, T::one(), par);
+    let am = if ta {
+        MatRef::from_row_major_slice(a, k, m).transpose()
+    } else {
+        MatRef::from_row_major_slice(a, m, k)
+    };
+    let bm = if tb {
+        MatRef::from_row_major_slice(b, n, k).transpose()
+    } else {
+        MatRef::from_row_major_slice(b, k, n)
+    };
+    let cm = row_major_mut(c, m, n, ldc);
+    matmul(
+        cm,
+        if acc { Accum::Add } else { Accum::Replace },
+        am,
+        bm,
+        T::one(),
+        par,
+    );
+}
+
+/// A mutable (rows x cols) row-major view with row stride `ld` (columns contiguous).
+///
+/// Built as the transpose of a column-major view: faer 0.24.4's `from_row_major_slice_with_stride_mut` swaps
+/// the two strides (it passes `(1, row_stride)`), which makes GEMM write outside the block.
+pub fn row_major_mut<T: Float>(s: &mut [T], rows: usize, cols: usize, ld: usize) -> MatMut<'_, T> {
+    let len = if rows == 0 || cols == 0 {
+        0
+    } else {
+        (rows - 1) * ld + cols
+    };
+    MatMut::from_column_major_slice_with_stride_mut(&mut s[..len], cols, rows, ld.max(1))
+        .transpose_mut()
+}
+
+/// Reference GEMM on `matrixmultiply` (row-major, no transposes): C = A·B for cross-checking faer.
+pub fn gemm_matrixmultiply<T: Float>(m: usize, n: usize, k: usize, a: &[T], b: &[T]) -> Vec<T> {
+    assert!(
+        a.len() == m * k && b.len() == k * n,
+        "gemm_matrixmultiply: sizes"
+    );
+    let mut c = vec![T::zero(); m * n];
+    let (rsa, rsb, rsc) = (k as isize, n as isize, n as isize);
+    // SAFETY: the pointers come from slices of exactly m*k, k*n and m*n elements, and the row/column strides
+    // (k,1), (n,1), (n,1) address only elements inside them; T is f32 or f64, matching the called routine.
+    unsafe {
+        if T::NAME == "f32" {
+            matrixmultiply::sgemm(
+                m,
+                k,
+                n,
+                1.0,
+                a.as_ptr() as *const f32,
+                rsa,
+                1,
+                b.as_ptr() as *const f32,
+                rsb,
+                1,
+                0.0,
+                c.as_mut_ptr() as *mut f32,
+                rsc,
+                1,
+            );
+        } else {
+            matrixmultiply::dgemm(
+                m,
+                k,
+                n,
+                1.0,
+                a.as_ptr() as *const f64,
+                rsa,
+                1,
+                b.as_ptr() as *const f64,
+                rsb,
+                1,
+                0.0,
+                c.as_mut_ptr() as *mut f64,
+                rsc,
+                1,
+            );
+        }
+    }
+    c
 }

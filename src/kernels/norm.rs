@@ -19,7 +19,11 @@ pub struct BatchStats {
 impl BatchStats {
     /// PyTorch's running-stat update: r = (1 - m) r + m · stat, using the unbiased variance n/(n-1).
     pub fn update_running(&self, running_mean: &mut [f64], running_var: &mut [f64], momentum: f64) {
-        let unb = if self.count > 1 { self.count as f64 / (self.count - 1) as f64 } else { 1.0 };
+        let unb = if self.count > 1 {
+            self.count as f64 / (self.count - 1) as f64
+        } else {
+            1.0
+        };
         for c in 0..self.mean.len() {
             running_mean[c] = (1.0 - momentum) * running_mean[c] + momentum * self.mean[c];
             running_var[c] = (1.0 - momentum) * running_var[c] + momentum * self.var[c] * unb;
@@ -28,7 +32,11 @@ impl BatchStats {
 }
 
 fn dims<T: Float>(x: &Tensor<T>) -> (usize, usize, usize) {
-    assert!(x.rank() >= 2, "batch norm input must be (N, C, ...), got {:?}", x.shape());
+    assert!(
+        x.rank() >= 2,
+        "batch norm input must be (N, C, ...), got {:?}",
+        x.shape()
+    );
     let (n, c) = (x.dim(0), x.dim(1));
     (n, c, x.numel() / (n * c).max(1))
 }
@@ -37,51 +45,71 @@ impl<T: Float> Tensor<T> {
     /// y[n, c, ..] = x[n, c, ..] · scale[c] + shift[c]; gradients to x, scale and shift.
     pub fn channel_affine(&self, scale: &Tensor<T>, shift: &Tensor<T>) -> Tensor<T> {
         let (n, c, s) = dims(self);
-        assert!(scale.shape() == [c] && shift.shape() == [c], "channel_affine: scale/shift must be ({c})");
+        assert!(
+            scale.shape() == [c] && shift.shape() == [c],
+            "channel_affine: scale/shift must be ({c})"
+        );
         let (a, b) = (scale.to_vec(), shift.to_vec());
         let mut y = vec![T::zero(); self.numel()];
         let x = self.data();
         y.par_chunks_mut(s.max(1)).enumerate().for_each(|(pl, r)| {
             let ch = pl % c;
             let xp = &x[pl * s..(pl + 1) * s];
-            r.iter_mut().zip(xp).for_each(|(o, &v)| *o = v * a[ch] + b[ch]);
+            r.iter_mut()
+                .zip(xp)
+                .for_each(|(o, &v)| *o = v * a[ch] + b[ch]);
         });
         let xt = self.clone();
-        Tensor::from_op(y, self.shape().to_vec(), "channel_affine", vec![self.clone(), scale.clone(), shift.clone()], move |g, needs| {
-            let gd = g.data();
-            let xd = xt.data();
-            let gx = needs[0].then(|| {
-                let mut gx = vec![T::zero(); gd.len()];
-                gx.par_chunks_mut(s.max(1)).enumerate().for_each(|(pl, r)| {
-                    let ch = pl % c;
-                    r.iter_mut().zip(&gd[pl * s..(pl + 1) * s]).for_each(|(o, &v)| *o = v * a[ch]);
+        Tensor::from_op(
+            y,
+            self.shape().to_vec(),
+            "channel_affine",
+            vec![self.clone(), scale.clone(), shift.clone()],
+            move |g, needs| {
+                let gd = g.data();
+                let xd = xt.data();
+                let gx = needs[0].then(|| {
+                    let mut gx = vec![T::zero(); gd.len()];
+                    gx.par_chunks_mut(s.max(1)).enumerate().for_each(|(pl, r)| {
+                        let ch = pl % c;
+                        r.iter_mut()
+                            .zip(&gd[pl * s..(pl + 1) * s])
+                            .for_each(|(o, &v)| *o = v * a[ch]);
+                    });
+                    Tensor::from_vec(gx, xt.shape())
                 });
-                Tensor::from_vec(gx, xt.shape())
-            });
-            let per_channel = |f: &(dyn Fn(usize) -> T + Sync)| -> Vec<T> {
-                (0..c)
-                    .into_par_iter()
-                    .map(|ch| {
-                        let mut acc = T::zero();
-                        for b in 0..n {
-                            let pl = b * c + ch;
-                            for i in 0..s {
-                                acc += f(pl * s + i);
+                let per_channel = |f: &(dyn Fn(usize) -> T + Sync)| -> Vec<T> {
+                    (0..c)
+                        .into_par_iter()
+                        .map(|ch| {
+                            let mut acc = T::zero();
+                            for b in 0..n {
+                                let pl = b * c + ch;
+                                for i in 0..s {
+                                    acc += f(pl * s + i);
+                                }
                             }
-                        }
-                        acc
-                    })
-                    .collect()
-            };
-            let ga = needs[1].then(|| Tensor::from_vec(per_channel(&|i| gd[i] * xd[i]), &[c]));
-            let gb = needs[2].then(|| Tensor::from_vec(per_channel(&|i| gd[i]), &[c]));
-            vec![gx, ga, gb]
-        })
+                            acc
+                        })
+                        .collect()
+                };
+                let ga = needs[1].then(|| Tensor::from_vec(per_channel(&|i| gd[i] * xd[i]), &[c]));
+                let gb = needs[2].then(|| Tensor::from_vec(per_channel(&|i| gd[i]), &[c]));
+                vec![gx, ga, gb]
+            },
+        )
     }
 
     /// Eval-mode batch norm with running statistics: y = (x - rm) / sqrt(rv + eps) · γ + β. γ and β may be
     /// frozen (no grad) or trainable; the statistics are constants.
-    pub fn batch_norm_eval(&self, gamma: &Tensor<T>, beta: &Tensor<T>, running_mean: &[f64], running_var: &[f64], eps: f64) -> Tensor<T> {
+    pub fn batch_norm_eval(
+        &self,
+        gamma: &Tensor<T>,
+        beta: &Tensor<T>,
+        running_mean: &[f64],
+        running_var: &[f64],
+        eps: f64,
+    ) -> Tensor<T> {
         let c = self.dim(1);
         let inv: Vec<f64> = running_var.iter().map(|v| 1.0 / (v + eps).sqrt()).collect();
         let inv_t = Tensor::<T>::from_f64s(&inv, &[c]);
@@ -93,9 +121,17 @@ impl<T: Float> Tensor<T> {
 
     /// Training-mode batch norm with batch statistics (biased variance), y = x̂ · γ + β. Returns the output and
     /// the batch statistics for [`BatchStats::update_running`]. Backward through x, γ and β.
-    pub fn batch_norm_train(&self, gamma: &Tensor<T>, beta: &Tensor<T>, eps: f64) -> (Tensor<T>, BatchStats) {
+    pub fn batch_norm_train(
+        &self,
+        gamma: &Tensor<T>,
+        beta: &Tensor<T>,
+        eps: f64,
+    ) -> (Tensor<T>, BatchStats) {
         let (n, c, s) = dims(self);
-        assert!(gamma.shape() == [c] && beta.shape() == [c], "batch_norm: gamma/beta must be ({c})");
+        assert!(
+            gamma.shape() == [c] && beta.shape() == [c],
+            "batch_norm: gamma/beta must be ({c})"
+        );
         let count = n * s;
         assert!(count > 0, "batch_norm over an empty batch");
         let x = self.data();
@@ -104,12 +140,18 @@ impl<T: Float> Tensor<T> {
             .map(|ch| {
                 let mut sum = 0.0;
                 for b in 0..n {
-                    sum += x[(b * c + ch) * s..(b * c + ch + 1) * s].iter().map(|v| v.as_f64()).sum::<f64>();
+                    sum += x[(b * c + ch) * s..(b * c + ch + 1) * s]
+                        .iter()
+                        .map(|v| v.as_f64())
+                        .sum::<f64>();
                 }
                 let mean = sum / count as f64;
                 let mut sq = 0.0;
                 for b in 0..n {
-                    sq += x[(b * c + ch) * s..(b * c + ch + 1) * s].iter().map(|v| (v.as_f64() - mean).powi(2)).sum::<f64>();
+                    sq += x[(b * c + ch) * s..(b * c + ch + 1) * s]
+                        .iter()
+                        .map(|v| (v.as_f64() - mean).powi(2))
+                        .sum::<f64>();
                 }
                 (mean, sq / count as f64)
             })
@@ -120,53 +162,68 @@ impl<T: Float> Tensor<T> {
         let (gm, bt) = (gamma.to_vec(), beta.to_vec());
         let mut xhat = vec![T::zero(); self.numel()];
         let mut y = vec![T::zero(); self.numel()];
-        xhat.par_chunks_mut(s).zip(y.par_chunks_mut(s)).enumerate().for_each(|(pl, (xh, yo))| {
-            let ch = pl % c;
-            let (m, iv) = (mean[ch], inv[ch]);
-            for i in 0..s {
-                let v = T::from_f64((x[pl * s + i].as_f64() - m) * iv);
-                xh[i] = v;
-                yo[i] = v * gm[ch] + bt[ch];
-            }
-        });
+        xhat.par_chunks_mut(s)
+            .zip(y.par_chunks_mut(s))
+            .enumerate()
+            .for_each(|(pl, (xh, yo))| {
+                let ch = pl % c;
+                let (m, iv) = (mean[ch], inv[ch]);
+                for i in 0..s {
+                    let v = T::from_f64((x[pl * s + i].as_f64() - m) * iv);
+                    xh[i] = v;
+                    yo[i] = v * gm[ch] + bt[ch];
+                }
+            });
         let shape = self.shape().to_vec();
         let inv2 = inv.clone();
-        let out = Tensor::from_op(y, shape.clone(), "batch_norm", vec![self.clone(), gamma.clone(), beta.clone()], move |g, needs| {
-            let gd = g.data();
-            // per channel: Σ g and Σ g·x̂
-            let sums: Vec<(f64, f64)> = (0..c)
-                .into_par_iter()
-                .map(|ch| {
-                    let (mut sg, mut sgx) = (0.0, 0.0);
-                    for b in 0..n {
-                        let pl = b * c + ch;
-                        for i in 0..s {
-                            let gv = gd[pl * s + i].as_f64();
-                            sg += gv;
-                            sgx += gv * xhat[pl * s + i].as_f64();
+        let out = Tensor::from_op(
+            y,
+            shape.clone(),
+            "batch_norm",
+            vec![self.clone(), gamma.clone(), beta.clone()],
+            move |g, needs| {
+                let gd = g.data();
+                // per channel: Σ g and Σ g·x̂
+                let sums: Vec<(f64, f64)> = (0..c)
+                    .into_par_iter()
+                    .map(|ch| {
+                        let (mut sg, mut sgx) = (0.0, 0.0);
+                        for b in 0..n {
+                            let pl = b * c + ch;
+                            for i in 0..s {
+                                let gv = gd[pl * s + i].as_f64();
+                                sg += gv;
+                                sgx += gv * xhat[pl * s + i].as_f64();
+                            }
                         }
-                    }
-                    (sg, sgx)
-                })
-                .collect();
-            let gx = needs[0].then(|| {
-                let mut gx = vec![T::zero(); gd.len()];
-                let cnt = count as f64;
-                gx.par_chunks_mut(s).enumerate().for_each(|(pl, r)| {
-                    let ch = pl % c;
-                    let (sg, sgx) = sums[ch];
-                    let k = gm[ch].as_f64() * inv2[ch] / cnt;
-                    for i in 0..s {
-                        let v = cnt * gd[pl * s + i].as_f64() - sg - xhat[pl * s + i].as_f64() * sgx;
-                        r[i] = T::from_f64(k * v);
-                    }
+                        (sg, sgx)
+                    })
+                    .collect();
+                let gx = needs[0].then(|| {
+                    let mut gx = vec![T::zero(); gd.len()];
+                    let cnt = count as f64;
+                    gx.par_chunks_mut(s).enumerate().for_each(|(pl, r)| {
+                        let ch = pl % c;
+                        let (sg, sgx) = sums[ch];
+                        let k = gm[ch].as_f64() * inv2[ch] / cnt;
+                        for i in 0..s {
+                            let v = cnt * gd[pl * s + i].as_f64()
+                                - sg
+                                - xhat[pl * s + i].as_f64() * sgx;
+                            r[i] = T::from_f64(k * v);
+                        }
+                    });
+                    Tensor::from_vec(gx, &shape)
                 });
-                Tensor::from_vec(gx, &shape)
-            });
-            let gg = needs[1].then(|| Tensor::from_f64s(&sums.iter().map(|s| s.1).collect::<Vec<_>>(), &[c]));
-            let gb = needs[2].then(|| Tensor::from_f64s(&sums.iter().map(|s| s.0).collect::<Vec<_>>(), &[c]));
-            vec![gx, gg, gb]
-        });
+                let gg = needs[1].then(|| {
+                    Tensor::from_f64s(&sums.iter().map(|s| s.1).collect::<Vec<_>>(), &[c])
+                });
+                let gb = needs[2].then(|| {
+                    Tensor::from_f64s(&sums.iter().map(|s| s.0).collect::<Vec<_>>(), &[c])
+                });
+                vec![gx, gg, gb]
+            },
+        );
         (out, BatchStats { mean, var, count })
     }
 }

@@ -11,61 +11,77 @@ impl<T: Float> Tensor<T> {
     pub fn max_pool2d(&self, k: usize, stride: usize, pad: usize) -> Tensor<T> {
         assert_eq!(self.rank(), 4, "max_pool2d input must be (N, C, H, W)");
         let (n, c, h, w) = (self.dim(0), self.dim(1), self.dim(2), self.dim(3));
-        assert!(pad * 2 <= k, "max_pool2d: padding must be at most half the kernel");
+        assert!(
+            pad * 2 <= k,
+            "max_pool2d: padding must be at most half the kernel"
+        );
         let ho = (h + 2 * pad - k) / stride + 1;
         let wo = (w + 2 * pad - k) / stride + 1;
         let x = self.data();
         let mut out = vec![T::zero(); n * c * ho * wo];
         let mut arg = vec![0u32; n * c * ho * wo];
-        out.par_chunks_mut(ho * wo).zip(arg.par_chunks_mut(ho * wo)).enumerate().for_each(|(pl, (o, a))| {
-            let xp = &x[pl * h * w..(pl + 1) * h * w];
-            for oy in 0..ho {
-                for ox in 0..wo {
-                    let mut best = T::neg_infinity();
-                    let mut bi = u32::MAX;
-                    for ky in 0..k {
-                        let iy = (oy * stride + ky) as isize - pad as isize;
-                        if iy < 0 || iy >= h as isize {
-                            continue;
-                        }
-                        for kx in 0..k {
-                            let ix = (ox * stride + kx) as isize - pad as isize;
-                            if ix < 0 || ix >= w as isize {
+        out.par_chunks_mut(ho * wo)
+            .zip(arg.par_chunks_mut(ho * wo))
+            .enumerate()
+            .for_each(|(pl, (o, a))| {
+                let xp = &x[pl * h * w..(pl + 1) * h * w];
+                for oy in 0..ho {
+                    for ox in 0..wo {
+                        let mut best = T::neg_infinity();
+                        let mut bi = u32::MAX;
+                        for ky in 0..k {
+                            let iy = (oy * stride + ky) as isize - pad as isize;
+                            if iy < 0 || iy >= h as isize {
                                 continue;
                             }
-                            let idx = iy as usize * w + ix as usize;
-                            let v = xp[idx];
-                            if bi == u32::MAX || v > best || v.is_nan() {
-                                best = v;
-                                bi = idx as u32;
-                                if v.is_nan() {
-                                    break;
+                            for kx in 0..k {
+                                let ix = (ox * stride + kx) as isize - pad as isize;
+                                if ix < 0 || ix >= w as isize {
+                                    continue;
+                                }
+                                let idx = iy as usize * w + ix as usize;
+                                let v = xp[idx];
+                                if bi == u32::MAX || v > best || v.is_nan() {
+                                    best = v;
+                                    bi = idx as u32;
+                                    if v.is_nan() {
+                                        break;
+                                    }
                                 }
                             }
                         }
+                        o[oy * wo + ox] = best;
+                        a[oy * wo + ox] = bi;
                     }
-                    o[oy * wo + ox] = best;
-                    a[oy * wo + ox] = bi;
-                }
-            }
-        });
-        let in_shape = self.shape().to_vec();
-        Tensor::from_op(out, vec![n, c, ho, wo], "max_pool2d", vec![self.clone()], move |g, _| {
-            let mut gx = vec![T::zero(); n * c * h * w];
-            let gd = g.data();
-            gx.par_chunks_mut(h * w).enumerate().for_each(|(pl, gp)| {
-                for j in 0..ho * wo {
-                    gp[arg[pl * ho * wo + j] as usize] += gd[pl * ho * wo + j];
                 }
             });
-            vec![Some(Tensor::from_vec(gx, &in_shape))]
-        })
+        let in_shape = self.shape().to_vec();
+        Tensor::from_op(
+            out,
+            vec![n, c, ho, wo],
+            "max_pool2d",
+            vec![self.clone()],
+            move |g, _| {
+                let mut gx = vec![T::zero(); n * c * h * w];
+                let gd = g.data();
+                gx.par_chunks_mut(h * w).enumerate().for_each(|(pl, gp)| {
+                    for j in 0..ho * wo {
+                        gp[arg[pl * ho * wo + j] as usize] += gd[pl * ho * wo + j];
+                    }
+                });
+                vec![Some(Tensor::from_vec(gx, &in_shape))]
+            },
+        )
     }
 
     /// Nearest-neighbour resize of (N, C, H, W) to (N, C, oh, ow) with PyTorch's `mode="nearest"` rule
     /// src = floor(dst · in / out). The gradient sums over the copies.
     pub fn upsample_nearest2d(&self, oh: usize, ow: usize) -> Tensor<T> {
-        assert_eq!(self.rank(), 4, "upsample_nearest2d input must be (N, C, H, W)");
+        assert_eq!(
+            self.rank(),
+            4,
+            "upsample_nearest2d input must be (N, C, H, W)"
+        );
         let (n, c, h, w) = (self.dim(0), self.dim(1), self.dim(2), self.dim(3));
         let sy: Vec<usize> = (0..oh).map(|i| nearest_src(i, h, oh)).collect();
         let sx: Vec<usize> = (0..ow).map(|i| nearest_src(i, w, ow)).collect();
@@ -80,46 +96,69 @@ impl<T: Float> Tensor<T> {
             }
         });
         let in_shape = self.shape().to_vec();
-        Tensor::from_op(out, vec![n, c, oh, ow], "upsample_nearest2d", vec![self.clone()], move |g, _| {
-            let gd = g.data();
-            let mut gx = vec![T::zero(); n * c * h * w];
-            gx.par_chunks_mut(h * w).enumerate().for_each(|(pl, gp)| {
-                let gpl = &gd[pl * oh * ow..(pl + 1) * oh * ow];
-                for (y, &iy) in sy.iter().enumerate() {
-                    for (xx, &ix) in sx.iter().enumerate() {
-                        gp[iy * w + ix] += gpl[y * ow + xx];
+        Tensor::from_op(
+            out,
+            vec![n, c, oh, ow],
+            "upsample_nearest2d",
+            vec![self.clone()],
+            move |g, _| {
+                let gd = g.data();
+                let mut gx = vec![T::zero(); n * c * h * w];
+                gx.par_chunks_mut(h * w).enumerate().for_each(|(pl, gp)| {
+                    let gpl = &gd[pl * oh * ow..(pl + 1) * oh * ow];
+                    for (y, &iy) in sy.iter().enumerate() {
+                        for (xx, &ix) in sx.iter().enumerate() {
+                            gp[iy * w + ix] += gpl[y * ow + xx];
+                        }
                     }
-                }
-            });
-            vec![Some(Tensor::from_vec(gx, &in_shape))]
-        })
+                });
+                vec![Some(Tensor::from_vec(gx, &in_shape))]
+            },
+        )
     }
 
     /// Trilinear resize of (N, C, D, H, W) to `size` with `align_corners=False` (PyTorch `nn.Upsample`):
     /// src = max(0, (dst + 0.5) · in/out - 0.5). Forward only (no gradient).
     pub fn resize_trilinear(&self, size: [usize; 3]) -> Tensor<T> {
-        assert_eq!(self.rank(), 5, "resize_trilinear input must be (N, C, D, H, W)");
+        assert_eq!(
+            self.rank(),
+            5,
+            "resize_trilinear input must be (N, C, D, H, W)"
+        );
         let (n, c) = (self.dim(0), self.dim(1));
         let ins = [self.dim(2), self.dim(3), self.dim(4)];
-        let taps: Vec<Vec<(usize, usize, T)>> = (0..3).map(|a| (0..size[a]).map(|o| linear_src(o, ins[a], size[a])).collect()).collect();
+        let taps: Vec<Vec<(usize, usize, T)>> = (0..3)
+            .map(|a| {
+                (0..size[a])
+                    .map(|o| linear_src(o, ins[a], size[a]))
+                    .collect()
+            })
+            .collect();
         let x = self.data();
         let plane_in = ins[0] * ins[1] * ins[2];
         let plane_out = size[0] * size[1] * size[2];
         let mut out = vec![T::zero(); n * c * plane_out];
-        out.par_chunks_mut(plane_out).enumerate().for_each(|(pl, o)| {
-            let xp = &x[pl * plane_in..(pl + 1) * plane_in];
-            let at = |z: usize, y: usize, xx: usize| xp[(z * ins[1] + y) * ins[2] + xx];
-            for (oz, &(z0, z1, lz)) in taps[0].iter().enumerate() {
-                for (oy, &(y0, y1, ly)) in taps[1].iter().enumerate() {
-                    for (ox, &(x0, x1, lx)) in taps[2].iter().enumerate() {
-                        let one = T::one();
-                        let v = (one - lz) * ((one - ly) * ((one - lx) * at(z0, y0, x0) + lx * at(z0, y0, x1)) + ly * ((one - lx) * at(z0, y1, x0) + lx * at(z0, y1, x1)))
-                            + lz * ((one - ly) * ((one - lx) * at(z1, y0, x0) + lx * at(z1, y0, x1)) + ly * ((one - lx) * at(z1, y1, x0) + lx * at(z1, y1, x1)));
-                        o[(oz * size[1] + oy) * size[2] + ox] = v;
+        out.par_chunks_mut(plane_out)
+            .enumerate()
+            .for_each(|(pl, o)| {
+                let xp = &x[pl * plane_in..(pl + 1) * plane_in];
+                let at = |z: usize, y: usize, xx: usize| xp[(z * ins[1] + y) * ins[2] + xx];
+                for (oz, &(z0, z1, lz)) in taps[0].iter().enumerate() {
+                    for (oy, &(y0, y1, ly)) in taps[1].iter().enumerate() {
+                        for (ox, &(x0, x1, lx)) in taps[2].iter().enumerate() {
+                            let one = T::one();
+                            let v = (one - lz)
+                                * ((one - ly)
+                                    * ((one - lx) * at(z0, y0, x0) + lx * at(z0, y0, x1))
+                                    + ly * ((one - lx) * at(z0, y1, x0) + lx * at(z0, y1, x1)))
+                                + lz * ((one - ly)
+                                    * ((one - lx) * at(z1, y0, x0) + lx * at(z1, y0, x1))
+                                    + ly * ((one - lx) * at(z1, y1, x0) + lx * at(z1, y1, x1)));
+                            o[(oz * size[1] + oy) * size[2] + ox] = v;
+                        }
                     }
                 }
-            }
-        });
+            });
         Tensor::from_vec(out, &[n, c, size[0], size[1], size[2]])
     }
 }

@@ -2,7 +2,7 @@
 
 use rayon::prelude::*;
 
-use super::{CHUNK, par_map, par_zip3_map, par_zip_map};
+use super::{CHUNK, par_map, par_zip_map, par_zip3_map};
 use crate::ops::reduce::sum_to_shape;
 use crate::tensor::shape::{broadcast_shapes, broadcast_strides, for_each_strided, numel};
 use crate::tensor::{Float, Tensor};
@@ -47,7 +47,11 @@ impl<T: Float> Tensor<T> {
         db: impl Fn(T, T, T) -> T + Sync + Send + 'static,
     ) -> Tensor<T> {
         let out_shape = broadcast_shapes(self.shape(), other.shape()).unwrap_or_else(|| {
-            panic!("{name}: shapes {:?} and {:?} do not broadcast", self.shape(), other.shape())
+            panic!(
+                "{name}: shapes {:?} and {:?} do not broadcast",
+                self.shape(),
+                other.shape()
+            )
         });
         let same = self.shape() == other.shape();
         let (ae, be) = if same {
@@ -62,34 +66,60 @@ impl<T: Float> Tensor<T> {
         let bv = be.as_deref().unwrap_or(other.data());
         let y = std::sync::Arc::new(par_zip_map(av, bv, f));
         let (a, b, yd, os) = (self.clone(), other.clone(), y.clone(), out_shape.clone());
-        Tensor::from_op_shared(y, out_shape, name, vec![self.clone(), other.clone()], move |g, needs| {
-            let av = ae.unwrap_or_else(|| a.to_vec());
-            let bv = be.unwrap_or_else(|| b.to_vec());
-            let grad_of = |d: &(dyn Fn(T, T, T) -> T + Sync), target: &[usize]| {
-                let mut full = vec![T::zero(); av.len()];
-                let gd = g.data();
-                full.par_chunks_mut(CHUNK).enumerate().for_each(|(ci, o)| {
-                    for (k, o) in o.iter_mut().enumerate() {
-                        let i = ci * CHUNK + k;
-                        *o = gd[i] * d(av[i], bv[i], yd[i]);
-                    }
-                });
-                Tensor::from_vec(sum_to_shape(&full, &os, target), target)
-            };
-            vec![
-                if needs[0] { Some(grad_of(&da, a.shape())) } else { None },
-                if needs[1] { Some(grad_of(&db, b.shape())) } else { None },
-            ]
-        })
+        Tensor::from_op_shared(
+            y,
+            out_shape,
+            name,
+            vec![self.clone(), other.clone()],
+            move |g, needs| {
+                let av = ae.unwrap_or_else(|| a.to_vec());
+                let bv = be.unwrap_or_else(|| b.to_vec());
+                let grad_of = |d: &(dyn Fn(T, T, T) -> T + Sync), target: &[usize]| {
+                    let mut full = vec![T::zero(); av.len()];
+                    let gd = g.data();
+                    full.par_chunks_mut(CHUNK).enumerate().for_each(|(ci, o)| {
+                        for (k, o) in o.iter_mut().enumerate() {
+                            let i = ci * CHUNK + k;
+                            *o = gd[i] * d(av[i], bv[i], yd[i]);
+                        }
+                    });
+                    Tensor::from_vec(sum_to_shape(&full, &os, target), target)
+                };
+                vec![
+                    if needs[0] {
+                        Some(grad_of(&da, a.shape()))
+                    } else {
+                        None
+                    },
+                    if needs[1] {
+                        Some(grad_of(&db, b.shape()))
+                    } else {
+                        None
+                    },
+                ]
+            },
+        )
     }
 
     /// Elementwise sum with broadcasting.
     pub fn add(&self, o: &Tensor<T>) -> Tensor<T> {
-        self.binary_op(o, "add", |a, b| a + b, |_, _, _| T::one(), |_, _, _| T::one())
+        self.binary_op(
+            o,
+            "add",
+            |a, b| a + b,
+            |_, _, _| T::one(),
+            |_, _, _| T::one(),
+        )
     }
     /// Elementwise difference with broadcasting.
     pub fn sub(&self, o: &Tensor<T>) -> Tensor<T> {
-        self.binary_op(o, "sub", |a, b| a - b, |_, _, _| T::one(), |_, _, _| -T::one())
+        self.binary_op(
+            o,
+            "sub",
+            |a, b| a - b,
+            |_, _, _| T::one(),
+            |_, _, _| -T::one(),
+        )
     }
     /// Elementwise product with broadcasting.
     pub fn mul(&self, o: &Tensor<T>) -> Tensor<T> {
@@ -97,11 +127,23 @@ impl<T: Float> Tensor<T> {
     }
     /// Elementwise quotient with broadcasting.
     pub fn div(&self, o: &Tensor<T>) -> Tensor<T> {
-        self.binary_op(o, "div", |a, b| a / b, |_, b, _| T::one() / b, |_, b, y| -y / b)
+        self.binary_op(
+            o,
+            "div",
+            |a, b| a / b,
+            |_, b, _| T::one() / b,
+            |_, b, y| -y / b,
+        )
     }
     /// Elementwise power `self^o` with broadcasting (d/do uses ln(self), so self should be positive there).
     pub fn pow(&self, o: &Tensor<T>) -> Tensor<T> {
-        self.binary_op(o, "pow", |a, b| a.powf(b), |a, b, _| b * a.powf(b - T::one()), |a, _, y| y * a.ln())
+        self.binary_op(
+            o,
+            "pow",
+            |a, b| a.powf(b),
+            |a, b, _| b * a.powf(b - T::one()),
+            |a, _, y| y * a.ln(),
+        )
     }
     /// Elementwise maximum; at ties the gradient is split evenly (as PyTorch `maximum`).
     pub fn maximum(&self, o: &Tensor<T>) -> Tensor<T> {
@@ -110,8 +152,24 @@ impl<T: Float> Tensor<T> {
             o,
             "maximum",
             |a, b| if a >= b { a } else { b },
-            move |a, b, _| if a > b { T::one() } else if a == b { h } else { T::zero() },
-            move |a, b, _| if b > a { T::one() } else if a == b { h } else { T::zero() },
+            move |a, b, _| {
+                if a > b {
+                    T::one()
+                } else if a == b {
+                    h
+                } else {
+                    T::zero()
+                }
+            },
+            move |a, b, _| {
+                if b > a {
+                    T::one()
+                } else if a == b {
+                    h
+                } else {
+                    T::zero()
+                }
+            },
         )
     }
     /// Elementwise minimum; at ties the gradient is split evenly (as PyTorch `minimum`).
@@ -121,8 +179,24 @@ impl<T: Float> Tensor<T> {
             o,
             "minimum",
             |a, b| if a <= b { a } else { b },
-            move |a, b, _| if a < b { T::one() } else if a == b { h } else { T::zero() },
-            move |a, b, _| if b < a { T::one() } else if a == b { h } else { T::zero() },
+            move |a, b, _| {
+                if a < b {
+                    T::one()
+                } else if a == b {
+                    h
+                } else {
+                    T::zero()
+                }
+            },
+            move |a, b, _| {
+                if b < a {
+                    T::one()
+                } else if a == b {
+                    h
+                } else {
+                    T::zero()
+                }
+            },
         )
     }
 
@@ -139,7 +213,11 @@ impl<T: Float> Tensor<T> {
     /// Raises to a constant power.
     pub fn powf(&self, p: f64) -> Tensor<T> {
         let pt = T::from_f64(p);
-        self.unary_op("powf", move |x| x.powf(pt), move |x, _| pt * x.powf(pt - T::one()))
+        self.unary_op(
+            "powf",
+            move |x| x.powf(pt),
+            move |x, _| pt * x.powf(pt - T::one()),
+        )
     }
     /// Negation.
     pub fn neg(&self) -> Tensor<T> {
@@ -159,11 +237,27 @@ impl<T: Float> Tensor<T> {
     }
     /// Absolute value (gradient sign(x), 0 at 0).
     pub fn abs(&self) -> Tensor<T> {
-        self.unary_op("abs", |x| x.abs(), |x, _| if x > T::zero() { T::one() } else if x < T::zero() { -T::one() } else { T::zero() })
+        self.unary_op(
+            "abs",
+            |x| x.abs(),
+            |x, _| {
+                if x > T::zero() {
+                    T::one()
+                } else if x < T::zero() {
+                    -T::one()
+                } else {
+                    T::zero()
+                }
+            },
+        )
     }
     /// max(x, 0) (gradient 0 at 0, as PyTorch).
     pub fn relu(&self) -> Tensor<T> {
-        self.unary_op("relu", |x| if x > T::zero() { x } else { T::zero() }, |x, _| if x > T::zero() { T::one() } else { T::zero() })
+        self.unary_op(
+            "relu",
+            |x| if x > T::zero() { x } else { T::zero() },
+            |x, _| if x > T::zero() { T::one() } else { T::zero() },
+        )
     }
     /// 1 / (1 + e^-x), computed stably.
     pub fn sigmoid(&self) -> Tensor<T> {
@@ -186,7 +280,13 @@ impl<T: Float> Tensor<T> {
         let th = T::from_f64(20.0);
         self.unary_op(
             "softplus",
-            move |x| if x > th { x } else { x.max(T::zero()) + (-x.abs()).exp().ln_1p() },
+            move |x| {
+                if x > th {
+                    x
+                } else {
+                    x.max(T::zero()) + (-x.abs()).exp().ln_1p()
+                }
+            },
             move |x, _| if x > th { T::one() } else { sigmoid(x) },
         )
     }
@@ -195,37 +295,79 @@ impl<T: Float> Tensor<T> {
         let (l, h) = (T::from_f64(lo), T::from_f64(hi));
         self.unary_op(
             "clamp",
-            move |x| if x < l { l } else if x > h { h } else { x },
-            move |x, _| if x >= l && x <= h { T::one() } else { T::zero() },
+            move |x| {
+                if x < l {
+                    l
+                } else if x > h {
+                    h
+                } else {
+                    x
+                }
+            },
+            move |x, _| {
+                if x >= l && x <= h {
+                    T::one()
+                } else {
+                    T::zero()
+                }
+            },
         )
     }
 
     /// `cond != 0 ? a : b`, broadcasting all three; gradients flow to `a` and `b`, not to `cond`.
     pub fn where_cond(cond: &Tensor<T>, a: &Tensor<T>, b: &Tensor<T>) -> Tensor<T> {
-        let s1 = broadcast_shapes(cond.shape(), a.shape()).expect("where: cond and a do not broadcast");
+        let s1 =
+            broadcast_shapes(cond.shape(), a.shape()).expect("where: cond and a do not broadcast");
         let os = broadcast_shapes(&s1, b.shape()).expect("where: shapes do not broadcast");
         let c = expand_raw(cond.data(), cond.shape(), &os);
         let av = expand_raw(a.data(), a.shape(), &os);
         let bv = expand_raw(b.data(), b.shape(), &os);
-        let y: Vec<T> = c.iter().zip(av.iter().zip(&bv)).map(|(&c, (&x, &y))| if c != T::zero() { x } else { y }).collect();
+        let y: Vec<T> = c
+            .iter()
+            .zip(av.iter().zip(&bv))
+            .map(|(&c, (&x, &y))| if c != T::zero() { x } else { y })
+            .collect();
         let (sa, sb, os2) = (a.shape().to_vec(), b.shape().to_vec(), os.clone());
-        Tensor::from_op(y, os, "where", vec![a.clone(), b.clone()], move |g, needs| {
-            let pick = |take_a: bool| {
-                g.data().iter().zip(&c).map(|(&g, &c)| if (c != T::zero()) == take_a { g } else { T::zero() }).collect::<Vec<T>>()
-            };
-            vec![
-                needs[0].then(|| Tensor::from_vec(sum_to_shape(&pick(true), &os2, &sa), &sa)),
-                needs[1].then(|| Tensor::from_vec(sum_to_shape(&pick(false), &os2, &sb), &sb)),
-            ]
-        })
+        Tensor::from_op(
+            y,
+            os,
+            "where",
+            vec![a.clone(), b.clone()],
+            move |g, needs| {
+                let pick = |take_a: bool| {
+                    g.data()
+                        .iter()
+                        .zip(&c)
+                        .map(|(&g, &c)| {
+                            if (c != T::zero()) == take_a {
+                                g
+                            } else {
+                                T::zero()
+                            }
+                        })
+                        .collect::<Vec<T>>()
+                };
+                vec![
+                    needs[0].then(|| Tensor::from_vec(sum_to_shape(&pick(true), &os2, &sa), &sa)),
+                    needs[1].then(|| Tensor::from_vec(sum_to_shape(&pick(false), &os2, &sb), &sb)),
+                ]
+            },
+        )
     }
 
     /// A 0/1 mask of `self > o` (no gradient).
     pub fn gt_mask(&self, o: &Tensor<T>) -> Tensor<T> {
-        let os = broadcast_shapes(self.shape(), o.shape()).expect("gt_mask: shapes do not broadcast");
+        let os =
+            broadcast_shapes(self.shape(), o.shape()).expect("gt_mask: shapes do not broadcast");
         let a = expand_raw(self.data(), self.shape(), &os);
         let b = expand_raw(o.data(), o.shape(), &os);
-        Tensor::from_vec(a.iter().zip(&b).map(|(x, y)| if x > y { T::one() } else { T::zero() }).collect(), &os)
+        Tensor::from_vec(
+            a.iter()
+                .zip(&b)
+                .map(|(x, y)| if x > y { T::one() } else { T::zero() })
+                .collect(),
+            &os,
+        )
     }
 }
 

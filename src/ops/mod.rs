@@ -17,14 +17,19 @@ use rayon::prelude::*;
 pub(crate) const CHUNK: usize = 1 << 14;
 
 /// `f` applied to each element, in parallel chunks for large inputs.
-pub(crate) fn par_map<A: Copy + Sync, B: Copy + Send + Default>(a: &[A], f: impl Fn(A) -> B + Sync) -> Vec<B> {
+pub(crate) fn par_map<A: Copy + Sync, B: Copy + Send + Default>(
+    a: &[A],
+    f: impl Fn(A) -> B + Sync,
+) -> Vec<B> {
     let mut out = vec![B::default(); a.len()];
     if a.len() <= CHUNK {
         out.iter_mut().zip(a).for_each(|(o, &x)| *o = f(x));
     } else {
-        out.par_chunks_mut(CHUNK).zip(a.par_chunks(CHUNK)).for_each(|(o, x)| {
-            o.iter_mut().zip(x).for_each(|(o, &x)| *o = f(x));
-        });
+        out.par_chunks_mut(CHUNK)
+            .zip(a.par_chunks(CHUNK))
+            .for_each(|(o, x)| {
+                o.iter_mut().zip(x).for_each(|(o, &x)| *o = f(x));
+            });
     }
     out
 }
@@ -38,17 +43,28 @@ pub(crate) fn par_zip_map<A: Copy + Sync, B: Copy + Sync, C: Copy + Send + Defau
     assert_eq!(a.len(), b.len());
     let mut out = vec![C::default(); a.len()];
     if a.len() <= CHUNK {
-        out.iter_mut().zip(a.iter().zip(b)).for_each(|(o, (&x, &y))| *o = f(x, y));
+        out.iter_mut()
+            .zip(a.iter().zip(b))
+            .for_each(|(o, (&x, &y))| *o = f(x, y));
     } else {
-        out.par_chunks_mut(CHUNK).zip(a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK))).for_each(|(o, (x, y))| {
-            o.iter_mut().zip(x.iter().zip(y)).for_each(|(o, (&x, &y))| *o = f(x, y));
-        });
+        out.par_chunks_mut(CHUNK)
+            .zip(a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK)))
+            .for_each(|(o, (x, y))| {
+                o.iter_mut()
+                    .zip(x.iter().zip(y))
+                    .for_each(|(o, (&x, &y))| *o = f(x, y));
+            });
     }
     out
 }
 
 /// `f` applied to three equal-length slices, in parallel chunks for large inputs.
-pub(crate) fn par_zip3_map<A: Copy + Sync, B: Copy + Sync, C: Copy + Sync, D: Copy + Send + Default>(
+pub(crate) fn par_zip3_map<
+    A: Copy + Sync,
+    B: Copy + Sync,
+    C: Copy + Sync,
+    D: Copy + Send + Default,
+>(
     a: &[A],
     b: &[B],
     c: &[C],

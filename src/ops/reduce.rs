@@ -15,13 +15,20 @@ pub(crate) fn sum_axis_raw<T: Float>(data: &[T], shape: &[usize], axis: usize) -
     if inner == 1 {
         let mut out = vec![T::zero(); outer];
         if outer == 1 && len > SUM_BLOCK {
-            let partial: Vec<T> =
-                data.par_chunks(SUM_BLOCK).map(|c| c.iter().fold(T::zero(), |a, &b| a + b)).collect();
+            let partial: Vec<T> = data
+                .par_chunks(SUM_BLOCK)
+                .map(|c| c.iter().fold(T::zero(), |a, &b| a + b))
+                .collect();
             out[0] = partial.iter().fold(T::zero(), |a, &b| a + b);
         } else {
-            out.par_iter_mut().with_min_len(64).enumerate().for_each(|(o, r)| {
-                *r = data[o * len..(o + 1) * len].iter().fold(T::zero(), |a, &b| a + b);
-            });
+            out.par_iter_mut()
+                .with_min_len(64)
+                .enumerate()
+                .for_each(|(o, r)| {
+                    *r = data[o * len..(o + 1) * len]
+                        .iter()
+                        .fold(T::zero(), |a, &b| a + b);
+                });
         }
         return out;
     }
@@ -104,7 +111,8 @@ impl<T: Float> Tensor<T> {
     /// Mean over several axes.
     pub fn mean_axes(&self, axes: &[isize], keepdim: bool) -> Tensor<T> {
         let n: usize = axes.iter().map(|&a| self.dim(a)).product();
-        self.sum_axes(axes, keepdim).mul_scalar(1.0 / n.max(1) as f64)
+        self.sum_axes(axes, keepdim)
+            .mul_scalar(1.0 / n.max(1) as f64)
     }
 
     /// Maximum over an axis; the gradient goes to the first index attaining it.
@@ -139,14 +147,20 @@ impl<T: Float> Tensor<T> {
             })
             .collect();
         let oshape = out_shape(&in_shape, ax, keepdim);
-        Tensor::from_op(vals, oshape, if is_max { "max" } else { "min" }, vec![self.clone()], move |g, _| {
-            let mut gx = vec![T::zero(); numel(&in_shape)];
-            for (j, &k) in idx.iter().enumerate() {
-                let (o, i) = (j / inner, j % inner);
-                gx[(o * len + k) * inner + i] = g.data()[j];
-            }
-            vec![Some(Tensor::from_vec(gx, &in_shape))]
-        })
+        Tensor::from_op(
+            vals,
+            oshape,
+            if is_max { "max" } else { "min" },
+            vec![self.clone()],
+            move |g, _| {
+                let mut gx = vec![T::zero(); numel(&in_shape)];
+                for (j, &k) in idx.iter().enumerate() {
+                    let (o, i) = (j / inner, j % inner);
+                    gx[(o * len + k) * inner + i] = g.data()[j];
+                }
+                vec![Some(Tensor::from_vec(gx, &in_shape))]
+            },
+        )
     }
 }
 
@@ -161,24 +175,32 @@ fn out_shape(shape: &[usize], ax: usize, keepdim: bool) -> Vec<usize> {
 }
 
 /// Arg-max (or arg-min) over `ax` for every outer/inner position; ties resolve to the lowest index, NaN wins.
-pub(crate) fn arg_extremum<T: Float>(d: &[T], shape: &[usize], ax: usize, is_max: bool) -> Vec<usize> {
+pub(crate) fn arg_extremum<T: Float>(
+    d: &[T],
+    shape: &[usize],
+    ax: usize,
+    is_max: bool,
+) -> Vec<usize> {
     let (outer, len, inner) = split_at_axis(shape, ax);
     let mut idx = vec![0usize; outer * inner];
-    idx.par_iter_mut().with_min_len(256).enumerate().for_each(|(j, r)| {
-        let (o, i) = (j / inner, j % inner);
-        let mut best = d[o * len * inner + i];
-        let mut bi = 0;
-        for k in 1..len {
-            let v = d[(o * len + k) * inner + i];
-            if best.is_nan() {
-                break;
+    idx.par_iter_mut()
+        .with_min_len(256)
+        .enumerate()
+        .for_each(|(j, r)| {
+            let (o, i) = (j / inner, j % inner);
+            let mut best = d[o * len * inner + i];
+            let mut bi = 0;
+            for k in 1..len {
+                let v = d[(o * len + k) * inner + i];
+                if best.is_nan() {
+                    break;
+                }
+                if v.is_nan() || (is_max && v > best) || (!is_max && v < best) {
+                    best = v;
+                    bi = k;
+                }
             }
-            if v.is_nan() || (is_max && v > best) || (!is_max && v < best) {
-                best = v;
-                bi = k;
-            }
-        }
-        *r = bi;
-    });
+            *r = bi;
+        });
     idx
 }

@@ -23,10 +23,14 @@ pub(crate) fn permute_raw<T: Float>(data: &[T], shape: &[usize], perm: &[usize])
         out[0] = data[0];
         return out;
     }
-    out.par_chunks_mut(row.max(1)).enumerate().for_each(|(i0, o)| {
-        let base = i0 * ost[0];
-        crate::tensor::shape::for_each_strided(&oshape[1..], &ost[1..], |k, off| o[k] = data[base + off]);
-    });
+    out.par_chunks_mut(row.max(1))
+        .enumerate()
+        .for_each(|(i0, o)| {
+            let base = i0 * ost[0];
+            crate::tensor::shape::for_each_strided(&oshape[1..], &ost[1..], |k, off| {
+                o[k] = data[base + off]
+            });
+        });
     out
 }
 
@@ -36,17 +40,39 @@ impl<T: Float> Tensor<T> {
         let mut s = shape.to_vec();
         if let Some(p) = s.iter().position(|&d| d == usize::MAX) {
             let known: usize = s.iter().filter(|&&d| d != usize::MAX).product();
-            assert!(known > 0 && self.numel() % known == 0, "reshape: cannot infer {shape:?} from {:?}", self.shape());
+            assert!(
+                known > 0 && self.numel().is_multiple_of(known),
+                "reshape: cannot infer {shape:?} from {:?}",
+                self.shape()
+            );
             s[p] = self.numel() / known;
         }
-        assert_eq!(numel(&s), self.numel(), "reshape: {:?} -> {:?} changes the element count", self.shape(), s);
+        assert_eq!(
+            numel(&s),
+            self.numel(),
+            "reshape: {:?} -> {:?} changes the element count",
+            self.shape(),
+            s
+        );
         if s == self.shape() {
             return self.clone();
         }
         let src_shape = self.shape().to_vec();
-        Tensor::from_op_shared(self.data_arc(), s, "reshape", vec![self.clone()], move |g, _| {
-            vec![Some(Tensor::from_op_shared(g.data_arc(), src_shape, "reshape", vec![], |_, _| vec![]))]
-        })
+        Tensor::from_op_shared(
+            self.data_arc(),
+            s,
+            "reshape",
+            vec![self.clone()],
+            move |g, _| {
+                vec![Some(Tensor::from_op_shared(
+                    g.data_arc(),
+                    src_shape,
+                    "reshape",
+                    vec![],
+                    |_, _| vec![],
+                ))]
+            },
+        )
     }
 
     /// Flattens to 1-D.
@@ -76,7 +102,10 @@ impl<T: Float> Tensor<T> {
         assert_eq!(perm.len(), self.rank(), "permute: wrong number of axes");
         let mut seen = vec![false; perm.len()];
         for &p in perm {
-            assert!(p < perm.len() && !seen[p], "permute: {perm:?} is not a permutation");
+            assert!(
+                p < perm.len() && !seen[p],
+                "permute: {perm:?} is not a permutation"
+            );
             seen[p] = true;
         }
         if perm.iter().enumerate().all(|(i, &p)| i == p) {
@@ -91,7 +120,10 @@ impl<T: Float> Tensor<T> {
         let os = oshape.clone();
         Tensor::from_op(out, oshape, "permute", vec![self.clone()], move |g, _| {
             let in_shape: Vec<usize> = inv.iter().map(|&i| os[i]).collect();
-            vec![Some(Tensor::from_vec(permute_raw(g.data(), &os, &inv), &in_shape))]
+            vec![Some(Tensor::from_vec(
+                permute_raw(g.data(), &os, &inv),
+                &in_shape,
+            ))]
         })
     }
 
@@ -106,15 +138,29 @@ impl<T: Float> Tensor<T> {
     /// Broadcasts to a larger shape (materialised); the gradient sums back.
     pub fn expand(&self, shape: &[usize]) -> Tensor<T> {
         let b = crate::tensor::shape::broadcast_shapes(self.shape(), shape);
-        assert_eq!(b.as_deref(), Some(shape), "expand: {:?} does not broadcast to {shape:?}", self.shape());
+        assert_eq!(
+            b.as_deref(),
+            Some(shape),
+            "expand: {:?} does not broadcast to {shape:?}",
+            self.shape()
+        );
         if shape == self.shape() {
             return self.clone();
         }
         let out = super::elementwise::expand_raw(self.data(), self.shape(), shape);
         let (src, dst) = (self.shape().to_vec(), shape.to_vec());
-        Tensor::from_op(out, shape.to_vec(), "expand", vec![self.clone()], move |g, _| {
-            vec![Some(Tensor::from_vec(sum_to_shape(g.data(), &dst, &src), &src))]
-        })
+        Tensor::from_op(
+            out,
+            shape.to_vec(),
+            "expand",
+            vec![self.clone()],
+            move |g, _| {
+                vec![Some(Tensor::from_vec(
+                    sum_to_shape(g.data(), &dst, &src),
+                    &src,
+                ))]
+            },
+        )
     }
 
     /// Concatenates tensors along `axis`; all other dims must agree.
@@ -124,7 +170,11 @@ impl<T: Float> Tensor<T> {
         let base = ts[0].shape().to_vec();
         for t in ts {
             assert!(
-                t.rank() == base.len() && t.shape().iter().enumerate().all(|(i, &d)| i == ax || d == base[i]),
+                t.rank() == base.len()
+                    && t.shape()
+                        .iter()
+                        .enumerate()
+                        .all(|(i, &d)| i == ax || d == base[i]),
                 "concat: shapes {:?} and {:?} differ off axis {ax}",
                 base,
                 t.shape()
@@ -172,7 +222,12 @@ impl<T: Float> Tensor<T> {
     pub fn narrow(&self, axis: isize, start: usize, len: usize) -> Tensor<T> {
         let ax = norm_axis(axis, self.rank());
         let in_shape = self.shape().to_vec();
-        assert!(start + len <= in_shape[ax], "narrow: {start}+{len} exceeds dim {} of {:?}", in_shape[ax], in_shape);
+        assert!(
+            start + len <= in_shape[ax],
+            "narrow: {start}+{len} exceeds dim {} of {:?}",
+            in_shape[ax],
+            in_shape
+        );
         let (outer, dlen, inner) = split_at_axis(&in_shape, ax);
         let mut out = Vec::with_capacity(outer * len * inner);
         for o in 0..outer {
@@ -185,7 +240,8 @@ impl<T: Float> Tensor<T> {
             let mut gx = vec![T::zero(); numel(&in_shape)];
             for o in 0..outer {
                 let s = (o * dlen + start) * inner;
-                gx[s..s + len * inner].copy_from_slice(&g.data()[o * len * inner..(o + 1) * len * inner]);
+                gx[s..s + len * inner]
+                    .copy_from_slice(&g.data()[o * len * inner..(o + 1) * len * inner]);
             }
             vec![Some(Tensor::from_vec(gx, &in_shape))]
         })
@@ -195,15 +251,23 @@ impl<T: Float> Tensor<T> {
     pub fn pad(&self, pads: &[(usize, usize)], value: f64) -> Tensor<T> {
         assert_eq!(pads.len(), self.rank(), "pad: one (before, after) per axis");
         let in_shape = self.shape().to_vec();
-        let oshape: Vec<usize> = in_shape.iter().zip(pads).map(|(&d, &(a, b))| d + a + b).collect();
+        let oshape: Vec<usize> = in_shape
+            .iter()
+            .zip(pads)
+            .map(|(&d, &(a, b))| d + a + b)
+            .collect();
         let ost = strides(&oshape);
         let offset: usize = pads.iter().zip(&ost).map(|(&(a, _), &s)| a * s).sum();
         let mut out = vec![T::from_f64(value); numel(&oshape)];
         // place input element at offset + sum(idx_i * ost_i)
-        crate::tensor::shape::for_each_strided(&in_shape, &ost, |i, off| out[offset + off] = self.data()[i]);
+        crate::tensor::shape::for_each_strided(&in_shape, &ost, |i, off| {
+            out[offset + off] = self.data()[i]
+        });
         Tensor::from_op(out, oshape, "pad", vec![self.clone()], move |g, _| {
             let mut gx = vec![T::zero(); numel(&in_shape)];
-            crate::tensor::shape::for_each_strided(&in_shape, &ost, |i, off| gx[i] = g.data()[offset + off]);
+            crate::tensor::shape::for_each_strided(&in_shape, &ost, |i, off| {
+                gx[i] = g.data()[offset + off]
+            });
             vec![Some(Tensor::from_vec(gx, &in_shape))]
         })
     }

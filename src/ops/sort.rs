@@ -6,7 +6,8 @@ use std::cmp::Ordering;
 use crate::tensor::{Float, Tensor};
 
 fn cmp_asc<T: Float>(a: T, b: T) -> Ordering {
-    a.partial_cmp(&b).unwrap_or_else(|| a.is_nan().cmp(&b.is_nan()))
+    a.partial_cmp(&b)
+        .unwrap_or_else(|| a.is_nan().cmp(&b.is_nan()))
 }
 
 impl<T: Float> Tensor<T> {
@@ -37,7 +38,11 @@ impl<T: Float> Tensor<T> {
         let n = self.dim(-1).max(1);
         let idx = self.argsort(descending);
         let d = self.data();
-        let v: Vec<T> = idx.iter().enumerate().map(|(p, &i)| d[(p / n) * n + i]).collect();
+        let v: Vec<T> = idx
+            .iter()
+            .enumerate()
+            .map(|(p, &i)| d[(p / n) * n + i])
+            .collect();
         Tensor::from_vec(v, self.shape())
     }
 
@@ -67,12 +72,23 @@ impl<T: Float> Tensor<T> {
         let m = values.dim(-1);
         let rows_s = self.numel() / n.max(1);
         let rows_v = values.numel() / m.max(1);
-        assert!(rows_s == 1 || rows_s == rows_v, "searchsorted: batch dims differ");
+        assert!(
+            rows_s == 1 || rows_s == rows_v,
+            "searchsorted: batch dims differ"
+        );
         let mut out = Vec::with_capacity(values.numel());
         for r in 0..rows_v {
-            let row = if rows_s == 1 { &self.data()[..n] } else { &self.data()[r * n..(r + 1) * n] };
+            let row = if rows_s == 1 {
+                &self.data()[..n]
+            } else {
+                &self.data()[r * n..(r + 1) * n]
+            };
             for &v in &values.data()[r * m..(r + 1) * m] {
-                out.push(if right { row.partition_point(|&x| x <= v) } else { row.partition_point(|&x| x < v) });
+                out.push(if right {
+                    row.partition_point(|&x| x <= v)
+                } else {
+                    row.partition_point(|&x| x < v)
+                });
             }
         }
         out

@@ -31,7 +31,9 @@ pub(crate) struct Inner<T: Float> {
 
 impl<T: Float> Clone for Tensor<T> {
     fn clone(&self) -> Self {
-        Self { inner: self.inner.clone() }
+        Self {
+            inner: self.inner.clone(),
+        }
     }
 }
 
@@ -39,7 +41,14 @@ impl<T: Float> std::fmt::Debug for Tensor<T> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let d = self.data();
         let show = &d[..d.len().min(8)];
-        write!(f, "Tensor<{}>{:?} {:?}{}", T::NAME, self.shape(), show, if d.len() > 8 { " ..." } else { "" })?;
+        write!(
+            f,
+            "Tensor<{}>{:?} {:?}{}",
+            T::NAME,
+            self.shape(),
+            show,
+            if d.len() > 8 { " ..." } else { "" }
+        )?;
         if self.requires_grad() {
             write!(f, " (requires grad)")?;
         }
@@ -49,9 +58,22 @@ impl<T: Float> std::fmt::Debug for Tensor<T> {
 
 impl<T: Float> Tensor<T> {
     fn build(data: Arc<Vec<T>>, shape: Vec<usize>, node: Option<Node<T>>) -> Self {
-        assert_eq!(data.len(), numel(&shape), "data length {} does not match shape {:?}", data.len(), shape);
+        assert_eq!(
+            data.len(),
+            numel(&shape),
+            "data length {} does not match shape {:?}",
+            data.len(),
+            shape
+        );
         let id = NEXT_ID.fetch_add(1, Ordering::Relaxed);
-        Self { inner: Arc::new(Inner { id, data, shape, node }) }
+        Self {
+            inner: Arc::new(Inner {
+                id,
+                data,
+                shape,
+                node,
+            }),
+        }
     }
 
     /// A tensor that owns `data` with the given shape; panics if the length does not match.
@@ -88,17 +110,32 @@ impl<T: Float> Tensor<T> {
     pub fn arange(start: f64, end: f64, step: f64) -> Self {
         assert!(step != 0.0, "arange step must be non-zero");
         let n = ((end - start) / step).ceil().max(0.0) as usize;
-        Self::from_vec((0..n).map(|i| T::from_f64(start + step * i as f64)).collect(), &[n])
+        Self::from_vec(
+            (0..n)
+                .map(|i| T::from_f64(start + step * i as f64))
+                .collect(),
+            &[n],
+        )
     }
 
     /// Uniform values in [lo, hi) drawn from a seeded ChaCha stream.
     pub fn rand_uniform(shape: &[usize], lo: f64, hi: f64, rng: &mut SeededRng) -> Self {
-        Self::from_vec((0..numel(shape)).map(|_| T::from_f64(rng.uniform_range(lo, hi))).collect(), shape)
+        Self::from_vec(
+            (0..numel(shape))
+                .map(|_| T::from_f64(rng.uniform_range(lo, hi)))
+                .collect(),
+            shape,
+        )
     }
 
     /// Normal values N(mean, std²) drawn from a seeded ChaCha stream.
     pub fn randn(shape: &[usize], mean: f64, std: f64, rng: &mut SeededRng) -> Self {
-        Self::from_vec((0..numel(shape)).map(|_| T::from_f64(mean + std * rng.normal())).collect(), shape)
+        Self::from_vec(
+            (0..numel(shape))
+                .map(|_| T::from_f64(mean + std * rng.normal()))
+                .collect(),
+            shape,
+        )
     }
 
     /// Wraps the result of an op. A graph node is attached only if gradients are enabled and some input
@@ -111,7 +148,11 @@ impl<T: Float> Tensor<T> {
         backward: impl FnOnce(&Tensor<T>, &[bool]) -> Vec<Option<Tensor<T>>> + Send + 'static,
     ) -> Self {
         let track = autograd::is_grad_enabled() && inputs.iter().any(|t| t.requires_grad());
-        let node = if track { Some(Node::op(GradFn::new(name, inputs, backward))) } else { None };
+        let node = if track {
+            Some(Node::op(GradFn::new(name, inputs, backward)))
+        } else {
+            None
+        };
         Self::build(Arc::new(data), shape, node)
     }
 
@@ -124,7 +165,11 @@ impl<T: Float> Tensor<T> {
         backward: impl FnOnce(&Tensor<T>, &[bool]) -> Vec<Option<Tensor<T>>> + Send + 'static,
     ) -> Self {
         let track = autograd::is_grad_enabled() && inputs.iter().any(|t| t.requires_grad());
-        let node = if track { Some(Node::op(GradFn::new(name, inputs, backward))) } else { None };
+        let node = if track {
+            Some(Node::op(GradFn::new(name, inputs, backward)))
+        } else {
+            None
+        };
         Self::build(data, shape, node)
     }
 
@@ -137,7 +182,11 @@ impl<T: Float> Tensor<T> {
     /// Returns a leaf that shares this tensor's data and records gradients (they accumulate in
     /// [`Tensor::grad`]).
     pub fn with_grad(&self) -> Self {
-        Self::build(self.inner.data.clone(), self.inner.shape.clone(), Some(Node::leaf()))
+        Self::build(
+            self.inner.data.clone(),
+            self.inner.shape.clone(),
+            Some(Node::leaf()),
+        )
     }
 
     /// Returns a tensor sharing this data with no graph history.
@@ -148,6 +197,11 @@ impl<T: Float> Tensor<T> {
     /// A unique id of this tensor value (used by the graph).
     pub fn id(&self) -> u64 {
         self.inner.id
+    }
+
+    /// Live handles to this value, including those held by recorded graph nodes (for memory debugging).
+    pub fn handle_count(&self) -> usize {
+        Arc::strong_count(&self.inner)
     }
 
     /// The shape.
@@ -192,7 +246,12 @@ impl<T: Float> Tensor<T> {
 
     /// The single value of a one-element tensor.
     pub fn item(&self) -> T {
-        assert_eq!(self.numel(), 1, "item() on a tensor of shape {:?}", self.shape());
+        assert_eq!(
+            self.numel(),
+            1,
+            "item() on a tensor of shape {:?}",
+            self.shape()
+        );
         self.inner.data[0]
     }
 
@@ -200,16 +259,24 @@ impl<T: Float> Tensor<T> {
     pub fn at(&self, idx: &[usize]) -> T {
         assert_eq!(idx.len(), self.rank(), "index rank mismatch");
         let st = shape::strides(self.shape());
-        let off: usize = idx.iter().zip(&st).zip(self.shape()).map(|((&i, &s), &d)| {
-            assert!(i < d, "index {idx:?} out of bounds for {:?}", self.shape());
-            i * s
-        }).sum();
+        let off: usize = idx
+            .iter()
+            .zip(&st)
+            .zip(self.shape())
+            .map(|((&i, &s), &d)| {
+                assert!(i < d, "index {idx:?} out of bounds for {:?}", self.shape());
+                i * s
+            })
+            .sum();
         self.inner.data[off]
     }
 
     /// The accumulated gradient of a leaf, if backward has reached it.
     pub fn grad(&self) -> Option<Tensor<T>> {
-        self.inner.node.as_ref().and_then(|n| n.grad.lock().unwrap().clone())
+        self.inner
+            .node
+            .as_ref()
+            .and_then(|n| n.grad.lock().unwrap().clone())
     }
 
     /// Clears the accumulated gradient of a leaf.
@@ -221,18 +288,32 @@ impl<T: Float> Tensor<T> {
 
     /// Converts to another element type (f32 <-> f64). The result is detached: graphs do not cross types.
     pub fn cast<U: Float>(&self) -> Tensor<U> {
-        Tensor::<U>::from_vec(self.data().iter().map(|v| U::from_f64(v.as_f64())).collect(), self.shape())
+        Tensor::<U>::from_vec(
+            self.data()
+                .iter()
+                .map(|v| U::from_f64(v.as_f64()))
+                .collect(),
+            self.shape(),
+        )
     }
 
     /// True when both tensors have the same shape and bit-identical elements.
     pub fn bit_eq(&self, other: &Tensor<T>) -> bool {
         self.shape() == other.shape()
-            && self.data().iter().zip(other.data()).all(|(a, b)| a.to_bits_u64() == b.to_bits_u64())
+            && self
+                .data()
+                .iter()
+                .zip(other.data())
+                .all(|(a, b)| a.to_bits_u64() == b.to_bits_u64())
     }
 
     /// Largest absolute elementwise difference (shapes must match).
     pub fn max_abs_diff(&self, other: &Tensor<T>) -> f64 {
         assert_eq!(self.shape(), other.shape(), "max_abs_diff shape mismatch");
-        self.data().iter().zip(other.data()).map(|(a, b)| (a.as_f64() - b.as_f64()).abs()).fold(0.0, f64::max)
+        self.data()
+            .iter()
+            .zip(other.data())
+            .map(|(a, b)| (a.as_f64() - b.as_f64()).abs())
+            .fold(0.0, f64::max)
     }
 }

@@ -26,12 +26,18 @@ pub struct RngState {
 impl SeededRng {
     /// A generator seeded from a u64.
     pub fn new(seed: u64) -> Self {
-        Self { inner: ChaCha8Rng::seed_from_u64(seed) }
+        Self {
+            inner: ChaCha8Rng::seed_from_u64(seed),
+        }
     }
 
     /// Captures the state so that [`SeededRng::from_state`] continues the same stream.
     pub fn state(&self) -> RngState {
-        RngState { seed: self.inner.get_seed(), stream: self.inner.get_stream(), word_pos: self.inner.get_word_pos() }
+        RngState {
+            seed: self.inner.get_seed(),
+            stream: self.inner.get_stream(),
+            word_pos: self.inner.get_word_pos(),
+        }
     }
 
     /// Restores a generator captured with [`SeededRng::state`].

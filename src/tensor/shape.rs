@@ -19,8 +19,16 @@ pub fn broadcast_shapes(a: &[usize], b: &[usize]) -> Option<Vec<usize>> {
     let n = a.len().max(b.len());
     let mut out = vec![0; n];
     for i in 0..n {
-        let da = if i + a.len() >= n { a[i + a.len() - n] } else { 1 };
-        let db = if i + b.len() >= n { b[i + b.len() - n] } else { 1 };
+        let da = if i + a.len() >= n {
+            a[i + a.len() - n]
+        } else {
+            1
+        };
+        let db = if i + b.len() >= n {
+            b[i + b.len() - n]
+        } else {
+            1
+        };
         out[i] = match (da, db) {
             (x, y) if x == y => x,
             (1, y) => y,
@@ -36,7 +44,13 @@ pub fn broadcast_strides(src: &[usize], dst: &[usize]) -> Vec<usize> {
     let st = strides(src);
     let off = dst.len() - src.len();
     (0..dst.len())
-        .map(|i| if i < off || src[i - off] == 1 { 0 } else { st[i - off] })
+        .map(|i| {
+            if i < off || src[i - off] == 1 {
+                0
+            } else {
+                st[i - off]
+            }
+        })
         .collect()
 }
 
@@ -44,13 +58,20 @@ pub fn broadcast_strides(src: &[usize], dst: &[usize]) -> Vec<usize> {
 pub fn norm_axis(axis: isize, rank: usize) -> usize {
     let r = rank as isize;
     let a = if axis < 0 { axis + r } else { axis };
-    assert!(a >= 0 && a < r.max(1), "axis {axis} out of range for rank {rank}");
+    assert!(
+        a >= 0 && a < r.max(1),
+        "axis {axis} out of range for rank {rank}"
+    );
     a as usize
 }
 
 /// Splits a shape around `axis` into (outer, len, inner) element counts.
 pub fn split_at_axis(shape: &[usize], axis: usize) -> (usize, usize, usize) {
-    (numel(&shape[..axis]), shape[axis], numel(&shape[axis + 1..]))
+    (
+        numel(&shape[..axis]),
+        shape[axis],
+        numel(&shape[axis + 1..]),
+    )
 }
 
 /// Visits the flat offsets of a strided view in row-major order of `shape`, calling `f(out_index, offset)`.

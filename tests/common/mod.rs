@@ -1,0 +1,47 @@
+//! Helpers shared by the integration tests.
+#![allow(dead_code)]
+
+use go_n3rdet::autograd::gradcheck::{GradcheckOpts, gradcheck};
+use go_n3rdet::{SeededRng, Tensor};
+
+/// A seeded f64 tensor uniform in [lo, hi).
+pub fn rt(shape: &[usize], lo: f64, hi: f64, seed: u64) -> Tensor<f64> {
+    Tensor::rand_uniform(shape, lo, hi, &mut SeededRng::new(seed))
+}
+
+/// Values in ±[0.1, 2): away from the kinks of relu, abs, clamp and friends.
+pub fn away_from_zero(shape: &[usize], seed: u64) -> Tensor<f64> {
+    let mut r = SeededRng::new(seed);
+    let v: Vec<f64> = (0..shape.iter().product::<usize>())
+        .map(|_| {
+            let m = r.uniform_range(0.1, 2.0);
+            if r.uniform() < 0.5 { -m } else { m }
+        })
+        .collect();
+    Tensor::from_vec(v, shape)
+}
+
+/// Asserts that the analytic gradient of `f` matches central differences.
+pub fn check(f: impl Fn(&[Tensor<f64>]) -> Tensor<f64>, inputs: Vec<Tensor<f64>>) {
+    check_with(f, inputs, GradcheckOpts::default());
+}
+
+/// [`check`] with explicit tolerances.
+pub fn check_with(
+    f: impl Fn(&[Tensor<f64>]) -> Tensor<f64>,
+    inputs: Vec<Tensor<f64>>,
+    opts: GradcheckOpts,
+) {
+    if let Err(e) = gradcheck(f, &inputs, opts) {
+        panic!("gradient mismatch: {e}");
+    }
+}
+
+/// Runs `f` on a fresh rayon pool with `n` threads.
+pub fn in_pool<R: Send>(n: usize, f: impl FnOnce() -> R + Send) -> R {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(n)
+        .build()
+        .unwrap()
+        .install(f)
+}

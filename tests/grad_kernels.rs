@@ -1,0 +1,87 @@
+//! Finite-difference gradient properties (f64) of the kernels: convolutions, transposed convolution, pooling,
+//! resizing, batch norm and bilinear / trilinear sampling.
+
+mod common;
+use common::*;
+use go_n3rdet::Tensor;
+use go_n3rdet::kernels::conv::set_thread_im2col_budget;
+use proptest::prelude::*;
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(16))]
+
+    #[test]
+    fn conv2d_gradients(n in 1usize..3, cin in 1usize..4, cout in 1usize..4, h in 3usize..7, w in 3usize..7,
+                        k in 1usize..4, s in 1usize..3, p in 0usize..2, bias in any::<bool>(), tiny_tiles in any::<bool>(), seed in any::<u64>()) {
+        prop_assume!(h + 2 * p >= k && w + 2 * p >= k);
+        set_thread_im2col_budget(if tiny_tiles { Some(8 * cin * k * k * 3) } else { None });
+        let x = rt(&[n, cin, h, w], -1.0, 1.0, seed);
+        let wt = rt(&[cout, cin, k, k], -1.0, 1.0, seed ^ 1);
+        let b = rt(&[cout], -1.0, 1.0, seed ^ 2);
+        if bias {
+            check(|t| t[0].conv2d(&t[1], Some(&t[2]), [s, s], [p, p]), vec![x, wt, b]);
+        } else {
+            check(|t| t[0].conv2d(&t[1], None, [s, s], [p, p]), vec![x, wt]);
+        }
+        set_thread_im2col_budget(None);
+    }
+
+    #[test]
+    fn conv3d_and_transpose_gradients(cin in 1usize..3, cout in 1usize..3, d in 2usize..5, k in 1usize..4, s in 1usize..3,
+                                      p in 0usize..2, op in 0usize..2, seed in any::<u64>()) {
+        prop_assume!(d + 2 * p >= k);
+        let x = rt(&[1, cin, d, d + 1, d], -1.0, 1.0, seed);
+        let wt = rt(&[cout, cin, k, k, k], -1.0, 1.0, seed ^ 1);
+        let b = rt(&[cout], -1.0, 1.0, seed ^ 2);
+        check(|t| t[0].conv3d(&t[1], Some(&t[2]), [s, s, s], [p, p, p]), vec![x.clone(), wt, b.clone()]);
+        // transposed conv: weight (Cin, Cout, k, k, k)
+        let opad = if s > 1 { op } else { 0 };
+        prop_assume!((d - 1) * s + k + opad > 2 * p);
+        let wt2 = rt(&[cin, cout, k, k, k], -1.0, 1.0, seed ^ 3);
+        check(|t| t[0].conv_transpose3d(&t[1], Some(&t[2]), [s, s, s], [p, p, p], [opad, opad, opad]), vec![x, wt2, b]);
+    }
+
+    #[test]
+    fn pooling_and_resizing(n in 1usize..3, c in 1usize..3, h in 2usize..8, w in 2usize..8, oh in 1usize..10, ow in 1usize..10, seed in any::<u64>()) {
+        let x = rt(&[n, c, h, w], -1.0, 1.0, seed);
+        check(|t| t[0].max_pool2d(3, 2, 1), vec![x.clone()]);
+        check(|t| t[0].max_pool2d(2, 2, 0), vec![x.clone()]);
+        check(|t| t[0].upsample_nearest2d(oh, ow), vec![x]);
+    }
+
+    #[test]
+    fn batch_norm_gradients(n in 1usize..3, c in 1usize..4, s in 2usize..6, seed in any::<u64>()) {
+        let x = rt(&[n, c, s, 2], -1.0, 1.0, seed);
+        let g = rt(&[c], 0.5, 1.5, seed ^ 1);
+        let b = rt(&[c], -0.5, 0.5, seed ^ 2);
+        check(|t| t[0].batch_norm_train(&t[1], &t[2], 1e-5).0, vec![x.clone(), g.clone(), b.clone()]);
+        let rm: Vec<f64> = (0..c).map(|i| 0.1 * i as f64).collect();
+        let rv: Vec<f64> = (0..c).map(|i| 0.5 + i as f64).collect();
+        check(|t| t[0].batch_norm_eval(&t[1], &t[2], &rm, &rv, 1e-5), vec![x.clone(), g.clone(), b.clone()]);
+        check(|t| t[0].channel_affine(&t[1], &t[2]), vec![x, g, b]);
+    }
+
+    #[test]
+    fn sampling_gradients(n in 1usize..3, c in 1usize..4, h in 2usize..6, w in 2usize..6, p in 1usize..12, seed in any::<u64>()) {
+        let map = rt(&[n, c, h, w], -1.0, 1.0, seed);
+        // points: integer part in [-1, size], fractional part away from the kinks at integers
+        let mut r = go_n3rdet::SeededRng::new(seed ^ 9);
+        let pts: Vec<f64> = (0..n * p * 2).map(|i| {
+            let size = if i % 2 == 0 { w } else { h } as f64;
+            (r.uniform_range(-1.0, size + 1.0)).floor() + r.uniform_range(0.05, 0.95)
+        }).collect();
+        let pts = Tensor::from_vec(pts, &[n, p, 2]);
+        check(|t| t[0].bilinear_sample(&t[1]), vec![map.clone(), pts]);
+        let vol = rt(&[n, c, 3, h, w], -1.0, 1.0, seed ^ 4);
+        let pts3: Vec<f64> = (0..n * p * 3).map(|i| {
+            let size = [w, h, 3][i % 3] as f64;
+            (r.uniform_range(-1.0, size + 1.0)).floor() + r.uniform_range(0.05, 0.95)
+        }).collect();
+        check(|t| t[0].trilinear_sample(&t[1]), vec![vol, Tensor::from_vec(pts3, &[n, p, 3])]);
+        // grid_sample in normalised coordinates, both conventions
+        let grid = rt(&[n, 2, 3, 2], -1.1, 1.1, seed ^ 5);
+        for ac in [true, false] {
+            check(|t| t[0].grid_sample(&t[1], ac), vec![map.clone(), grid.clone()]);
+        }
+    }
+}

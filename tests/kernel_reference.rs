@@ -1,0 +1,348 @@
+//! Kernels against independent references: naive direct convolutions, matrixmultiply, hand-computed sampling
+//! values, PyTorch's resize rules and brute-force pooling.
+
+mod common;
+use common::*;
+use go_n3rdet::Tensor;
+use go_n3rdet::kernels::conv::set_thread_im2col_budget;
+use go_n3rdet::kernels::gemm::{gemm, gemm_into_strided, gemm_matrixmultiply};
+
+/// Direct 3D convolution in f64 by its definition.
+#[allow(clippy::too_many_arguments)]
+fn naive_conv3d(
+    x: &[f64],
+    xs: [usize; 5],
+    w: &[f64],
+    ws: [usize; 5],
+    b: Option<&[f64]>,
+    s: [usize; 3],
+    p: [usize; 3],
+) -> (Vec<f64>, [usize; 5]) {
+    let [n, ci, d, h, wd] = xs;
+    let [co, _, kd, kh, kw] = ws;
+    let od = (d + 2 * p[0] - kd) / s[0] + 1;
+    let oh = (h + 2 * p[1] - kh) / s[1] + 1;
+    let ow = (wd + 2 * p[2] - kw) / s[2] + 1;
+    let mut y = vec![0.0; n * co * od * oh * ow];
+    for b_ in 0..n {
+        for o in 0..co {
+            for z in 0..od {
+                for yy in 0..oh {
+                    for xx in 0..ow {
+                        let mut acc = b.map_or(0.0, |b| b[o]);
+                        for c in 0..ci {
+                            for a in 0..kd {
+                                for bb in 0..kh {
+                                    for cc in 0..kw {
+                                        let iz = (z * s[0] + a) as isize - p[0] as isize;
+                                        let iy = (yy * s[1] + bb) as isize - p[1] as isize;
+                                        let ix = (xx * s[2] + cc) as isize - p[2] as isize;
+                                        if iz < 0
+                                            || iy < 0
+                                            || ix < 0
+                                            || iz >= d as isize
+                                            || iy >= h as isize
+                                            || ix >= wd as isize
+                                        {
+                                            continue;
+                                        }
+                                        acc += x[(((b_ * ci + c) * d + iz as usize) * h
+                                            + iy as usize)
+                                            * wd
+                                            + ix as usize]
+                                            * w[(((o * ci + c) * kd + a) * kh + bb) * kw + cc];
+                                    }
+                                }
+                            }
+                        }
+                        y[(((b_ * co + o) * od + z) * oh + yy) * ow + xx] = acc;
+                    }
+                }
+            }
+        }
+    }
+    (y, [n, co, od, oh, ow])
+}
+
+#[test]
+fn tiled_conv_matches_direct_convolution() {
+    let cases = [
+        ([2, 3, 1, 9, 11], [4, 3, 1, 3, 3], [1, 2, 2], [0, 1, 1]),
+        ([1, 5, 1, 8, 8], [6, 5, 1, 1, 1], [1, 1, 1], [0, 0, 0]),
+        ([1, 2, 1, 13, 10], [3, 2, 1, 7, 7], [1, 2, 2], [0, 3, 3]),
+        ([1, 3, 5, 6, 4], [2, 3, 3, 3, 3], [1, 1, 1], [1, 1, 1]),
+        ([2, 2, 6, 5, 7], [3, 2, 3, 3, 3], [2, 2, 2], [1, 1, 1]),
+        ([1, 4, 4, 4, 4], [2, 4, 1, 1, 1], [2, 2, 2], [0, 0, 0]),
+    ];
+    for (i, (xs, ws, s, p)) in cases.into_iter().enumerate() {
+        let x = rt(&xs, -1.0, 1.0, i as u64);
+        let w = rt(&ws, -1.0, 1.0, 100 + i as u64);
+        let b = rt(&[ws[0]], -1.0, 1.0, 200 + i as u64);
+        let (want, ys) = naive_conv3d(x.data(), xs, w.data(), ws, Some(b.data()), s, p);
+        for budget in [None, Some(8 * ws[1] * ws[2] * ws[3] * ws[4] * 5)] {
+            set_thread_im2col_budget(budget);
+            let got = if xs[2] == 1 && ws[2] == 1 {
+                let x2 = x.reshape(&[xs[0], xs[1], xs[3], xs[4]]);
+                let w2 = w.reshape(&[ws[0], ws[1], ws[3], ws[4]]);
+                x2.conv2d(&w2, Some(&b), [s[1], s[2]], [p[1], p[2]])
+                    .reshape(&ys)
+            } else {
+                x.conv3d(&w, Some(&b), s, p)
+            };
+            assert_eq!(got.shape(), ys);
+            let err = got.max_abs_diff(&Tensor::from_vec(want.clone(), &ys));
+            assert!(err < 1e-12, "case {i} budget {budget:?}: f64 error {err}");
+            // f32 within rounding
+            let got32 = x
+                .cast::<f32>()
+                .conv3d(&w.cast::<f32>(), Some(&b.cast::<f32>()), s, p);
+            let err32 = got32
+                .cast::<f64>()
+                .max_abs_diff(&Tensor::from_vec(want.clone(), &ys));
+            assert!(err32 < 1e-4, "case {i}: f32 error {err32}");
+        }
+        set_thread_im2col_budget(None);
+    }
+}
+
+#[test]
+fn conv_transpose3d_matches_its_definition() {
+    // out[co, i*s - p + k] += x[ci, i] * w[ci, co, k]
+    let (ci, co, d, k, s, p) = (3, 2, 3, 2, 2, 0);
+    let x = rt(&[1, ci, d, d, d], -1.0, 1.0, 5);
+    let w = rt(&[ci, co, k, k, k], -1.0, 1.0, 6);
+    let o = (d - 1) * s + k - 2 * p;
+    let mut want = vec![0.0; co * o * o * o];
+    for c in 0..ci {
+        for q in 0..co {
+            for z in 0..d {
+                for y in 0..d {
+                    for xx in 0..d {
+                        for a in 0..k {
+                            for b in 0..k {
+                                for e in 0..k {
+                                    let (oz, oy, ox) =
+                                        (z * s + a - p, y * s + b - p, xx * s + e - p);
+                                    want[((q * o + oz) * o + oy) * o + ox] +=
+                                        x.at(&[0, c, z, y, xx]) * w.at(&[c, q, a, b, e]);
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+    let got = x.conv_transpose3d(&w, None, [s; 3], [p; 3], [0; 3]);
+    assert_eq!(got.shape(), [1, co, o, o, o]);
+    assert!(got.max_abs_diff(&Tensor::from_vec(want, &[1, co, o, o, o])) < 1e-12);
+}
+
+#[test]
+fn faer_matches_matrixmultiply_on_awkward_shapes() {
+    for (i, &(m, n, k)) in [
+        (1, 1, 1),
+        (7, 13, 5),
+        (33, 1, 17),
+        (1, 65, 9),
+        (129, 31, 257),
+        (250, 70, 3),
+    ]
+    .iter()
+    .enumerate()
+    {
+        let a = rt(&[m, k], -1.0, 1.0, i as u64);
+        let b = rt(&[k, n], -1.0, 1.0, 50 + i as u64);
+        let want = gemm_matrixmultiply(m, n, k, a.data(), b.data());
+        let got = a.matmul(&b);
+        assert!(got.max_abs_diff(&Tensor::from_vec(want, &[m, n])) < 1e-12 * k as f64);
+        let (a32, b32) = (a.cast::<f32>(), b.cast::<f32>());
+        let want32 = gemm_matrixmultiply(m, n, k, a32.data(), b32.data());
+        let got32 = a32.matmul(&b32);
+        assert!(got32.max_abs_diff(&Tensor::from_vec(want32, &[m, n])) < 1e-5 * k as f64);
+        // transposed operands through the same kernel
+        let at = a.transpose(0, 1);
+        let mut c = vec![0.0; m * n];
+        gemm(
+            m,
+            n,
+            k,
+            at.data(),
+            true,
+            b.data(),
+            false,
+            &mut c,
+            false,
+            1.0,
+            faer::Par::Seq,
+        );
+        assert!(Tensor::from_vec(c, &[m, n]).max_abs_diff(&got) < 1e-12 * k as f64);
+    }
+}
+
+#[test]
+fn strided_gemm_writes_only_its_block() {
+    // a 3x4 block inside a 3x10 row-major matrix filled with a canary
+    let (m, n, k, ld) = (3, 4, 5, 10);
+    let a = rt(&[m, k], -1.0, 1.0, 1);
+    let b = rt(&[k, n], -1.0, 1.0, 2);
+    let mut c = vec![99.0; m * ld];
+    gemm_into_strided(
+        m,
+        n,
+        k,
+        a.data(),
+        false,
+        b.data(),
+        false,
+        &mut c[2..],
+        ld,
+        false,
+        faer::Par::rayon(2),
+    );
+    let want = a.matmul(&b);
+    for r in 0..m {
+        for col in 0..ld {
+            let v = c[r * ld + col];
+            if (2..2 + n).contains(&col) {
+                assert!((v - want.at(&[r, col - 2])).abs() < 1e-12);
+            } else {
+                assert_eq!(v, 99.0, "write outside the block at ({r}, {col})");
+            }
+        }
+    }
+}
+
+#[test]
+fn bilinear_and_grid_sample_semantics() {
+    // 1x1x2x3 map [[0, 1, 2], [3, 4, 5]]
+    let m = Tensor::<f64>::from_f64s(&[0.0, 1.0, 2.0, 3.0, 4.0, 5.0], &[1, 1, 2, 3]);
+    let pts = Tensor::<f64>::from_f64s(
+        &[0.0, 0.0, 2.0, 1.0, 0.5, 0.5, -0.5, 0.0, 2.5, 1.0, 1.0, -1.0],
+        &[1, 6, 2],
+    );
+    let v = m.bilinear_sample(&pts).to_vec();
+    // exact pixels, centre of a cell, half outside (zero padding), fully outside
+    assert_eq!(v, vec![0.0, 5.0, 2.0, 0.0, 2.5, 0.0]);
+    // grid_sample align_corners=True: (-1,-1) -> pixel (0,0), (1,1) -> (W-1, H-1)
+    let g = Tensor::<f64>::from_f64s(&[-1.0, -1.0, 1.0, 1.0, 0.0, 0.0], &[1, 1, 3, 2]);
+    assert_eq!(m.grid_sample(&g, true).to_vec(), vec![0.0, 5.0, 2.5]);
+    // align_corners=False: (-1,-1) -> pixel (-0.5,-0.5): one quarter of pixel (0,0); (0,0) -> (1, 0.5)
+    let v = m.grid_sample(&g, false).to_vec();
+    assert!(
+        (v[0] - 0.0).abs() < 1e-12
+            && (v[1] - 0.25 * 5.0).abs() < 1e-12
+            && (v[2] - 2.5).abs() < 1e-12
+    );
+    // trilinear: centre of a 2x2x2 cube is the mean of its corners
+    let cube = rt(&[1, 1, 2, 2, 2], 0.0, 1.0, 3);
+    let mean = cube.data().iter().sum::<f64>() / 8.0;
+    let c = cube
+        .trilinear_sample(&Tensor::from_f64s(&[0.5, 0.5, 0.5], &[1, 1, 3]))
+        .item();
+    assert!((c - mean).abs() < 1e-12);
+    let corner = cube
+        .trilinear_sample(&Tensor::from_f64s(&[1.0, 0.0, 1.0], &[1, 1, 3]))
+        .item();
+    assert_eq!(corner, cube.at(&[0, 0, 1, 0, 1]));
+}
+
+#[test]
+fn trilinear_resize_gives_the_reference_valid_mask_rule() {
+    // integer view counts on a 40x40x16 grid; level 1 = mean of indices {2i, 2i+1}, level 2 = mean of
+    // {4i+1, 4i+2} (reference-behaviour §2.5), and round(mean) >= 1 iff the 8 counts sum to >= 5
+    let mut r = go_n3rdet::SeededRng::new(4);
+    let counts: Vec<f64> = (0..40 * 40 * 16)
+        .map(|_| r.below(3) as f64 * (r.below(2) as f64))
+        .collect();
+    let t = Tensor::<f64>::from_vec(counts.clone(), &[1, 1, 40, 40, 16]);
+    for (size, off, step) in [([20, 20, 8], 0usize, 2usize), ([10, 10, 4], 1, 4)] {
+        let got = t.resize_trilinear(size);
+        for z in 0..size[0] {
+            for y in 0..size[1] {
+                for x in 0..size[2] {
+                    let mut s = 0.0;
+                    for a in 0..2 {
+                        for b in 0..2 {
+                            for c in 0..2 {
+                                s += counts[((z * step + off + a) * 40 + y * step + off + b) * 16
+                                    + x * step
+                                    + off
+                                    + c];
+                            }
+                        }
+                    }
+                    let v = got.at(&[0, 0, z, y, x]);
+                    assert!((v - s / 8.0).abs() < 1e-12);
+                    assert_eq!((v.round_ties_even() >= 1.0), s >= 5.0);
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn max_pool_and_nearest_upsample_match_brute_force() {
+    let x = rt(&[2, 3, 7, 9], -1.0, 1.0, 8);
+    let y = x.max_pool2d(3, 2, 1);
+    assert_eq!(y.shape(), [2, 3, 4, 5]);
+    for n in 0..2 {
+        for c in 0..3 {
+            for oy in 0..4 {
+                for ox in 0..5 {
+                    let mut best = f64::NEG_INFINITY;
+                    for ky in 0..3 {
+                        for kx in 0..3 {
+                            let (iy, ix) = ((oy * 2 + ky) as isize - 1, (ox * 2 + kx) as isize - 1);
+                            if iy >= 0 && ix >= 0 && iy < 7 && ix < 9 {
+                                best = best.max(x.at(&[n, c, iy as usize, ix as usize]));
+                            }
+                        }
+                    }
+                    assert_eq!(y.at(&[n, c, oy, ox]), best);
+                }
+            }
+        }
+    }
+    let u = x.upsample_nearest2d(15, 4);
+    for oy in 0..15 {
+        for ox in 0..4 {
+            assert_eq!(
+                u.at(&[1, 2, oy, ox]),
+                x.at(&[1, 2, oy * 7 / 15, ox * 9 / 4])
+            );
+        }
+    }
+}
+
+#[test]
+fn batch_norm_train_and_eval_match_their_formulas() {
+    let x = rt(&[3, 2, 4, 5], -2.0, 3.0, 9);
+    let g = Tensor::<f64>::from_f64s(&[1.0, 2.0], &[2]);
+    let b = Tensor::<f64>::from_f64s(&[0.0, -1.0], &[2]);
+    let (y, st) = x.batch_norm_train(&g, &b, 1e-5);
+    for c in 0..2 {
+        let vals: Vec<f64> = (0..3)
+            .flat_map(|n| (0..20).map(move |i| (n, i)))
+            .map(|(n, i)| x.data()[(n * 2 + c) * 20 + i])
+            .collect();
+        let mean = vals.iter().sum::<f64>() / 60.0;
+        let var = vals.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / 60.0;
+        assert!((st.mean[c] - mean).abs() < 1e-12 && (st.var[c] - var).abs() < 1e-12);
+        let ys: Vec<f64> = (0..3)
+            .flat_map(|n| (0..20).map(move |i| (n, i)))
+            .map(|(n, i)| y.data()[(n * 2 + c) * 20 + i])
+            .collect();
+        let ym = ys.iter().sum::<f64>() / 60.0;
+        let yv = ys.iter().map(|v| (v - ym).powi(2)).sum::<f64>() / 60.0;
+        assert!((ym - b.data()[c]).abs() < 1e-9);
+        assert!((yv.sqrt() - g.data()[c] * (var / (var + 1e-5)).sqrt()).abs() < 1e-9);
+        // running stats: momentum 0.1, unbiased variance
+        let (mut rm, mut rv) = (vec![0.0; 2], vec![1.0; 2]);
+        st.update_running(&mut rm, &mut rv, 0.1);
+        assert!((rm[c] - 0.1 * mean).abs() < 1e-12);
+        assert!((rv[c] - (0.9 + 0.1 * var * 60.0 / 59.0)).abs() < 1e-12);
+    }
+    let e = x.batch_norm_eval(&g, &b, &[0.5, -0.5], &[4.0, 0.25], 0.0);
+    assert!((e.at(&[1, 1, 2, 3]) - ((x.at(&[1, 1, 2, 3]) + 0.5) / 0.5 * 2.0 - 1.0)).abs() < 1e-12);
+}
