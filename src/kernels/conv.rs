@@ -120,45 +120,25 @@ impl ConvGeom {
     }
 }
 
-/// Visits output positions p0..p0+cols with their input coordinate for kernel offset (kz, ky, kx):
-/// `f(j, Some(input_offset))` when inside the input, `f(j, None)` in the padding.
-#[inline]
-fn walk_tile(
-    g: &ConvGeom,
-    p0: usize,
-    cols: usize,
-    kz: usize,
-    ky: usize,
-    kx: usize,
-    mut f: impl FnMut(usize, Option<usize>),
-) {
+/// One run of output positions along a row: columns j..j+run of the tile, output row (oz, oy), starting at
+/// output x = ox.
+struct Run {
+    j: usize,
+    oz: usize,
+    oy: usize,
+    ox: usize,
+    run: usize,
+}
+
+/// Splits tile columns p0..p0+cols into runs along output rows.
+fn runs(g: &ConvGeom, p0: usize, cols: usize) -> Vec<Run> {
     let [_, ho, wo] = g.outs;
-    let [di, hi, wi] = g.ins;
-    let [sz, sy, sx] = g.stride;
-    let [pz, py, px] = g.pad;
-    let mut ox = p0 % wo;
-    let mut oy = (p0 / wo) % ho;
-    let mut oz = p0 / (wo * ho);
+    let (mut ox, mut oy, mut oz) = (p0 % wo, (p0 / wo) % ho, p0 / (wo * ho));
+    let mut out = Vec::with_capacity(cols / wo.max(1) + 2);
     let mut j = 0;
     while j < cols {
-        let iz = (oz * sz + kz) as isize - pz as isize;
-        let iy = (oy * sy + ky) as isize - py as isize;
         let run = (wo - ox).min(cols - j);
-        if iz < 0 || iz >= di as isize || iy < 0 || iy >= hi as isize {
-            for t in 0..run {
-                f(j + t, None);
-            }
-        } else {
-            let base = (iz as usize * hi + iy as usize) * wi;
-            for t in 0..run {
-                let ix = ((ox + t) * sx + kx) as isize - px as isize;
-                if ix < 0 || ix >= wi as isize {
-                    f(j + t, None)
-                } else {
-                    f(j + t, Some(base + ix as usize))
-                }
-            }
-        }
+        out.push(Run { j, oz, oy, ox, run });
         j += run;
         ox = 0;
         oy += 1;
@@ -167,6 +147,45 @@ fn walk_tile(
             oz += 1;
         }
     }
+    out
+}
+
+/// For kernel offset (kz, ky, kx) and a run, the input row start (if the row is inside the input) and the
+/// sub-range [t_lo, t_hi) of the run whose input x is inside; input x of position t is ix0 + t·sx.
+#[inline]
+fn run_span(
+    g: &ConvGeom,
+    r: &Run,
+    kz: usize,
+    ky: usize,
+    kx: usize,
+) -> Option<(usize, isize, usize, usize)> {
+    let [di, hi, wi] = g.ins;
+    let iz = (r.oz * g.stride[0] + kz) as isize - g.pad[0] as isize;
+    let iy = (r.oy * g.stride[1] + ky) as isize - g.pad[1] as isize;
+    if iz < 0 || iz >= di as isize || iy < 0 || iy >= hi as isize {
+        return None;
+    }
+    let base = (iz as usize * hi + iy as usize) * wi;
+    let sx = g.stride[2] as isize;
+    let ix0 = (r.ox * g.stride[2] + kx) as isize - g.pad[2] as isize;
+    // t_lo = first t with ix0 + t sx >= 0; t_hi = first t with ix0 + t sx >= wi
+    let t_lo = if ix0 >= 0 {
+        0
+    } else {
+        ((-ix0 + sx - 1) / sx) as usize
+    };
+    let t_hi = if ix0 >= wi as isize {
+        0
+    } else {
+        ((wi as isize - ix0 + sx - 1) / sx) as usize
+    };
+    Some((
+        base,
+        ix0,
+        t_lo.min(r.run),
+        t_hi.min(r.run).max(t_lo.min(r.run)),
+    ))
 }
 
 fn kernel_offsets(g: &ConvGeom, rem: usize) -> (usize, usize, usize) {
@@ -178,30 +197,60 @@ fn kernel_offsets(g: &ConvGeom, rem: usize) -> (usize, usize, usize) {
 fn im2col<T: Float>(x: &[T], g: &ConvGeom, p0: usize, cols: usize, col: &mut [T]) {
     let kk = g.kk();
     let pin = g.p_in();
+    let rs = runs(g, p0, cols);
+    let sx = g.stride[2];
     col.par_chunks_mut(cols).enumerate().for_each(|(r, row)| {
         let (c, rem) = (r / kk, r % kk);
         let (kz, ky, kx) = kernel_offsets(g, rem);
         let xc = &x[c * pin..(c + 1) * pin];
-        walk_tile(g, p0, cols, kz, ky, kx, |j, off| {
-            row[j] = off.map_or(T::zero(), |o| xc[o])
-        });
+        for run in &rs {
+            let seg = &mut row[run.j..run.j + run.run];
+            match run_span(g, run, kz, ky, kx) {
+                None => seg.fill(T::zero()),
+                Some((base, ix0, lo, hi)) => {
+                    seg[..lo].fill(T::zero());
+                    seg[hi..].fill(T::zero());
+                    let start = (base as isize + ix0 + (lo * sx) as isize) as usize;
+                    if sx == 1 {
+                        seg[lo..hi].copy_from_slice(&xc[start..start + (hi - lo)]);
+                    } else {
+                        for (k, v) in seg[lo..hi].iter_mut().enumerate() {
+                            *v = xc[start + k * sx];
+                        }
+                    }
+                }
+            }
+        }
     });
 }
 
 /// Adds the columns `dcol` (kdim × cols) back into the input gradient `dx` (cin × p_in) of one batch item.
 fn col2im_add<T: Float>(dcol: &[T], g: &ConvGeom, p0: usize, cols: usize, dx: &mut [T]) {
     let kk = g.kk();
+    let rs = runs(g, p0, cols);
+    let sx = g.stride[2];
     dx.par_chunks_mut(g.p_in())
         .enumerate()
         .for_each(|(c, dxc)| {
             for rem in 0..kk {
                 let row = &dcol[(c * kk + rem) * cols..(c * kk + rem + 1) * cols];
                 let (kz, ky, kx) = kernel_offsets(g, rem);
-                walk_tile(g, p0, cols, kz, ky, kx, |j, off| {
-                    if let Some(o) = off {
-                        dxc[o] += row[j];
+                for run in &rs {
+                    if let Some((base, ix0, lo, hi)) = run_span(g, run, kz, ky, kx) {
+                        let start = (base as isize + ix0 + (lo * sx) as isize) as usize;
+                        let seg = &row[run.j + lo..run.j + hi];
+                        if sx == 1 {
+                            dxc[start..start + seg.len()]
+                                .iter_mut()
+                                .zip(seg)
+                                .for_each(|(d, &v)| *d += v);
+                        } else {
+                            for (k, &v) in seg.iter().enumerate() {
+                                dxc[start + k * sx] += v;
+                            }
+                        }
                     }
-                });
+                }
             }
         });
 }

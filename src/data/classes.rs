@@ -1,0 +1,38 @@
+//! Class lists: the 18 ScanNet detection classes with their nyu40 ids (reference §4.7) and the 17 ARKitScenes
+//! classes (reference §4.8).
+
+/// The 18 ScanNet classes in label order (the spelling "showercurtrain" is as in the reference code).
+pub const SCANNET_CLASSES: [&str; 18] = [
+    "cabinet", "bed", "chair", "sofa", "table", "door", "window", "bookshelf", "picture", "counter", "desk",
+    "curtain", "refrigerator", "showercurtrain", "toilet", "sink", "bathtub", "garbagebin",
+];
+
+/// nyu40 id of each ScanNet label.
+pub const SCANNET_NYU40: [u32; 18] = [3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 14, 16, 24, 28, 33, 34, 36, 39];
+
+/// The 17 ARKitScenes classes in label order.
+pub const ARKIT_CLASSES: [&str; 17] = [
+    "cabinet", "refrigerator", "shelf", "stove", "bed", "sink", "washer", "toilet", "bathtub", "oven",
+    "dishwasher", "fireplace", "stool", "chair", "table", "tv_monitor", "sofa",
+];
+
+/// The ScanNet label of a nyu40 id, or None for ids outside the 18 classes (they are dropped).
+pub fn scannet_label_of_nyu40(id: u32) -> Option<usize> {
+    SCANNET_NYU40.iter().position(|&n| n == id)
+}
+
+/// The ARKit label of a class name, if it is one of the 17.
+pub fn arkit_label(name: &str) -> Option<usize> {
+    ARKIT_CLASSES.iter().position(|&n| n == name)
+}
+
+/// The ARKit class used when a synthetic ScanNet-class object is written in the ARKit layout (None: the
+/// object stays in the images but is not annotated, as ARKitScenes has no such class).
+pub fn arkit_of_scannet(label: usize) -> Option<usize> {
+    let name = match SCANNET_CLASSES[label] {
+        "bookshelf" => "shelf",
+        "desk" => "table",
+        n => n,
+    };
+    arkit_label(name)
+}
