@@ -18,11 +18,17 @@ pub type Result<T> = std::result::Result<T, Error>;
 impl Error {
     /// An error about a file.
     pub fn at(path: impl AsRef<Path>, message: impl Into<String>) -> Self {
-        Self { path: Some(path.as_ref().to_path_buf()), message: message.into() }
+        Self {
+            path: Some(path.as_ref().to_path_buf()),
+            message: message.into(),
+        }
     }
     /// An error not tied to a file (bad arguments, configs given inline).
     pub fn msg(message: impl Into<String>) -> Self {
-        Self { path: None, message: message.into() }
+        Self {
+            path: None,
+            message: message.into(),
+        }
     }
 }
 

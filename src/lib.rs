@@ -3,13 +3,17 @@
 //!
 //! Data flows one way: [`tensor`] values and [`autograd`] graphs, [`ops`] and [`kernels`] that compute on them.
 
-#![allow(clippy::needless_range_loop, clippy::too_many_arguments)]
+#![allow(clippy::needless_range_loop, clippy::too_many_arguments, clippy::manual_is_multiple_of)]
 
 pub mod autograd;
+pub mod data;
+pub mod error;
+pub mod geometry;
 pub mod kernels;
 pub mod ops;
 pub mod sysinfo;
 pub mod tensor;
+pub mod viz;
 
 pub use autograd::{NoGradGuard, no_grad};
 pub use tensor::{Float, SeededRng, Tensor};

@@ -3,17 +3,50 @@
 
 /// The 18 ScanNet classes in label order (the spelling "showercurtrain" is as in the reference code).
 pub const SCANNET_CLASSES: [&str; 18] = [
-    "cabinet", "bed", "chair", "sofa", "table", "door", "window", "bookshelf", "picture", "counter", "desk",
-    "curtain", "refrigerator", "showercurtrain", "toilet", "sink", "bathtub", "garbagebin",
+    "cabinet",
+    "bed",
+    "chair",
+    "sofa",
+    "table",
+    "door",
+    "window",
+    "bookshelf",
+    "picture",
+    "counter",
+    "desk",
+    "curtain",
+    "refrigerator",
+    "showercurtrain",
+    "toilet",
+    "sink",
+    "bathtub",
+    "garbagebin",
 ];
 
 /// nyu40 id of each ScanNet label.
-pub const SCANNET_NYU40: [u32; 18] = [3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 14, 16, 24, 28, 33, 34, 36, 39];
+pub const SCANNET_NYU40: [u32; 18] = [
+    3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 14, 16, 24, 28, 33, 34, 36, 39,
+];
 
 /// The 17 ARKitScenes classes in label order.
 pub const ARKIT_CLASSES: [&str; 17] = [
-    "cabinet", "refrigerator", "shelf", "stove", "bed", "sink", "washer", "toilet", "bathtub", "oven",
-    "dishwasher", "fireplace", "stool", "chair", "table", "tv_monitor", "sofa",
+    "cabinet",
+    "refrigerator",
+    "shelf",
+    "stove",
+    "bed",
+    "sink",
+    "washer",
+    "toilet",
+    "bathtub",
+    "oven",
+    "dishwasher",
+    "fireplace",
+    "stool",
+    "chair",
+    "table",
+    "tv_monitor",
+    "sofa",
 ];
 
 /// The ScanNet label of a nyu40 id, or None for ids outside the 18 classes (they are dropped).

@@ -97,6 +97,9 @@ impl Scene {
     /// Decodes frame `i`'s depth in metres, if the frame has depth.
     pub fn load_depth(&self, i: usize) -> Result<Option<DepthMap>> {
         let f = &self.frames[i];
-        f.depth_path.as_ref().map(|p| read_depth_png(p, f.depth_scale)).transpose()
+        f.depth_path
+            .as_ref()
+            .map(|p| read_depth_png(p, f.depth_scale))
+            .transpose()
     }
 }

@@ -14,7 +14,10 @@ pub struct Aabb {
 impl Aabb {
     /// From centre and size.
     pub fn from_center_size(c: [f64; 3], s: [f64; 3]) -> Self {
-        Self { min: [c[0] - s[0] / 2.0, c[1] - s[1] / 2.0, c[2] - s[2] / 2.0], max: [c[0] + s[0] / 2.0, c[1] + s[1] / 2.0, c[2] + s[2] / 2.0] }
+        Self {
+            min: [c[0] - s[0] / 2.0, c[1] - s[1] / 2.0, c[2] - s[2] / 2.0],
+            max: [c[0] + s[0] / 2.0, c[1] + s[1] / 2.0, c[2] + s[2] / 2.0],
+        }
     }
     /// Centre.
     pub fn center(&self) -> [f64; 3] {
@@ -30,11 +33,16 @@ impl Aabb {
     }
     /// Smallest box containing both.
     pub fn union(&self, o: &Aabb) -> Aabb {
-        Aabb { min: [0, 1, 2].map(|i| self.min[i].min(o.min[i])), max: [0, 1, 2].map(|i| self.max[i].max(o.max[i])) }
+        Aabb {
+            min: [0, 1, 2].map(|i| self.min[i].min(o.min[i])),
+            max: [0, 1, 2].map(|i| self.max[i].max(o.max[i])),
+        }
     }
     /// Volume of the intersection (0 if disjoint).
     pub fn intersection_volume(&self, o: &Aabb) -> f64 {
-        (0..3).map(|i| (self.max[i].min(o.max[i]) - self.min[i].max(o.min[i])).max(0.0)).product()
+        (0..3)
+            .map(|i| (self.max[i].min(o.max[i]) - self.min[i].max(o.min[i])).max(0.0))
+            .product()
     }
     /// Axis-aligned 3D IoU with mmdet3d's clamp: I / max(V1 + V2 - I, 1e-8) (reference §3.2).
     pub fn iou(&self, o: &Aabb) -> f64 {
@@ -60,8 +68,20 @@ impl Aabb {
         })
     }
     /// The 12 edges as corner index pairs (into [`Aabb::corners`]).
-    pub const EDGES: [(usize, usize); 12] =
-        [(0, 1), (2, 3), (4, 5), (6, 7), (0, 2), (1, 3), (4, 6), (5, 7), (0, 4), (1, 5), (2, 6), (3, 7)];
+    pub const EDGES: [(usize, usize); 12] = [
+        (0, 1),
+        (2, 3),
+        (4, 5),
+        (6, 7),
+        (0, 2),
+        (1, 3),
+        (4, 6),
+        (5, 7),
+        (0, 4),
+        (1, 5),
+        (2, 6),
+        (3, 7),
+    ];
 
     /// Slab-method ray intersection: entry and exit ray parameters and the axis of the entry face, if the ray
     /// (origin o, direction d) meets the box at t in (t_min, ∞).
@@ -94,9 +114,15 @@ impl Aabb {
     pub fn surface_distance(&self, p: &Vector3<f64>) -> f64 {
         let inside = self.contains(p, 0.0);
         if inside {
-            (0..3).map(|i| (p[i] - self.min[i]).min(self.max[i] - p[i])).fold(f64::INFINITY, f64::min)
+            (0..3)
+                .map(|i| (p[i] - self.min[i]).min(self.max[i] - p[i]))
+                .fold(f64::INFINITY, f64::min)
         } else {
-            (0..3).map(|i| (self.min[i] - p[i]).max(0.0).max(p[i] - self.max[i])).map(|d| d * d).sum::<f64>().sqrt()
+            (0..3)
+                .map(|i| (self.min[i] - p[i]).max(0.0).max(p[i] - self.max[i]))
+                .map(|d| d * d)
+                .sum::<f64>()
+                .sqrt()
         }
     }
 }

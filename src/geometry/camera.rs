@@ -14,7 +14,9 @@ pub struct Camera {
 impl Camera {
     /// Builds the 4x4 intrinsic from focal lengths and principal point.
     pub fn intrinsic_from(fx: f64, fy: f64, cx: f64, cy: f64) -> Matrix4<f64> {
-        Matrix4::new(fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0)
+        Matrix4::new(
+            fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+        )
     }
     /// (fx, fy, cx, cy).
     pub fn fxfycxcy(&self) -> (f64, f64, f64, f64) {
@@ -82,7 +84,9 @@ pub fn look_at(eye: Vector3<f64>, target: Vector3<f64>) -> Matrix4<f64> {
 /// Rotation about z by `yaw` radians followed by a translation, as a 4x4 transform.
 pub fn z_rotation_translation(yaw: f64, t: Vector3<f64>) -> Matrix4<f64> {
     let (s, c) = yaw.sin_cos();
-    Matrix4::new(c, -s, 0.0, t.x, s, c, 0.0, t.y, 0.0, 0.0, 1.0, t.z, 0.0, 0.0, 0.0, 1.0)
+    Matrix4::new(
+        c, -s, 0.0, t.x, s, c, 0.0, t.y, 0.0, 0.0, 1.0, t.z, 0.0, 0.0, 0.0, 1.0,
+    )
 }
 
 /// Rodrigues: the rotation matrix of an axis-angle vector.
