@@ -3,7 +3,11 @@
 //!
 //! Data flows one way: [`tensor`] values and [`autograd`] graphs, [`ops`] and [`kernels`] that compute on them.
 
-#![allow(clippy::needless_range_loop, clippy::too_many_arguments, clippy::manual_is_multiple_of)]
+#![allow(
+    clippy::needless_range_loop,
+    clippy::too_many_arguments,
+    clippy::manual_is_multiple_of
+)]
 
 pub mod autograd;
 pub mod data;
