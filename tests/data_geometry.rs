@@ -1,6 +1,6 @@
 //! Geometry of generated scenes, read back from disk: depth lifted with the poses lands on the generated
-#![allow(clippy::needless_range_loop)]
 //! surfaces, pixels of each object lift into its GT box, and the axis-align matrix is applied exactly once.
+#![allow(clippy::needless_range_loop)]
 
 use go_n3rdet::data::synth::{SynthOptions, SynthScene, generate, render_scene};
 use go_n3rdet::data::{Layout, Scene, scannet};
