@@ -4,6 +4,7 @@
 pub mod arkit;
 pub mod classes;
 pub mod io;
+pub mod pipeline;
 pub mod scannet;
 pub mod scene;
 pub mod synth;
