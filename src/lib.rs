@@ -10,10 +10,13 @@
 )]
 
 pub mod autograd;
+pub mod config;
 pub mod data;
 pub mod error;
 pub mod geometry;
 pub mod kernels;
+pub mod model;
+pub mod nn;
 pub mod ops;
 pub mod sysinfo;
 pub mod tensor;

@@ -3,6 +3,7 @@
 //! over fixed partitions, so results do not depend on the thread count.
 
 pub mod conv;
+pub mod fusion;
 pub mod gemm;
 pub mod norm;
 pub mod pool;

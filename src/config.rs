@@ -1,0 +1,236 @@
+//! Typed configuration read from TOML, and the presets embedded in the binary (`src/presets/*.toml`).
+//! Unknown keys and impossible values are errors that name the key.
+
+use serde::{Deserialize, Serialize};
+
+use crate::data::pipeline::PipelineConfig;
+use crate::error::{Error, Result};
+
+/// The presets: (name, TOML text).
+pub const PRESETS: &[(&str, &str)] = &[
+    ("tiny", include_str!("presets/tiny.toml")),
+    (
+        "imvoxelnet-r50",
+        include_str!("presets/imvoxelnet-r50.toml"),
+    ),
+];
+
+/// Image backbone (ResNet).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BackboneConfig {
+    /// 18, 34, 50 or 101.
+    pub depth: usize,
+    /// Channel multiplier (1.0 = torchvision widths).
+    pub width: f64,
+    /// Frozen stages: 1 = stem + layer1 (the reference).
+    pub frozen_stages: usize,
+}
+
+/// 2D neck (FPN).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FpnConfig {
+    /// Output channels (256).
+    pub out_channels: usize,
+}
+
+/// How views are fused into the voxel volume (design §4.3).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Fusion {
+    /// Nearest pixel, masked mean (NeRF-Det / ImVoxelNet baseline).
+    Mean,
+    /// PEOM: learned offsets, bilinear sampling, max fusion, position selection and encoding.
+    Peom,
+}
+
+/// Voxel volume.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VolumeConfig {
+    /// Grid size (40, 40, 16).
+    pub n_voxels: [usize; 3],
+    /// Voxel size in metres (0.16, 0.16, 0.2).
+    pub voxel_size: [f64; 3],
+    /// Fusion.
+    pub fusion: Fusion,
+    /// PEOM maximum offset m in feature pixels (5).
+    pub max_offset: f64,
+    /// PEOM offset-MLP hidden width (32).
+    pub offset_hidden: usize,
+}
+
+/// 3D neck.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NeckConfig {
+    /// Output channels of every level (128).
+    pub out_channels: usize,
+}
+
+/// Detection head.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HeadConfig {
+    /// Number of classes (18).
+    pub n_classes: usize,
+    /// Centreness branch and loss (NeRF-Det: true; GO-N3RDet: false).
+    pub centerness: bool,
+    /// Level-selection threshold (27).
+    pub pts_assign_threshold: usize,
+    /// Top-k by centreness (18).
+    pub pts_center_threshold: usize,
+    /// Candidates per level before NMS (1000).
+    pub nms_pre: usize,
+    /// Score threshold (0.01).
+    pub score_thr: f64,
+    /// NMS IoU threshold (0.25).
+    pub iou_thr: f64,
+}
+
+/// A whole model + data configuration.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// Preset name or a label.
+    pub name: String,
+    /// Backbone.
+    pub backbone: BackboneConfig,
+    /// FPN.
+    pub fpn: FpnConfig,
+    /// Volume.
+    pub volume: VolumeConfig,
+    /// 3D neck.
+    pub neck: NeckConfig,
+    /// Head.
+    pub head: HeadConfig,
+    /// Training-time data pipeline.
+    pub data: PipelineConfig,
+    /// Frames drawn per scene at test time (201 in the paper: 200 sources + 1 target).
+    pub test_n_images: usize,
+}
+
+impl Config {
+    /// Parses TOML text (unknown keys are errors) and validates it; `origin` names the source in messages.
+    pub fn from_toml(text: &str, origin: &str) -> Result<Config> {
+        let c: Config = toml::from_str(text).map_err(|e| Error::msg(format!("{origin}: {e}")))?;
+        c.validate()
+            .map_err(|e| Error::msg(format!("{origin}: {e}")))?;
+        Ok(c)
+    }
+
+    /// A preset by name, or a TOML file by path.
+    pub fn load(name_or_path: &str) -> Result<Config> {
+        if let Some((_, t)) = PRESETS.iter().find(|(n, _)| *n == name_or_path) {
+            return Config::from_toml(t, &format!("preset {name_or_path}"));
+        }
+        let p = std::path::Path::new(name_or_path);
+        if !p.exists() {
+            let names: Vec<&str> = PRESETS.iter().map(|p| p.0).collect();
+            return Err(Error::msg(format!(
+                "'{name_or_path}' is neither a preset ({}) nor a file",
+                names.join(", ")
+            )));
+        }
+        let t =
+            std::fs::read_to_string(p).map_err(|e| Error::at(p, format!("cannot read: {e}")))?;
+        Config::from_toml(&t, &p.display().to_string())
+    }
+
+    /// The TOML text of a preset.
+    pub fn preset_text(name: &str) -> Option<&'static str> {
+        PRESETS.iter().find(|(n, _)| *n == name).map(|p| p.1)
+    }
+
+    /// Checks that values are possible, naming the key when not.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        let b = &self.backbone;
+        if ![18, 34, 50, 101].contains(&b.depth) {
+            return Err(format!(
+                "backbone.depth = {} must be 18, 34, 50 or 101",
+                b.depth
+            ));
+        }
+        if !(b.width > 0.0 && b.width <= 4.0) {
+            return Err(format!("backbone.width = {} must be in (0, 4]", b.width));
+        }
+        if b.frozen_stages > 4 {
+            return Err(format!(
+                "backbone.frozen_stages = {} must be at most 4",
+                b.frozen_stages
+            ));
+        }
+        if self.fpn.out_channels == 0 {
+            return Err("fpn.out_channels must be positive".into());
+        }
+        let v = &self.volume;
+        if v.n_voxels.iter().any(|&n| n < 4 || n % 4 != 0) {
+            return Err(format!(
+                "volume.n_voxels = {:?}: every size must be a positive multiple of 4 (three neck levels)",
+                v.n_voxels
+            ));
+        }
+        if v.voxel_size.iter().any(|&s| !(s > 0.0 && s.is_finite())) {
+            return Err(format!(
+                "volume.voxel_size = {:?} must be positive",
+                v.voxel_size
+            ));
+        }
+        if !(v.max_offset >= 0.0 && v.max_offset.is_finite()) {
+            return Err(format!(
+                "volume.max_offset = {} must be non-negative",
+                v.max_offset
+            ));
+        }
+        if v.offset_hidden == 0 {
+            return Err("volume.offset_hidden must be positive".into());
+        }
+        if self.neck.out_channels == 0 {
+            return Err("neck.out_channels must be positive".into());
+        }
+        let h = &self.head;
+        if h.n_classes == 0 {
+            return Err("head.n_classes must be positive".into());
+        }
+        if h.pts_center_threshold == 0 || h.pts_assign_threshold == 0 {
+            return Err(
+                "head.pts_assign_threshold and head.pts_center_threshold must be positive".into(),
+            );
+        }
+        if !(0.0..1.0).contains(&h.score_thr) {
+            return Err(format!(
+                "head.score_thr = {} must be in [0, 1)",
+                h.score_thr
+            ));
+        }
+        if !(h.iou_thr > 0.0 && h.iou_thr <= 1.0) {
+            return Err(format!("head.iou_thr = {} must be in (0, 1]", h.iou_thr));
+        }
+        let d = &self.data;
+        if d.n_images == 0 || self.test_n_images == 0 {
+            return Err("data.n_images and test_n_images must be positive".into());
+        }
+        if d.nerf_target_views >= d.n_images {
+            return Err(format!(
+                "data.nerf_target_views = {} must be smaller than data.n_images = {}",
+                d.nerf_target_views, d.n_images
+            ));
+        }
+        if d.image_size.iter().any(|&s| s < 32) {
+            return Err(format!(
+                "data.image_size = {:?}: each side must be at least 32 pixels",
+                d.image_size
+            ));
+        }
+        if d.pad_divisor == 0 {
+            return Err("data.pad_divisor must be positive".into());
+        }
+        Ok(())
+    }
+
+    /// The config as TOML.
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("config serialises")
+    }
+}

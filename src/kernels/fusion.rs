@@ -1,0 +1,242 @@
+//! Multi-view voxel fusion kernels on channel-last feature maps (V, H, W, C), fused so the per-view volume
+//! (V × C × voxels) is never materialised (design §7):
+//!
+//! - [`gather_mean`]: nearest-pixel back-projection averaged over the valid views (NeRF-Det / ImVoxelNet);
+//! - [`bilinear_max`]: bilinear sampling at continuous points, channel-wise max over valid views, the winning
+//!   view per channel (kept for backward), and per voxel the valid view whose sampled feature has the largest
+//!   L2 norm (PEOM Eqs. 5–8).
+//!
+//! Backward passes are parallel over views: each view's gradient plane is written by one task, in voxel order,
+//! so results are deterministic.
+
+use rayon::prelude::*;
+
+use crate::tensor::{Float, Tensor};
+
+/// Per-voxel results of [`bilinear_max`] that are not differentiable.
+#[derive(Clone, Debug)]
+pub struct MaxFusionInfo {
+    /// Valid views per voxel.
+    pub count: Vec<u32>,
+    /// The valid view with the largest feature norm (ties: lowest index), or u32::MAX if none.
+    pub best_view: Vec<u32>,
+}
+
+/// Mean over valid views of the nearest-pixel features: `feat` (V, H, W, C), `pix[v * N + n]` the flat pixel
+/// index h·W + w of voxel n in view v (or None) -> (N, C), zero where no view is valid.
+pub fn gather_mean<T: Float>(feat: &Tensor<T>, pix: &[Option<u32>], n: usize) -> Tensor<T> {
+    assert_eq!(feat.rank(), 4, "gather_mean: features must be (V, H, W, C)");
+    let (v, h, w, c) = (feat.dim(0), feat.dim(1), feat.dim(2), feat.dim(3));
+    assert_eq!(pix.len(), v * n, "gather_mean: index size");
+    let plane = h * w * c;
+    let count: Vec<u32> = (0..n)
+        .map(|j| (0..v).filter(|&i| pix[i * n + j].is_some()).count() as u32)
+        .collect();
+    let fd = feat.data();
+    let mut out = vec![T::zero(); n * c];
+    out.par_chunks_mut(c).enumerate().for_each(|(j, o)| {
+        if count[j] == 0 {
+            return;
+        }
+        for i in 0..v {
+            if let Some(p) = pix[i * n + j] {
+                let src = &fd[i * plane + p as usize * c..i * plane + (p as usize + 1) * c];
+                o.iter_mut().zip(src).for_each(|(a, &b)| *a += b);
+            }
+        }
+        let inv = T::one() / (T::from_f64(count[j] as f64) + T::from_f64(1e-8));
+        o.iter_mut().for_each(|a| *a *= inv);
+    });
+    let pix = pix.to_vec();
+    let fshape = feat.shape().to_vec();
+    Tensor::from_op(
+        out,
+        vec![n, c],
+        "gather_mean",
+        vec![feat.clone()],
+        move |g, _| {
+            let gd = g.data();
+            let mut gf = vec![T::zero(); v * plane];
+            gf.par_chunks_mut(plane).enumerate().for_each(|(i, gp)| {
+                for j in 0..n {
+                    if let Some(p) = pix[i * n + j] {
+                        let inv = T::one() / (T::from_f64(count[j] as f64) + T::from_f64(1e-8));
+                        let dst = &mut gp[p as usize * c..(p as usize + 1) * c];
+                        dst.iter_mut()
+                            .zip(&gd[j * c..(j + 1) * c])
+                            .for_each(|(a, &b)| *a += b * inv);
+                    }
+                }
+            });
+            vec![Some(Tensor::from_vec(gf, &fshape))]
+        },
+    )
+}
+
+#[derive(Clone, Copy)]
+struct Corners<T> {
+    off: [usize; 4],
+    w: [T; 4],
+    dwx: [T; 4],
+    dwy: [T; 4],
+    valid: u8,
+}
+
+fn corners<T: Float>(x: T, y: T, h: usize, w: usize) -> Corners<T> {
+    let (fx, fy) = (x.floor(), y.floor());
+    let (ax, ay) = (x - fx, y - fy);
+    let (x0, y0) = (fx.as_f64() as i64, fy.as_f64() as i64);
+    let mut c = Corners {
+        off: [0; 4],
+        w: [T::zero(); 4],
+        dwx: [T::zero(); 4],
+        dwy: [T::zero(); 4],
+        valid: 0,
+    };
+    let one = T::one();
+    for k in 0..4 {
+        let (bx, by) = ((k & 1) as i64, (k >> 1) as i64);
+        let (xi, yi) = (x0 + bx, y0 + by);
+        if xi < 0 || yi < 0 || xi >= w as i64 || yi >= h as i64 {
+            continue;
+        }
+        let wx = if bx == 1 { ax } else { one - ax };
+        let wy = if by == 1 { ay } else { one - ay };
+        c.valid |= 1 << k;
+        c.off[k] = yi as usize * w + xi as usize;
+        c.w[k] = wx * wy;
+        c.dwx[k] = if bx == 1 { wy } else { -wy };
+        c.dwy[k] = if by == 1 { wx } else { -wx };
+    }
+    c
+}
+
+/// Bilinear sampling of `feat` (V, H, W, C) at `pts` (V, N, 2) pixel coordinates (x, y), max over the views
+/// with `valid[v * N + n]` -> pooled (N, C) (0 where no view is valid), differentiable in the features and the
+/// points; plus the per-voxel count and best view by feature norm.
+pub fn bilinear_max<T: Float>(
+    feat: &Tensor<T>,
+    pts: &Tensor<T>,
+    valid: &[bool],
+) -> (Tensor<T>, MaxFusionInfo) {
+    assert_eq!(
+        feat.rank(),
+        4,
+        "bilinear_max: features must be (V, H, W, C)"
+    );
+    let (v, h, w, c) = (feat.dim(0), feat.dim(1), feat.dim(2), feat.dim(3));
+    assert!(
+        pts.rank() == 3 && pts.dim(0) == v && pts.dim(2) == 2,
+        "bilinear_max: points must be (V, N, 2)"
+    );
+    let n = pts.dim(1);
+    assert_eq!(valid.len(), v * n);
+    let plane = h * w * c;
+    let pd = pts.data();
+    let fd = feat.data();
+    let stencils: Vec<Corners<T>> = (0..v * n)
+        .into_par_iter()
+        .with_min_len(1024)
+        .map(|i| corners(pd[2 * i], pd[2 * i + 1], h, w))
+        .collect();
+    let mut pooled = vec![T::zero(); n * c];
+    let mut winner = vec![u16::MAX; n * c];
+    let mut best_view = vec![u32::MAX; n];
+    let mut count = vec![0u32; n];
+    pooled
+        .par_chunks_mut(c)
+        .zip(winner.par_chunks_mut(c))
+        .zip(best_view.par_iter_mut().zip(count.par_iter_mut()))
+        .enumerate()
+        .for_each(|(j, ((po, wi), (bv, cnt)))| {
+            let mut val = vec![T::zero(); c];
+            let mut best_norm = T::neg_infinity();
+            for i in 0..v {
+                if !valid[i * n + j] {
+                    continue;
+                }
+                *cnt += 1;
+                let s = &stencils[i * n + j];
+                val.iter_mut().for_each(|x| *x = T::zero());
+                for k in 0..4 {
+                    if s.valid >> k & 1 == 1 {
+                        let base = i * plane + s.off[k] * c;
+                        let src = &fd[base..base + c];
+                        let wk = s.w[k];
+                        val.iter_mut().zip(src).for_each(|(a, &b)| *a += wk * b);
+                    }
+                }
+                let norm = val.iter().fold(T::zero(), |a, &b| a + b * b);
+                if norm > best_norm {
+                    best_norm = norm;
+                    *bv = i as u32;
+                }
+                for ch in 0..c {
+                    if wi[ch] == u16::MAX || val[ch] > po[ch] {
+                        po[ch] = val[ch];
+                        wi[ch] = i as u16;
+                    }
+                }
+            }
+        });
+    let fshape = feat.shape().to_vec();
+    let pshape = pts.shape().to_vec();
+    let f2 = feat.clone();
+    let out = Tensor::from_op(
+        pooled,
+        vec![n, c],
+        "bilinear_max",
+        vec![feat.clone(), pts.clone()],
+        move |g, needs| {
+            let gd = g.data();
+            let fd = f2.data();
+            let mut gf = if needs[0] {
+                vec![T::zero(); v * plane]
+            } else {
+                Vec::new()
+            };
+            let mut gp = vec![T::zero(); v * n * 2];
+            let work = |i: usize, gfp: Option<&mut [T]>, gpv: &mut [T]| {
+                let mut gfp = gfp;
+                for j in 0..n {
+                    let s = &stencils[i * n + j];
+                    let (mut dx, mut dy) = (T::zero(), T::zero());
+                    for ch in 0..c {
+                        if winner[j * c + ch] as usize != i {
+                            continue;
+                        }
+                        let gv = gd[j * c + ch];
+                        for k in 0..4 {
+                            if s.valid >> k & 1 == 1 {
+                                let idx = s.off[k] * c + ch;
+                                if let Some(gf) = gfp.as_deref_mut() {
+                                    gf[idx] += s.w[k] * gv;
+                                }
+                                let f = fd[i * plane + idx] * gv;
+                                dx += s.dwx[k] * f;
+                                dy += s.dwy[k] * f;
+                            }
+                        }
+                    }
+                    gpv[2 * j] = dx;
+                    gpv[2 * j + 1] = dy;
+                }
+            };
+            if needs[0] {
+                gf.par_chunks_mut(plane)
+                    .zip(gp.par_chunks_mut(2 * n))
+                    .enumerate()
+                    .for_each(|(i, (gfp, gpv))| work(i, Some(gfp), gpv));
+            } else {
+                gp.par_chunks_mut(2 * n)
+                    .enumerate()
+                    .for_each(|(i, gpv)| work(i, None, gpv));
+            }
+            vec![
+                needs[0].then(|| Tensor::from_vec(gf, &fshape)),
+                needs[1].then(|| Tensor::from_vec(gp, &pshape)),
+            ]
+        },
+    );
+    (out, MaxFusionInfo { count, best_view })
+}

@@ -1,0 +1,227 @@
+//! ResNet 18/34/50/101 with torchvision structure and parameter names (`backbone.conv1.weight`,
+//! `backbone.layer1.0.bn1.running_mean`, ...), a channel `width` multiplier for tiny configs, frozen early
+//! stages, and every BN in eval mode with frozen affine (reference §5.1).
+
+use crate::config::BackboneConfig;
+use crate::nn::layers::{BatchNorm, Conv, Init};
+use crate::nn::{Ctx, ParamStore};
+use crate::tensor::{Float, SeededRng, Tensor};
+
+#[derive(Clone, Debug)]
+struct Block {
+    convs: Vec<(Conv, BatchNorm)>,
+    down: Option<(Conv, BatchNorm)>,
+}
+
+/// A ResNet feature extractor returning C2..C5.
+#[derive(Clone, Debug)]
+pub struct ResNet {
+    stem: (Conv, BatchNorm),
+    layers: Vec<Vec<Block>>,
+    /// Channels of C2..C5.
+    pub out_channels: [usize; 4],
+}
+
+fn scaled(c: usize, w: f64) -> usize {
+    ((c as f64 * w).round() as usize).max(1)
+}
+
+impl ResNet {
+    /// Registers a ResNet under `prefix` (e.g. "backbone").
+    pub fn new<T: Float>(
+        store: &mut ParamStore<T>,
+        rng: &mut SeededRng,
+        prefix: &str,
+        cfg: &BackboneConfig,
+    ) -> Self {
+        let (bottleneck, blocks) = match cfg.depth {
+            18 => (false, [2, 2, 2, 2]),
+            34 => (false, [3, 4, 6, 3]),
+            50 => (true, [3, 4, 6, 3]),
+            _ => (true, [3, 4, 23, 3]),
+        };
+        let exp = if bottleneck { 4 } else { 1 };
+        let w = cfg.width;
+        let stem_c = scaled(64, w);
+        let frozen = |stage: usize| stage < cfg.frozen_stages; // stage 0 = stem + layer1 when frozen_stages = 1
+        let bn = |store: &mut ParamStore<T>, name: &str, c: usize| {
+            BatchNorm::new(store, name, c, false, true)
+        };
+        let stem = (
+            Conv::new(
+                store,
+                rng,
+                &format!("{prefix}.conv1"),
+                2,
+                3,
+                stem_c,
+                7,
+                2,
+                3,
+                false,
+                Init::KaimingFanOut,
+                !frozen(0),
+            ),
+            bn(store, &format!("{prefix}.bn1"), stem_c),
+        );
+        let mut inplanes = stem_c;
+        let mut layers = Vec::new();
+        let mut out_channels = [0; 4];
+        for (li, &nb) in blocks.iter().enumerate() {
+            let planes = scaled(64 << li, w);
+            let trainable = !frozen(li);
+            let mut layer = Vec::new();
+            for bi in 0..nb {
+                let stride = if bi == 0 && li > 0 { 2 } else { 1 };
+                let p = format!("{prefix}.layer{}.{bi}", li + 1);
+                let mut convs = Vec::new();
+                if bottleneck {
+                    convs.push((
+                        Conv::new(
+                            store,
+                            rng,
+                            &format!("{p}.conv1"),
+                            2,
+                            inplanes,
+                            planes,
+                            1,
+                            1,
+                            0,
+                            false,
+                            Init::KaimingFanOut,
+                            trainable,
+                        ),
+                        bn(store, &format!("{p}.bn1"), planes),
+                    ));
+                    convs.push((
+                        Conv::new(
+                            store,
+                            rng,
+                            &format!("{p}.conv2"),
+                            2,
+                            planes,
+                            planes,
+                            3,
+                            stride,
+                            1,
+                            false,
+                            Init::KaimingFanOut,
+                            trainable,
+                        ),
+                        bn(store, &format!("{p}.bn2"), planes),
+                    ));
+                    convs.push((
+                        Conv::new(
+                            store,
+                            rng,
+                            &format!("{p}.conv3"),
+                            2,
+                            planes,
+                            planes * exp,
+                            1,
+                            1,
+                            0,
+                            false,
+                            Init::KaimingFanOut,
+                            trainable,
+                        ),
+                        bn(store, &format!("{p}.bn3"), planes * exp),
+                    ));
+                } else {
+                    convs.push((
+                        Conv::new(
+                            store,
+                            rng,
+                            &format!("{p}.conv1"),
+                            2,
+                            inplanes,
+                            planes,
+                            3,
+                            stride,
+                            1,
+                            false,
+                            Init::KaimingFanOut,
+                            trainable,
+                        ),
+                        bn(store, &format!("{p}.bn1"), planes),
+                    ));
+                    convs.push((
+                        Conv::new(
+                            store,
+                            rng,
+                            &format!("{p}.conv2"),
+                            2,
+                            planes,
+                            planes,
+                            3,
+                            1,
+                            1,
+                            false,
+                            Init::KaimingFanOut,
+                            trainable,
+                        ),
+                        bn(store, &format!("{p}.bn2"), planes),
+                    ));
+                }
+                let down = (stride != 1 || inplanes != planes * exp).then(|| {
+                    (
+                        Conv::new(
+                            store,
+                            rng,
+                            &format!("{p}.downsample.0"),
+                            2,
+                            inplanes,
+                            planes * exp,
+                            1,
+                            stride,
+                            0,
+                            false,
+                            Init::KaimingFanOut,
+                            trainable,
+                        ),
+                        bn(store, &format!("{p}.downsample.1"), planes * exp),
+                    )
+                });
+                layer.push(Block { convs, down });
+                inplanes = planes * exp;
+            }
+            out_channels[li] = inplanes;
+            layers.push(layer);
+        }
+        Self {
+            stem,
+            layers,
+            out_channels,
+        }
+    }
+
+    /// C2..C5 of a batch of images (N, 3, H, W).
+    pub fn forward<T: Float>(&self, ctx: &Ctx<T>, x: &Tensor<T>) -> Vec<Tensor<T>> {
+        let mut h = self
+            .stem
+            .1
+            .forward(ctx, &self.stem.0.forward(ctx, x))
+            .relu()
+            .max_pool2d(3, 2, 1);
+        let mut outs = Vec::new();
+        for layer in &self.layers {
+            for b in layer {
+                let mut y = h.clone();
+                let last = b.convs.len() - 1;
+                for (i, (c, n)) in b.convs.iter().enumerate() {
+                    y = n.forward(ctx, &c.forward(ctx, &y));
+                    if i < last {
+                        y = y.relu();
+                    }
+                }
+                let id = match &b.down {
+                    Some((c, n)) => n.forward(ctx, &c.forward(ctx, &h)),
+                    None => h.clone(),
+                };
+                h = y.add(&id).relu();
+            }
+            outs.push(h.clone());
+        }
+        outs
+    }
+}

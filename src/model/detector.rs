@@ -1,0 +1,163 @@
+//! The detector: images → ResNet → FPN (P2) → voxel volume (mean or PEOM fusion) → 3D neck → head. Training
+//! mode returns the named losses, eval mode the boxes. Runs in f32 or f64.
+
+use crate::config::Config;
+use crate::data::pipeline::ViewBatch;
+use crate::model::backbone::ResNet;
+use crate::model::fpn::Fpn;
+use crate::model::head::{Detection, Head};
+use crate::model::neck3d::Neck3d;
+use crate::model::volume::{Volume, VolumeOut};
+use crate::nn::{Ctx, ParamStore};
+use crate::tensor::{Float, SeededRng, Tensor};
+
+/// The model's modules (parameters live in a [`ParamStore`]).
+#[derive(Clone, Debug)]
+pub struct Detector {
+    /// Its configuration.
+    pub cfg: Config,
+    backbone: ResNet,
+    fpn: Fpn,
+    /// Volume builder (PEOM parameters).
+    pub volume: Volume,
+    neck: Neck3d,
+    /// Detection head.
+    pub head: Head,
+}
+
+/// What a forward pass returns.
+pub struct Output<T: Float> {
+    /// Named losses (training mode).
+    pub losses: Vec<(String, Tensor<T>)>,
+    /// Detections (eval mode).
+    pub detections: Vec<Detection>,
+    /// Named intermediate tensors (for traces and tests).
+    pub intermediates: Vec<(String, Tensor<T>)>,
+}
+
+impl<T: Float> Output<T> {
+    /// The sum of all losses (Eq. 23 restricted to the terms present).
+    pub fn total_loss(&self) -> Tensor<T> {
+        let mut it = self.losses.iter();
+        let first = it.next().expect("no losses").1.clone();
+        it.fold(first, |a, (_, l)| a.add(l))
+    }
+    /// A loss by name.
+    pub fn loss(&self, name: &str) -> Option<&Tensor<T>> {
+        self.losses.iter().find(|(n, _)| n == name).map(|(_, t)| t)
+    }
+}
+
+impl Detector {
+    /// Builds the modules and registers freshly initialised parameters (seeded).
+    pub fn new<T: Float>(cfg: &Config, seed: u64) -> (Self, ParamStore<T>) {
+        let mut store = ParamStore::new();
+        let mut rng = SeededRng::new(seed);
+        let backbone = ResNet::new(&mut store, &mut rng, "backbone", &cfg.backbone);
+        let fpn = Fpn::new(
+            &mut store,
+            &mut rng,
+            "neck",
+            backbone.out_channels,
+            cfg.fpn.out_channels,
+        );
+        let volume = Volume::new(
+            &mut store,
+            &mut rng,
+            "volume",
+            cfg.fpn.out_channels,
+            &cfg.volume,
+        );
+        let neck = Neck3d::new(
+            &mut store,
+            &mut rng,
+            "neck_3d",
+            cfg.fpn.out_channels,
+            cfg.neck.out_channels,
+        );
+        let head = Head::new(
+            &mut store,
+            &mut rng,
+            "bbox_head",
+            cfg.neck.out_channels,
+            &cfg.head,
+        );
+        (
+            Self {
+                cfg: cfg.clone(),
+                backbone,
+                fpn,
+                volume,
+                neck,
+                head,
+            },
+            store,
+        )
+    }
+
+    /// P2 features cropped to (floor(h/4), floor(w/4)) of the unpadded image (reference §5.2).
+    pub fn features<T: Float>(&self, ctx: &Ctx<T>, batch: &ViewBatch) -> Tensor<T> {
+        let imgs = batch.images.cast::<T>();
+        let c = self.backbone.forward(ctx, &imgs);
+        let p2 = self.fpn.forward_p2(ctx, &c);
+        let (h, w) = batch.image_hw;
+        let (hf, wf) = (h / 4, w / 4);
+        let p2 = if p2.dim(2) > hf {
+            p2.narrow(2, 0, hf)
+        } else {
+            p2
+        };
+        if p2.dim(3) > wf {
+            p2.narrow(3, 0, wf)
+        } else {
+            p2
+        }
+    }
+
+    /// The fused volume.
+    pub fn volume<T: Float>(
+        &self,
+        ctx: &Ctx<T>,
+        feat: &Tensor<T>,
+        batch: &ViewBatch,
+    ) -> VolumeOut<T> {
+        self.volume.forward(ctx, feat, &batch.cameras, batch.origin)
+    }
+
+    /// A forward pass over one scene: losses when `ctx.training`, detections otherwise.
+    pub fn forward<T: Float>(&self, ctx: &Ctx<T>, batch: &ViewBatch) -> Output<T> {
+        let feat = self.features(ctx, batch);
+        let vol = self.volume(ctx, &feat, batch);
+        let x = vol.features.unsqueeze(0);
+        let levels = self.neck.forward(ctx, &x);
+        let outs = self.head.forward(ctx, &levels);
+        let mut intermediates = vec![
+            ("p2".to_string(), feat.clone()),
+            ("volume".to_string(), vol.features.clone()),
+        ];
+        for (i, l) in levels.iter().enumerate() {
+            intermediates.push((format!("neck_3d.out{i}"), l.clone()));
+        }
+        let v0 = self.cfg.volume.voxel_size;
+        if ctx.training {
+            let gt: Vec<([f64; 3], [f64; 3], usize)> = batch
+                .boxes
+                .iter()
+                .map(|b| (b.center, b.size, b.label))
+                .collect();
+            let losses = self.head.loss(&outs, &vol.count, batch.origin, v0, &gt);
+            Output {
+                losses,
+                detections: Vec::new(),
+                intermediates,
+            }
+        } else {
+            let detections = self.head.predict(&outs, &vol.count, batch.origin, v0);
+            Output {
+                losses: Vec::new(),
+                detections,
+                intermediates,
+            }
+        }
+    }
+}

@@ -1,0 +1,80 @@
+//! FPN with mmdet structure and names (`lateral_convs.i.conv`, `fpn_convs.i.conv`; reference §5.2): 1x1
+//! laterals, nearest upsampling to the exact size of the next finer map, 3x3 output convs, xavier init. Only P2
+//! (stride 4) feeds the volume, so only `fpn_convs.0` is evaluated; the other output convs exist for weight
+//! compatibility and receive no gradient (as in the reference).
+
+use crate::nn::layers::{Conv, Init};
+use crate::nn::{Ctx, ParamStore};
+use crate::tensor::{Float, SeededRng, Tensor};
+
+/// The FPN.
+#[derive(Clone, Debug)]
+pub struct Fpn {
+    laterals: Vec<Conv>,
+    outs: Vec<Conv>,
+}
+
+impl Fpn {
+    /// Registers an FPN from `in_channels` (C2..C5) to `out` channels under `prefix`.
+    pub fn new<T: Float>(
+        store: &mut ParamStore<T>,
+        rng: &mut SeededRng,
+        prefix: &str,
+        in_channels: [usize; 4],
+        out: usize,
+    ) -> Self {
+        let laterals = (0..4)
+            .map(|i| {
+                Conv::new(
+                    store,
+                    rng,
+                    &format!("{prefix}.lateral_convs.{i}.conv"),
+                    2,
+                    in_channels[i],
+                    out,
+                    1,
+                    1,
+                    0,
+                    true,
+                    Init::Xavier,
+                    true,
+                )
+            })
+            .collect();
+        let outs = (0..4)
+            .map(|i| {
+                Conv::new(
+                    store,
+                    rng,
+                    &format!("{prefix}.fpn_convs.{i}.conv"),
+                    2,
+                    out,
+                    out,
+                    3,
+                    1,
+                    1,
+                    true,
+                    Init::Xavier,
+                    i == 0,
+                )
+            })
+            .collect();
+        Self { laterals, outs }
+    }
+
+    /// P2 from C2..C5.
+    pub fn forward_p2<T: Float>(&self, ctx: &Ctx<T>, feats: &[Tensor<T>]) -> Tensor<T> {
+        let mut lat: Vec<Tensor<T>> = self
+            .laterals
+            .iter()
+            .zip(feats)
+            .map(|(l, f)| l.forward(ctx, f))
+            .collect();
+        for i in (1..4).rev() {
+            let (h, w) = (lat[i - 1].dim(2), lat[i - 1].dim(3));
+            let up = lat[i].upsample_nearest2d(h, w);
+            lat[i - 1] = lat[i - 1].add(&up);
+        }
+        self.outs[0].forward(ctx, &lat[0])
+    }
+}

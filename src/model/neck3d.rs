@@ -1,0 +1,165 @@
+//! IndoorImVoxelNeck (reference §1): three ResModule down levels (strides 1, 2, 2, channels C, 2C, 4C),
+//! transposed-conv up blocks with skip sums, and a 3x3x3 output block per level; returns [O0, O1, O2], finest
+//! first. Names follow the reference (`down_layer_0.0.conv0.conv.weight`, `up_block_2.0.weight`, ...).
+
+use crate::nn::layers::{BatchNorm, Conv, ConvT3, Init};
+use crate::nn::{Ctx, ParamStore};
+use crate::tensor::{Float, SeededRng, Tensor};
+
+#[derive(Clone, Debug)]
+struct ResModule {
+    conv0: (Conv, BatchNorm),
+    conv1: (Conv, BatchNorm),
+    down: Option<(Conv, BatchNorm)>,
+}
+
+#[derive(Clone, Debug)]
+struct UpBlock {
+    convt: ConvT3,
+    bn0: BatchNorm,
+    conv: Conv,
+    bn1: BatchNorm,
+}
+
+/// The 3D neck.
+#[derive(Clone, Debug)]
+pub struct Neck3d {
+    down: Vec<ResModule>,
+    up: Vec<UpBlock>,            // up[i] maps level i+1 -> level i
+    out: Vec<(Conv, BatchNorm)>, // out[i] at level i
+}
+
+impl Neck3d {
+    /// Registers the neck for `cin` input channels and `cout` output channels under `prefix`.
+    pub fn new<T: Float>(
+        store: &mut ParamStore<T>,
+        rng: &mut SeededRng,
+        prefix: &str,
+        cin: usize,
+        cout: usize,
+    ) -> Self {
+        let chans = [cin, cin * 2, cin * 4];
+        let mut down = Vec::new();
+        let mut prev = cin;
+        for (i, &c) in chans.iter().enumerate() {
+            let s = if i == 0 { 1 } else { 2 };
+            let p = format!("{prefix}.down_layer_{i}.0");
+            let cm = |store: &mut ParamStore<T>,
+                      rng: &mut SeededRng,
+                      n: &str,
+                      a: usize,
+                      b: usize,
+                      k: usize,
+                      st: usize,
+                      pad: usize| {
+                (
+                    Conv::new(
+                        store,
+                        rng,
+                        &format!("{p}.{n}.conv"),
+                        3,
+                        a,
+                        b,
+                        k,
+                        st,
+                        pad,
+                        false,
+                        Init::KaimingFanOut,
+                        true,
+                    ),
+                    BatchNorm::new(store, &format!("{p}.{n}.bn"), b, true, false),
+                )
+            };
+            let conv0 = cm(store, rng, "conv0", prev, c, 3, s, 1);
+            let conv1 = cm(store, rng, "conv1", c, c, 3, 1, 1);
+            let down_p = (s != 1).then(|| cm(store, rng, "downsample", prev, c, 1, s, 0));
+            down.push(ResModule {
+                conv0,
+                conv1,
+                down: down_p,
+            });
+            prev = c;
+        }
+        let mut up = Vec::new();
+        for i in 0..2 {
+            let (a, b) = (chans[i + 1], chans[i]);
+            let p = format!("{prefix}.up_block_{}", i + 1);
+            up.push(UpBlock {
+                convt: ConvT3::new(store, rng, &format!("{p}.0"), a, b, 2, 2),
+                bn0: BatchNorm::new(store, &format!("{p}.1"), b, true, false),
+                conv: Conv::new(
+                    store,
+                    rng,
+                    &format!("{p}.3"),
+                    3,
+                    b,
+                    b,
+                    3,
+                    1,
+                    1,
+                    false,
+                    Init::Default,
+                    true,
+                ),
+                bn1: BatchNorm::new(store, &format!("{p}.4"), b, true, false),
+            });
+        }
+        let out = (0..3)
+            .map(|i| {
+                let p = format!("{prefix}.out_block_{i}");
+                (
+                    Conv::new(
+                        store,
+                        rng,
+                        &format!("{p}.0"),
+                        3,
+                        chans[i],
+                        cout,
+                        3,
+                        1,
+                        1,
+                        false,
+                        Init::Default,
+                        true,
+                    ),
+                    BatchNorm::new(store, &format!("{p}.1"), cout, true, false),
+                )
+            })
+            .collect();
+        Self { down, up, out }
+    }
+
+    /// [O0, O1, O2] from the volume x (1, C, X, Y, Z).
+    pub fn forward<T: Float>(&self, ctx: &Ctx<T>, x: &Tensor<T>) -> Vec<Tensor<T>> {
+        let mut d = Vec::new();
+        let mut h = x.clone();
+        for m in &self.down {
+            let y = m.conv0.1.forward(ctx, &m.conv0.0.forward(ctx, &h)).relu();
+            let y = m.conv1.1.forward(ctx, &m.conv1.0.forward(ctx, &y));
+            let id = match &m.down {
+                Some((c, b)) => b.forward(ctx, &c.forward(ctx, &h)),
+                None => h.clone(),
+            };
+            h = y.add(&id).relu();
+            d.push(h.clone());
+        }
+        let outb = |i: usize, t: &Tensor<T>| {
+            self.out[i]
+                .1
+                .forward(ctx, &self.out[i].0.forward(ctx, t))
+                .relu()
+        };
+        let o2 = outb(2, &d[2]);
+        let mut t = d[2].clone();
+        let mut outs = vec![o2];
+        for i in (0..2).rev() {
+            let u = &self.up[i];
+            let y = u.bn0.forward(ctx, &u.convt.forward(ctx, &t)).relu();
+            let y = u.bn1.forward(ctx, &u.conv.forward(ctx, &y)).relu();
+            t = d[i].add(&y);
+            outs.push(outb(i, &t));
+        }
+        outs.reverse();
+        outs
+    }
+}

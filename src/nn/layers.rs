@@ -1,0 +1,259 @@
+//! Layers as (name prefix, hyper-parameters): they register their tensors in a [`ParamStore`] and read them
+//! back in `forward`.
+
+use super::{Ctx, ParamStore, init};
+use crate::tensor::{Float, SeededRng, Tensor};
+
+/// How a conv's weight is initialised.
+#[derive(Clone, Copy, Debug)]
+pub enum Init {
+    /// mmcv ConvModule: kaiming normal, fan_out, ReLU gain; bias 0.
+    KaimingFanOut,
+    /// PyTorch default: kaiming_uniform(a = √5); bias U(±1/√fan_in).
+    Default,
+    /// xavier_uniform; bias 0.
+    Xavier,
+    /// N(0, std²); bias given.
+    Normal(f64, f64),
+    /// All zeros (weight and bias).
+    Zeros,
+}
+
+fn init_weight<T: Float>(init: Init, shape: &[usize], rng: &mut SeededRng) -> Tensor<T> {
+    match init {
+        Init::KaimingFanOut => init::kaiming_normal_fan_out(shape, rng),
+        Init::Default => init::kaiming_uniform_default(shape, rng),
+        Init::Xavier => init::xavier_uniform(shape, rng),
+        Init::Normal(s, _) => init::normal(shape, s, rng),
+        Init::Zeros => Tensor::zeros(shape),
+    }
+}
+
+fn init_bias<T: Float>(init: Init, n: usize, fan_in: usize, rng: &mut SeededRng) -> Tensor<T> {
+    match init {
+        Init::Default => init::default_bias(n, fan_in, rng),
+        Init::Normal(_, b) => Tensor::full(&[n], T::from_f64(b)),
+        _ => Tensor::zeros(&[n]),
+    }
+}
+
+/// A 2D or 3D convolution `name.weight` (+ `name.bias`).
+#[derive(Clone, Debug)]
+pub struct Conv {
+    /// Name prefix.
+    pub name: String,
+    /// Spatial rank (2 or 3).
+    pub rank: usize,
+    /// Stride (per axis, same for all).
+    pub stride: usize,
+    /// Padding.
+    pub pad: usize,
+    /// Has a bias.
+    pub bias: bool,
+}
+
+impl Conv {
+    /// Registers a conv of `cin -> cout` with kernel `k`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new<T: Float>(
+        store: &mut ParamStore<T>,
+        rng: &mut SeededRng,
+        name: &str,
+        rank: usize,
+        cin: usize,
+        cout: usize,
+        k: usize,
+        stride: usize,
+        pad: usize,
+        bias: bool,
+        init: Init,
+        trainable: bool,
+    ) -> Self {
+        let mut shape = vec![cout, cin];
+        shape.extend(std::iter::repeat_n(k, rank));
+        store.param(
+            &format!("{name}.weight"),
+            init_weight(init, &shape, rng),
+            trainable,
+        );
+        if bias {
+            let fi = cin * k.pow(rank as u32);
+            store.param(
+                &format!("{name}.bias"),
+                init_bias(init, cout, fi, rng),
+                trainable,
+            );
+        }
+        Self {
+            name: name.to_string(),
+            rank,
+            stride,
+            pad,
+            bias,
+        }
+    }
+    /// Applies the conv.
+    pub fn forward<T: Float>(&self, ctx: &Ctx<T>, x: &Tensor<T>) -> Tensor<T> {
+        let w = ctx.p(&format!("{}.weight", self.name));
+        let b = self.bias.then(|| ctx.p(&format!("{}.bias", self.name)));
+        if self.rank == 2 {
+            x.conv2d(&w, b.as_ref(), [self.stride; 2], [self.pad; 2])
+        } else {
+            x.conv3d(&w, b.as_ref(), [self.stride; 3], [self.pad; 3])
+        }
+    }
+}
+
+/// A transposed 3D convolution `name.weight` (Cin, Cout, k, k, k), no bias.
+#[derive(Clone, Debug)]
+pub struct ConvT3 {
+    /// Name prefix.
+    pub name: String,
+    /// Stride.
+    pub stride: usize,
+}
+
+impl ConvT3 {
+    /// Registers a transposed conv with PyTorch's default init (fan_in computed from dim 1, as PyTorch does).
+    pub fn new<T: Float>(
+        store: &mut ParamStore<T>,
+        rng: &mut SeededRng,
+        name: &str,
+        cin: usize,
+        cout: usize,
+        k: usize,
+        stride: usize,
+    ) -> Self {
+        // PyTorch computes fan_in of a ConvTranspose weight (cin, cout, k...) from dim 1: cout·k³
+        let b = 1.0 / ((cout * k * k * k) as f64).sqrt();
+        store.param(
+            &format!("{name}.weight"),
+            Tensor::rand_uniform(&[cin, cout, k, k, k], -b, b, rng),
+            true,
+        );
+        Self {
+            name: name.to_string(),
+            stride,
+        }
+    }
+    /// Applies it.
+    pub fn forward<T: Float>(&self, ctx: &Ctx<T>, x: &Tensor<T>) -> Tensor<T> {
+        x.conv_transpose3d(
+            &ctx.p(&format!("{}.weight", self.name)),
+            None,
+            [self.stride; 3],
+            [0; 3],
+            [0; 3],
+        )
+    }
+}
+
+/// Batch norm `name.{weight,bias,running_mean,running_var,num_batches_tracked}`.
+#[derive(Clone, Debug)]
+pub struct BatchNorm {
+    /// Name prefix.
+    pub name: String,
+    /// Always eval mode (running statistics), as the frozen backbone's BN.
+    pub eval_only: bool,
+}
+
+/// BN epsilon (PyTorch default).
+pub const BN_EPS: f64 = 1e-5;
+/// BN momentum (PyTorch default).
+pub const BN_MOMENTUM: f64 = 0.1;
+
+impl BatchNorm {
+    /// Registers a BN over `c` channels (weight 1, bias 0, running stats 0 / 1).
+    pub fn new<T: Float>(
+        store: &mut ParamStore<T>,
+        name: &str,
+        c: usize,
+        affine_trainable: bool,
+        eval_only: bool,
+    ) -> Self {
+        store.param(
+            &format!("{name}.weight"),
+            Tensor::ones(&[c]),
+            affine_trainable,
+        );
+        store.param(
+            &format!("{name}.bias"),
+            Tensor::zeros(&[c]),
+            affine_trainable,
+        );
+        store.buffer(&format!("{name}.running_mean"), Tensor::zeros(&[c]));
+        store.buffer(&format!("{name}.running_var"), Tensor::ones(&[c]));
+        store.buffer(&format!("{name}.num_batches_tracked"), Tensor::zeros(&[]));
+        Self {
+            name: name.to_string(),
+            eval_only,
+        }
+    }
+    /// Applies it: batch statistics (and a running-stat update) in training unless `eval_only`.
+    pub fn forward<T: Float>(&self, ctx: &Ctx<T>, x: &Tensor<T>) -> Tensor<T> {
+        let n = |s: &str| format!("{}.{s}", self.name);
+        let (g, b) = (ctx.p(&n("weight")), ctx.p(&n("bias")));
+        let rm = ctx.p(&n("running_mean")).to_f64_vec();
+        let rv = ctx.p(&n("running_var")).to_f64_vec();
+        if ctx.training && !self.eval_only {
+            let (y, st) = x.batch_norm_train(&g, &b, BN_EPS);
+            let (mut m2, mut v2) = (rm, rv);
+            st.update_running(&mut m2, &mut v2, BN_MOMENTUM);
+            let c = m2.len();
+            let nb = ctx.p(&n("num_batches_tracked")).item().as_f64() + 1.0;
+            let mut up = ctx.buffer_updates.borrow_mut();
+            up.push((n("running_mean"), Tensor::from_f64s(&m2, &[c])));
+            up.push((n("running_var"), Tensor::from_f64s(&v2, &[c])));
+            up.push((n("num_batches_tracked"), Tensor::from_f64s(&[nb], &[])));
+            y
+        } else {
+            x.batch_norm_eval(&g, &b, &rm, &rv, BN_EPS)
+        }
+    }
+}
+
+/// A linear layer `name.weight` (out, in) + `name.bias`.
+#[derive(Clone, Debug)]
+pub struct Linear {
+    /// Name prefix.
+    pub name: String,
+    /// Has a bias.
+    pub bias: bool,
+}
+
+impl Linear {
+    /// Registers a linear layer.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new<T: Float>(
+        store: &mut ParamStore<T>,
+        rng: &mut SeededRng,
+        name: &str,
+        nin: usize,
+        nout: usize,
+        bias: bool,
+        init: Init,
+        trainable: bool,
+    ) -> Self {
+        store.param(
+            &format!("{name}.weight"),
+            init_weight(init, &[nout, nin], rng),
+            trainable,
+        );
+        if bias {
+            store.param(
+                &format!("{name}.bias"),
+                init_bias(init, nout, nin, rng),
+                trainable,
+            );
+        }
+        Self {
+            name: name.to_string(),
+            bias,
+        }
+    }
+    /// Applies it over the last axis.
+    pub fn forward<T: Float>(&self, ctx: &Ctx<T>, x: &Tensor<T>) -> Tensor<T> {
+        let b = self.bias.then(|| ctx.p(&format!("{}.bias", self.name)));
+        x.linear(&ctx.p(&format!("{}.weight", self.name)), b.as_ref())
+    }
+}

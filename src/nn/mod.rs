@@ -1,0 +1,190 @@
+//! Neural-network building blocks: a parameter store with dotted PyTorch-style names, initialisers, and layers
+//! (conv, linear, batch norm) that read their tensors from the store.
+
+pub mod init;
+pub mod layers;
+
+use std::cell::RefCell;
+use std::collections::HashMap;
+
+use crate::error::{Error, Result};
+use crate::tensor::{Float, Tensor};
+
+/// What an entry of the store is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kind {
+    /// A learnable parameter (it may still be frozen).
+    Param,
+    /// A buffer (BN running statistics).
+    Buffer,
+}
+
+/// One named tensor.
+#[derive(Clone, Debug)]
+pub struct Entry<T: Float> {
+    /// Dotted name, e.g. `backbone.layer1.0.conv1.weight`.
+    pub name: String,
+    /// The value; a gradient-recording leaf when trainable.
+    pub value: Tensor<T>,
+    /// Parameter or buffer.
+    pub kind: Kind,
+    /// Whether it receives gradients.
+    pub trainable: bool,
+}
+
+/// Parameters and buffers by dotted name, in registration order.
+#[derive(Clone, Debug, Default)]
+pub struct ParamStore<T: Float> {
+    entries: Vec<Entry<T>>,
+    index: HashMap<String, usize>,
+}
+
+impl<T: Float> ParamStore<T> {
+    /// An empty store.
+    pub fn new() -> Self {
+        Self {
+            entries: Vec::new(),
+            index: HashMap::new(),
+        }
+    }
+
+    fn insert(&mut self, name: &str, value: Tensor<T>, kind: Kind, trainable: bool) {
+        assert!(
+            !self.index.contains_key(name),
+            "parameter {name} registered twice"
+        );
+        let value = if trainable {
+            value.detach().with_grad()
+        } else {
+            value.detach()
+        };
+        self.index.insert(name.to_string(), self.entries.len());
+        self.entries.push(Entry {
+            name: name.to_string(),
+            value,
+            kind,
+            trainable,
+        });
+    }
+
+    /// Registers a parameter.
+    pub fn param(&mut self, name: &str, value: Tensor<T>, trainable: bool) {
+        self.insert(name, value, Kind::Param, trainable);
+    }
+
+    /// Registers a buffer (never trainable).
+    pub fn buffer(&mut self, name: &str, value: Tensor<T>) {
+        self.insert(name, value, Kind::Buffer, false);
+    }
+
+    /// The tensor of `name`; panics if it is not registered (a programming error).
+    pub fn get(&self, name: &str) -> Tensor<T> {
+        match self.index.get(name) {
+            Some(&i) => self.entries[i].value.clone(),
+            None => panic!("no parameter named {name}"),
+        }
+    }
+
+    /// True when `name` is registered.
+    pub fn contains(&self, name: &str) -> bool {
+        self.index.contains_key(name)
+    }
+
+    /// Replaces the value of `name` (same shape), keeping its trainable flag.
+    pub fn set(&mut self, name: &str, value: Tensor<T>) -> Result<()> {
+        let i = *self
+            .index
+            .get(name)
+            .ok_or_else(|| Error::msg(format!("unknown parameter {name}")))?;
+        let e = &mut self.entries[i];
+        if e.value.shape() != value.shape() {
+            return Err(Error::msg(format!(
+                "{name}: shape {:?} does not match {:?}",
+                value.shape(),
+                e.value.shape()
+            )));
+        }
+        e.value = if e.trainable {
+            value.detach().with_grad()
+        } else {
+            value.detach()
+        };
+        Ok(())
+    }
+
+    /// Freezes or unfreezes every parameter whose name starts with `prefix`.
+    pub fn set_trainable(&mut self, prefix: &str, trainable: bool) {
+        for e in self
+            .entries
+            .iter_mut()
+            .filter(|e| e.kind == Kind::Param && e.name.starts_with(prefix))
+        {
+            e.trainable = trainable;
+            e.value = if trainable {
+                e.value.detach().with_grad()
+            } else {
+                e.value.detach()
+            };
+        }
+    }
+
+    /// All entries in registration order.
+    pub fn entries(&self) -> &[Entry<T>] {
+        &self.entries
+    }
+
+    /// Clears every gradient.
+    pub fn zero_grad(&self) {
+        for e in &self.entries {
+            e.value.zero_grad();
+        }
+    }
+
+    /// Total number of parameter elements (trainable, all).
+    pub fn count(&self) -> (usize, usize) {
+        let p = self.entries.iter().filter(|e| e.kind == Kind::Param);
+        let all: usize = p.clone().map(|e| e.value.numel()).sum();
+        let tr: usize = p.filter(|e| e.trainable).map(|e| e.value.numel()).sum();
+        (tr, all)
+    }
+
+    /// The same store with every value converted to another element type.
+    pub fn cast<U: Float>(&self) -> ParamStore<U> {
+        let mut out = ParamStore::new();
+        for e in &self.entries {
+            out.insert(&e.name, e.value.cast::<U>(), e.kind, e.trainable);
+        }
+        out
+    }
+}
+
+/// Forward-pass context: the store, train/eval mode, and the BN running-stat updates produced in training.
+pub struct Ctx<'a, T: Float> {
+    /// The parameters.
+    pub store: &'a ParamStore<T>,
+    /// Training mode (batch statistics in non-frozen BN).
+    pub training: bool,
+    /// (name, new value) of buffers to write back after the step.
+    pub buffer_updates: RefCell<Vec<(String, Tensor<T>)>>,
+}
+
+impl<'a, T: Float> Ctx<'a, T> {
+    /// A context over `store`.
+    pub fn new(store: &'a ParamStore<T>, training: bool) -> Self {
+        Self {
+            store,
+            training,
+            buffer_updates: RefCell::new(Vec::new()),
+        }
+    }
+    /// Parameter by name.
+    pub fn p(&self, name: &str) -> Tensor<T> {
+        self.store.get(name)
+    }
+    /// Writes the collected buffer updates into `store`.
+    pub fn apply_buffer_updates(self, store: &mut ParamStore<T>) {
+        for (n, v) in self.buffer_updates.into_inner() {
+            store.set(&n, v).expect("buffer update");
+        }
+    }
+}
