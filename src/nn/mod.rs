@@ -112,6 +112,20 @@ impl<T: Float> ParamStore<T> {
         Ok(())
     }
 
+    /// Stores `value` as it is, keeping its graph history (gradient checks substitute their leaves this way).
+    pub fn set_tracked(&mut self, name: &str, value: Tensor<T>) {
+        let i = *self
+            .index
+            .get(name)
+            .unwrap_or_else(|| panic!("unknown parameter {name}"));
+        assert_eq!(
+            self.entries[i].value.shape(),
+            value.shape(),
+            "{name}: shape mismatch"
+        );
+        self.entries[i].value = value;
+    }
+
     /// Freezes or unfreezes every parameter whose name starts with `prefix`.
     pub fn set_trainable(&mut self, prefix: &str, trainable: bool) {
         for e in self
