@@ -1,6 +1,7 @@
 //! PEOM (paper §3.2) against independent computations: with zero offsets it is plain bilinear projection with
 //! max fusion plus the position encoding of the grid point; with a known offset the selected position is the
 //! offset pixel lifted back to 3D at the view's depth.
+#![allow(clippy::needless_range_loop)]
 
 use go_n3rdet::config::{Fusion, VolumeConfig};
 use go_n3rdet::geometry::Camera;
