@@ -136,7 +136,7 @@ fn focal_and_iou_losses_match_their_formulas() {
         .iter()
         .zip(&t)
         .map(|(&x, &t)| {
-            let q = 1.0 / (1.0 + (-x as f64).exp());
+            let q = 1.0 / (1.0 + (-x).exp());
             if t == 1.0 {
                 -a * (1.0 - q).powf(g) * q.ln()
             } else {
