@@ -129,7 +129,7 @@ fn assignment_small_box_wins_overlaps_and_outside_boxes_get_nothing() {
 
 #[test]
 fn focal_and_iou_losses_match_their_formulas() {
-    let x = [-3.0, -0.5, 0.0, 1.2, 4.0];
+    let x: [f64; 5] = [-3.0, -0.5, 0.0, 1.2, 4.0];
     let t = [0.0, 1.0, 0.0, 1.0, 0.0];
     let (g, a) = (2.0, 0.25);
     let want: f64 = x
