@@ -40,6 +40,11 @@ impl From<LayoutArg> for Layout {
 enum Cmd {
     /// Print the thread count, the detected SIMD level and the build profile.
     Info,
+    /// Print a preset's TOML (to copy and edit), or validate a config file and print it normalised.
+    Config {
+        /// Preset name (tiny, imvoxelnet-r50) or a TOML file.
+        preset: String,
+    },
     /// Generate synthetic furnished rooms with posed RGB-D views in the ScanNet or ARKitScenes layout.
     Synth {
         /// Output directory.
@@ -109,6 +114,10 @@ fn run(cli: Cli) -> Result<()> {
             println!("simd: {}", go_n3rdet::sysinfo::simd_level());
             println!("profile: {}", go_n3rdet::sysinfo::build_profile());
         }
+        Cmd::Config { preset } => match go_n3rdet::config::Config::preset_text(&preset) {
+            Some(text) => print!("{text}"),
+            None => print!("{}", go_n3rdet::config::Config::load(&preset)?.to_toml()),
+        },
         Cmd::Synth {
             out,
             scenes,

@@ -95,6 +95,16 @@ impl Detector {
         )
     }
 
+    /// Loads ImageNet backbone weights from a safetensors file with torchvision names (`conv1.weight`,
+    /// `layer1.0.bn1.running_mean`, ...; `fc.*` is ignored). Missing, unexpected and mis-shaped tensors are
+    /// reported together.
+    pub fn load_backbone_weights<T: Float>(
+        store: &mut ParamStore<T>,
+        path: &std::path::Path,
+    ) -> crate::error::Result<usize> {
+        crate::nn::weights::load_prefixed(store, path, "backbone.", &["fc."])
+    }
+
     /// P2 features cropped to (floor(h/4), floor(w/4)) of the unpadded image (reference §5.2).
     pub fn features<T: Float>(&self, ctx: &Ctx<T>, batch: &ViewBatch) -> Tensor<T> {
         let imgs = batch.images.cast::<T>();

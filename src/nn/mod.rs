@@ -3,6 +3,7 @@
 
 pub mod init;
 pub mod layers;
+pub mod weights;
 
 use std::cell::RefCell;
 use std::collections::HashMap;

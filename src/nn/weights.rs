@@ -1,0 +1,222 @@
+//! Named tensors in safetensors files: reading (f32, f64, f16, bf16) and atomic writing, and loading a file
+//! into a [`ParamStore`] under a prefix with a clear report of missing, unexpected and mis-shaped tensors.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use safetensors::{Dtype, SafeTensors};
+
+use super::ParamStore;
+use crate::error::{Error, Result};
+use crate::tensor::{Float, Tensor};
+
+/// A named tensor read from a file (values widened to f64).
+#[derive(Clone, Debug)]
+pub struct NamedArray {
+    /// Name.
+    pub name: String,
+    /// Shape.
+    pub shape: Vec<usize>,
+    /// Values.
+    pub data: Vec<f64>,
+}
+
+fn f16_to_f64(b: u16) -> f64 {
+    let s = if b >> 15 == 1 { -1.0 } else { 1.0 };
+    let e = ((b >> 10) & 0x1f) as i32;
+    let m = (b & 0x3ff) as f64;
+    match e {
+        0 => s * m * 2f64.powi(-24),
+        31 => {
+            if m == 0.0 {
+                s * f64::INFINITY
+            } else {
+                f64::NAN
+            }
+        }
+        _ => s * (1.0 + m / 1024.0) * 2f64.powi(e - 15),
+    }
+}
+
+/// Reads every tensor of a safetensors file.
+pub fn read_safetensors(path: &Path) -> Result<(Vec<NamedArray>, HashMap<String, String>)> {
+    let bytes = std::fs::read(path).map_err(|e| Error::at(path, format!("cannot read: {e}")))?;
+    let st = SafeTensors::deserialize(&bytes)
+        .map_err(|e| Error::at(path, format!("not a valid safetensors file: {e}")))?;
+    let (_, meta) = SafeTensors::read_metadata(&bytes)
+        .map_err(|e| Error::at(path, format!("not a valid safetensors file: {e}")))?;
+    let metadata = meta.metadata().clone().unwrap_or_default();
+    let mut out = Vec::new();
+    let mut names: Vec<String> = st.names().into_iter().map(String::from).collect();
+    names.sort();
+    for name in names {
+        let t = st
+            .tensor(&name)
+            .map_err(|e| Error::at(path, format!("{name}: {e}")))?;
+        let d = t.data();
+        let data: Vec<f64> = match t.dtype() {
+            Dtype::F32 => d
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64)
+                .collect(),
+            Dtype::F64 => d
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+                .collect(),
+            Dtype::BF16 => d
+                .chunks_exact(2)
+                .map(|c| f32::from_bits((u16::from_le_bytes([c[0], c[1]]) as u32) << 16) as f64)
+                .collect(),
+            Dtype::F16 => d
+                .chunks_exact(2)
+                .map(|c| f16_to_f64(u16::from_le_bytes([c[0], c[1]])))
+                .collect(),
+            Dtype::I64 => d
+                .chunks_exact(8)
+                .map(|c| i64::from_le_bytes(c.try_into().unwrap()) as f64)
+                .collect(),
+            other => {
+                return Err(Error::at(
+                    path,
+                    format!(
+                        "{name}: unsupported dtype {other:?} (expected f32, f64, f16, bf16 or i64)"
+                    ),
+                ));
+            }
+        };
+        out.push(NamedArray {
+            name,
+            shape: t.shape().to_vec(),
+            data,
+        });
+    }
+    Ok((out, metadata))
+}
+
+/// Element type written to a file.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FileDtype {
+    /// 32-bit float.
+    F32,
+    /// 64-bit float.
+    F64,
+}
+
+/// Serialises named tensors to safetensors bytes (in name order), with string metadata.
+pub fn encode_safetensors(
+    tensors: &[NamedArray],
+    dtype: FileDtype,
+    metadata: &HashMap<String, String>,
+) -> Result<Vec<u8>> {
+    let bufs: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
+        .iter()
+        .map(|t| {
+            let b: Vec<u8> = match dtype {
+                FileDtype::F32 => t
+                    .data
+                    .iter()
+                    .flat_map(|&v| (v as f32).to_le_bytes())
+                    .collect(),
+                FileDtype::F64 => t.data.iter().flat_map(|&v| v.to_le_bytes()).collect(),
+            };
+            (t.name.clone(), t.shape.clone(), b)
+        })
+        .collect();
+    let dt = match dtype {
+        FileDtype::F32 => Dtype::F32,
+        FileDtype::F64 => Dtype::F64,
+    };
+    let views: Vec<(String, safetensors::tensor::TensorView)> = bufs
+        .iter()
+        .map(|(n, s, b)| {
+            (
+                n.clone(),
+                safetensors::tensor::TensorView::new(dt, s.clone(), b).expect("tensor view"),
+            )
+        })
+        .collect();
+    safetensors::serialize(views, Some(metadata.clone()))
+        .map_err(|e| Error::msg(format!("cannot serialise tensors: {e}")))
+}
+
+/// Loads tensors named without `prefix` (e.g. torchvision names for `prefix = "backbone."`) into every store
+/// entry under that prefix. Names matching `ignore` prefixes (e.g. `fc.`) are skipped. Missing, unexpected and
+/// mis-shaped tensors are all reported in one error naming the file.
+pub fn load_prefixed<T: Float>(
+    store: &mut ParamStore<T>,
+    path: &Path,
+    prefix: &str,
+    ignore: &[&str],
+) -> Result<usize> {
+    let (arrays, _) = read_safetensors(path)?;
+    let expected: Vec<(String, Vec<usize>)> = store
+        .entries()
+        .iter()
+        .filter(|e| e.name.starts_with(prefix))
+        .map(|e| (e.name[prefix.len()..].to_string(), e.value.shape().to_vec()))
+        .collect();
+    let exp_map: HashMap<&str, &Vec<usize>> =
+        expected.iter().map(|(n, s)| (n.as_str(), s)).collect();
+    let file_map: HashMap<&str, &NamedArray> =
+        arrays.iter().map(|a| (a.name.as_str(), a)).collect();
+    let mut missing: Vec<&str> = expected
+        .iter()
+        .map(|(n, _)| n.as_str())
+        .filter(|n| !file_map.contains_key(n))
+        .collect();
+    let mut unexpected: Vec<&str> = arrays
+        .iter()
+        .map(|a| a.name.as_str())
+        .filter(|n| !exp_map.contains_key(n) && !ignore.iter().any(|i| n.starts_with(i)))
+        .collect();
+    let mut misshaped: Vec<String> = Vec::new();
+    for a in &arrays {
+        if let Some(s) = exp_map.get(a.name.as_str()) {
+            // 0-d buffers may be stored as shape [] or [1]
+            let same = **s == a.shape || (s.is_empty() && a.shape.iter().product::<usize>() == 1);
+            if !same {
+                misshaped.push(format!("{} (file {:?}, model {:?})", a.name, a.shape, s));
+            }
+        }
+    }
+    // num_batches_tracked is optional in files
+    missing.retain(|n| !n.ends_with("num_batches_tracked"));
+    missing.sort_unstable();
+    unexpected.sort_unstable();
+    if !missing.is_empty() || !unexpected.is_empty() || !misshaped.is_empty() {
+        let mut msg = String::from("weights do not match the model:");
+        if !missing.is_empty() {
+            msg.push_str(&format!(
+                "\n  missing ({}): {}",
+                missing.len(),
+                missing.join(", ")
+            ));
+        }
+        if !unexpected.is_empty() {
+            msg.push_str(&format!(
+                "\n  unexpected ({}): {}",
+                unexpected.len(),
+                unexpected.join(", ")
+            ));
+        }
+        if !misshaped.is_empty() {
+            msg.push_str(&format!(
+                "\n  mis-shaped ({}): {}",
+                misshaped.len(),
+                misshaped.join(", ")
+            ));
+        }
+        return Err(Error::at(path, msg));
+    }
+    let mut n = 0;
+    for (name, shape) in &expected {
+        if let Some(a) = file_map.get(name.as_str()) {
+            store.set(
+                &format!("{prefix}{name}"),
+                Tensor::from_f64s(&a.data, shape),
+            )?;
+            n += 1;
+        }
+    }
+    Ok(n)
+}
