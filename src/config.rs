@@ -9,6 +9,7 @@ use crate::error::{Error, Result};
 /// The presets: (name, TOML text).
 pub const PRESETS: &[(&str, &str)] = &[
     ("tiny", include_str!("presets/tiny.toml")),
+    ("small", include_str!("presets/small.toml")),
     (
         "imvoxelnet-r50",
         include_str!("presets/imvoxelnet-r50.toml"),
