@@ -105,6 +105,11 @@ impl ConvGeom {
     pub fn p_out(&self) -> usize {
         self.outs.iter().product()
     }
+    /// 1x1x1, stride 1, no padding: the input already is the (cin × p) column matrix, so GEMMs run on it
+    /// directly without im2col.
+    fn pointwise(&self) -> bool {
+        self.k == [1, 1, 1] && self.stride == [1, 1, 1] && self.pad == [0, 0, 0]
+    }
     /// Columns per im2col tile for element type T.
     pub fn tile_cols<T>(&self) -> usize {
         let per_col = self.kdim() * std::mem::size_of::<T>();
@@ -324,12 +329,36 @@ pub fn conv_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom
     let mut y = vec![T::zero(); g.n * g.cout * p];
     let par = gemm_par();
     let tile = g.tile_cols::<T>();
-    let mut colt = vec![T::zero(); kd * tile];
-    let mut yt = vec![T::zero(); g.cout * tile];
+    let mut colt = if g.pointwise() {
+        Vec::new()
+    } else {
+        vec![T::zero(); kd * tile]
+    };
+    let mut yt = if g.pointwise() {
+        Vec::new()
+    } else {
+        vec![T::zero(); g.cout * tile]
+    };
     let wt = rm(w, g.cout, kd, kd).transpose();
     for b in 0..g.n {
         let xb = &x[b * g.cin * pin..(b + 1) * g.cin * pin];
         let yb = &mut y[b * g.cout * p..(b + 1) * g.cout * p];
+        if g.pointwise() {
+            matmul(
+                rm_mut(yb, g.cout, p, p),
+                Accum::Replace,
+                rm(w, g.cout, kd, kd),
+                rm(xb, kd, p, p),
+                T::one(),
+                par,
+            );
+            if let Some(bias) = bias {
+                yb.par_chunks_mut(p)
+                    .zip(bias.par_iter())
+                    .for_each(|(r, &bv)| r.iter_mut().for_each(|v| *v += bv));
+            }
+            continue;
+        }
         for p0 in (0..p).step_by(tile) {
             let cols = tile.min(p - p0);
             im2col_t(xb, g, p0, cols, &mut colt);
@@ -362,12 +391,31 @@ pub fn conv_backward_data<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Vec<T> {
     let mut dx = vec![T::zero(); g.n * g.cin * pin];
     let par = gemm_par();
     let tile = g.tile_cols::<T>();
-    let mut dcolt = vec![T::zero(); kd * tile];
-    let mut dyt = vec![T::zero(); g.cout * tile];
+    let mut dcolt = if g.pointwise() {
+        Vec::new()
+    } else {
+        vec![T::zero(); kd * tile]
+    };
+    let mut dyt = if g.pointwise() {
+        Vec::new()
+    } else {
+        vec![T::zero(); g.cout * tile]
+    };
     let wm = rm(w, g.cout, kd, kd);
     for b in 0..g.n {
         let dyb = &dy[b * g.cout * p..(b + 1) * g.cout * p];
         let dxb = &mut dx[b * g.cin * pin..(b + 1) * g.cin * pin];
+        if g.pointwise() {
+            matmul(
+                rm_mut(dxb, kd, p, p),
+                Accum::Replace,
+                wm.transpose(),
+                rm(dyb, g.cout, p, p),
+                T::one(),
+                par,
+            );
+            continue;
+        }
         for p0 in (0..p).step_by(tile) {
             let cols = tile.min(p - p0);
             transpose_block(dyb, g.cout, p, p0, cols, &mut dyt);
@@ -391,10 +439,25 @@ pub fn conv_backward_weight<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Vec<T>
     let mut dw = vec![T::zero(); g.cout * kd];
     let par = gemm_par();
     let tile = g.tile_cols::<T>();
-    let mut colt = vec![T::zero(); kd * tile];
+    let mut colt = if g.pointwise() {
+        Vec::new()
+    } else {
+        vec![T::zero(); kd * tile]
+    };
     for b in 0..g.n {
         let xb = &x[b * g.cin * pin..(b + 1) * g.cin * pin];
         let dyb = &dy[b * g.cout * p..(b + 1) * g.cout * p];
+        if g.pointwise() {
+            matmul(
+                rm_mut(&mut dw, g.cout, kd, kd),
+                Accum::Add,
+                rm(dyb, g.cout, p, p),
+                rm(xb, kd, p, p).transpose(),
+                T::one(),
+                par,
+            );
+            continue;
+        }
         for p0 in (0..p).step_by(tile) {
             let cols = tile.min(p - p0);
             im2col_t(xb, g, p0, cols, &mut colt);

@@ -134,8 +134,10 @@ impl Detector {
         self.volume.forward(ctx, feat, &batch.cameras, batch.origin)
     }
 
-    /// A forward pass over one scene: losses when `ctx.training`, detections otherwise.
+    /// A forward pass over one scene: losses when `ctx.training`, detections otherwise (eval runs without
+    /// recording a graph, so no activation is kept).
     pub fn forward<T: Float>(&self, ctx: &Ctx<T>, batch: &ViewBatch) -> Output<T> {
+        let _no_grad = (!ctx.training).then(crate::autograd::NoGradGuard::new);
         let feat = self.features(ctx, batch);
         let vol = self.volume(ctx, &feat, batch);
         let x = vol.features.unsqueeze(0);

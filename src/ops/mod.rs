@@ -71,12 +71,11 @@ pub(crate) fn par_zip3_map<
     f: impl Fn(A, B, C) -> D + Sync,
 ) -> Vec<D> {
     assert!(a.len() == b.len() && b.len() == c.len());
-    let mut out = vec![D::default(); a.len()];
-    out.par_chunks_mut(CHUNK).enumerate().for_each(|(ci, o)| {
-        let s = ci * CHUNK;
-        for (k, o) in o.iter_mut().enumerate() {
-            *o = f(a[s + k], b[s + k], c[s + k]);
-        }
-    });
+    let mut out = Vec::new();
+    (0..a.len())
+        .into_par_iter()
+        .with_min_len(CHUNK / 4)
+        .map(|i| f(a[i], b[i], c[i]))
+        .collect_into_vec(&mut out);
     out
 }
