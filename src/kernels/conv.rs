@@ -2,9 +2,10 @@
 //! adjoint of the same geometry.
 //!
 //! For each batch item the output columns P = Do·Ho·Wo are processed in tiles so that the im2col workspace
-//! (tile columns × K = Cin·kd·kh·kw, patch-major) stays below [`IM2COL_BUDGET_BYTES`]. Forward: Y[:, tile] =
-//! (colᵀ · Wᵀ)ᵀ. Backward: dW += dY[:, tile] · colᵀ (tiles and batch items accumulate in a fixed order) and
-//! dX += col2im(dY[:, tile]ᵀ · W) (col2im is parallel over input channels, which write disjoint planes).
+//! (K = Cin·kd·kh·kw rows × tile columns) stays below [`IM2COL_BUDGET_BYTES`]. Forward: Y[:, tile] = W · col.
+//! Backward: dW += dY[:, tile] · colᵀ (tiles and batch items accumulate in a fixed order) and
+//! dX += col2im(Wᵀ · dY[:, tile]) (col2im is parallel over input channels, which write disjoint planes).
+//! Pointwise convs (1x1x1, stride 1, no padding) skip im2col entirely.
 
 use faer::Accum;
 use faer::linalg::matmul::matmul;
@@ -16,7 +17,7 @@ use crate::tensor::{Float, Tensor};
 
 /// Upper bound on one im2col (or col2im) tile buffer, in bytes. Kept below glibc's largest mmap threshold
 /// (32 MB) so the buffers are recycled by the allocator instead of being mapped (and page-faulted) anew on
-/// every call, which cost more than the im2col itself.
+/// every call, which cost more than the im2col itself (64 MB tiles: conv2d forward 90 -> 132 GFLOP/s).
 pub const IM2COL_BUDGET_BYTES: usize = 16 << 20;
 
 thread_local! {
@@ -105,8 +106,6 @@ impl ConvGeom {
     pub fn p_out(&self) -> usize {
         self.outs.iter().product()
     }
-    /// 1x1x1, stride 1, no padding: the input already is the (cin × p) column matrix, so GEMMs run on it
-    /// directly without im2col.
     fn pointwise(&self) -> bool {
         self.k == [1, 1, 1] && self.stride == [1, 1, 1] && self.pad == [0, 0, 0]
     }
@@ -123,13 +122,14 @@ impl ConvGeom {
     }
 }
 
-/// One run of output positions along an output row: tile columns j..j+len at output (oz, oy, ox0..).
+/// One run of output positions along a row: columns j..j+run of the tile, output row (oz, oy), starting at
+/// output x = ox.
 struct Run {
     j: usize,
     oz: usize,
     oy: usize,
-    ox0: usize,
-    len: usize,
+    ox: usize,
+    run: usize,
 }
 
 /// Splits tile columns p0..p0+cols into runs along output rows.
@@ -139,15 +139,9 @@ fn runs(g: &ConvGeom, p0: usize, cols: usize) -> Vec<Run> {
     let mut out = Vec::with_capacity(cols / wo.max(1) + 2);
     let mut j = 0;
     while j < cols {
-        let len = (wo - ox).min(cols - j);
-        out.push(Run {
-            j,
-            oz,
-            oy,
-            ox0: ox,
-            len,
-        });
-        j += len;
+        let run = (wo - ox).min(cols - j);
+        out.push(Run { j, oz, oy, ox, run });
+        j += run;
         ox = 0;
         oy += 1;
         if oy == ho {
@@ -158,126 +152,103 @@ fn runs(g: &ConvGeom, p0: usize, cols: usize) -> Vec<Run> {
     out
 }
 
-/// The input row (offset of x = 0 within a channel plane) seen by kernel taps (kz, ky) from output row
-/// (oz, oy), or None when that row is in the padding.
+/// For kernel offset (kz, ky, kx) and a run, the input row start (if the row is inside the input) and the
+/// sub-range [t_lo, t_hi) of the run whose input x is inside; input x of position t is ix0 + t·sx.
 #[inline]
-fn input_row(g: &ConvGeom, oz: usize, oy: usize, kz: usize, ky: usize) -> Option<usize> {
+fn run_span(
+    g: &ConvGeom,
+    r: &Run,
+    kz: usize,
+    ky: usize,
+    kx: usize,
+) -> Option<(usize, isize, usize, usize)> {
     let [di, hi, wi] = g.ins;
-    let iz = (oz * g.stride[0] + kz) as isize - g.pad[0] as isize;
-    let iy = (oy * g.stride[1] + ky) as isize - g.pad[1] as isize;
-    (iz >= 0 && iy >= 0 && iz < di as isize && iy < hi as isize)
-        .then(|| (iz as usize * hi + iy as usize) * wi)
-}
-
-/// Splits `buf` (rows of length `row`) into the row blocks of each run.
-fn split_runs<'a, T>(
-    mut buf: &'a mut [T],
-    rs: &'a [Run],
-    row: usize,
-) -> Vec<(&'a Run, &'a mut [T])> {
-    let mut out = Vec::with_capacity(rs.len());
-    for r in rs {
-        let (a, b) = buf.split_at_mut(r.len * row);
-        out.push((r, a));
-        buf = b;
+    let iz = (r.oz * g.stride[0] + kz) as isize - g.pad[0] as isize;
+    let iy = (r.oy * g.stride[1] + ky) as isize - g.pad[1] as isize;
+    if iz < 0 || iz >= di as isize || iy < 0 || iy >= hi as isize {
+        return None;
     }
-    out
+    let base = (iz as usize * hi + iy as usize) * wi;
+    let sx = g.stride[2] as isize;
+    let ix0 = (r.ox * g.stride[2] + kx) as isize - g.pad[2] as isize;
+    // t_lo = first t with ix0 + t sx >= 0; t_hi = first t with ix0 + t sx >= wi
+    let t_lo = if ix0 >= 0 {
+        0
+    } else {
+        ((-ix0 + sx - 1) / sx) as usize
+    };
+    let t_hi = if ix0 >= wi as isize {
+        0
+    } else {
+        ((wi as isize - ix0 + sx - 1) / sx) as usize
+    };
+    Some((
+        base,
+        ix0,
+        t_lo.min(r.run),
+        t_hi.min(r.run).max(t_lo.min(r.run)),
+    ))
 }
 
-/// Patch-major im2col: fills `colt` (cols × kdim, one row per output position p0..p0+cols, columns in
-/// (c, kz, ky, kx) order) from one batch item `x` (cin × p_in). This layout makes faer's GEMMs 1.2–1.7x faster
-/// than the (kdim × cols) layout for the small-Cout shapes of the model. The kx taps of one patch are
-/// contiguous in the input row, so each (patch, c, kz, ky) is one short copy; runs of an output row are filled
-/// in parallel.
-fn im2col_t<T: Float>(x: &[T], g: &ConvGeom, p0: usize, cols: usize, colt: &mut [T]) {
-    let kd = g.kdim();
-    let pin = g.p_in();
-    let [k0, k1, k2] = g.k;
-    let wi = g.ins[2] as isize;
-    let (sx, px) = (g.stride[2] as isize, g.pad[2] as isize);
-    let rs = runs(g, p0, cols);
-    split_runs(&mut colt[..cols * kd], &rs, kd)
-        .into_par_iter()
-        .for_each(|(run, dst)| {
-            // the input row start (including the channel offset) of every (c, kz, ky) segment, once per run
-            let mut bases: Vec<Option<usize>> = Vec::with_capacity(g.cin * k0 * k1);
-            for c in 0..g.cin {
-                for kz in 0..k0 {
-                    for ky in 0..k1 {
-                        bases.push(input_row(g, run.oz, run.oy, kz, ky).map(|b| b + c * pin));
-                    }
-                }
-            }
-            for t in 0..run.len {
-                let row = &mut dst[t * kd..(t + 1) * kd];
-                let ix0 = (run.ox0 + t) as isize * sx - px;
-                let interior = ix0 >= 0 && ix0 + k2 as isize <= wi;
-                for (seg, b) in row.chunks_exact_mut(k2).zip(&bases) {
-                    match *b {
-                        None => seg.fill(T::zero()),
-                        Some(b) if interior => {
-                            let s0 = b + ix0 as usize;
-                            copy_small(seg, &x[s0..s0 + k2]);
-                        }
-                        Some(b) => {
-                            for (kx, v) in seg.iter_mut().enumerate() {
-                                let ix = ix0 + kx as isize;
-                                *v = if ix >= 0 && ix < wi {
-                                    x[b + ix as usize]
-                                } else {
-                                    T::zero()
-                                };
-                            }
-                        }
-                    }
-                }
-            }
-        });
+fn kernel_offsets(g: &ConvGeom, rem: usize) -> (usize, usize, usize) {
+    let [_, k1, k2] = g.k;
+    (rem / (k1 * k2), (rem / k2) % k1, rem % k2)
 }
 
-/// Copies a few elements without a `memcpy` call (kernel rows are 1, 3 or 7 long; a call per row would
-/// dominate im2col).
-#[inline(always)]
-fn copy_small<T: Copy>(dst: &mut [T], src: &[T]) {
-    match dst.len() {
-        1 => dst[0] = src[0],
-        3 => {
-            let (d, s) = (&mut dst[..3], &src[..3]);
-            d[0] = s[0];
-            d[1] = s[1];
-            d[2] = s[2];
-        }
-        n => dst.copy_from_slice(&src[..n]),
-    }
-}
-
-/// Adds patch-major columns `dcolt` (cols × kdim) back into the input gradient `dx` (cin × p_in) of one batch
-/// item; parallel over input channels, which write disjoint planes, in a fixed order within each.
-fn col2im_t_add<T: Float>(dcolt: &[T], g: &ConvGeom, p0: usize, cols: usize, dx: &mut [T]) {
-    let kd = g.kdim();
+/// Fills `col` (kdim × cols) with the im2col columns p0..p0+cols of one batch item `x` (cin × p_in).
+fn im2col<T: Float>(x: &[T], g: &ConvGeom, p0: usize, cols: usize, col: &mut [T]) {
     let kk = g.kk();
-    let [k0, k1, k2] = g.k;
-    let wi = g.ins[2] as isize;
-    let (sx, px) = (g.stride[2] as isize, g.pad[2] as isize);
+    let pin = g.p_in();
     let rs = runs(g, p0, cols);
+    let sx = g.stride[2];
+    col.par_chunks_mut(cols).enumerate().for_each(|(r, row)| {
+        let (c, rem) = (r / kk, r % kk);
+        let (kz, ky, kx) = kernel_offsets(g, rem);
+        let xc = &x[c * pin..(c + 1) * pin];
+        for run in &rs {
+            let seg = &mut row[run.j..run.j + run.run];
+            match run_span(g, run, kz, ky, kx) {
+                None => seg.fill(T::zero()),
+                Some((base, ix0, lo, hi)) => {
+                    seg[..lo].fill(T::zero());
+                    seg[hi..].fill(T::zero());
+                    let start = (base as isize + ix0 + (lo * sx) as isize) as usize;
+                    if sx == 1 {
+                        seg[lo..hi].copy_from_slice(&xc[start..start + (hi - lo)]);
+                    } else {
+                        for (k, v) in seg[lo..hi].iter_mut().enumerate() {
+                            *v = xc[start + k * sx];
+                        }
+                    }
+                }
+            }
+        }
+    });
+}
+
+/// Adds the columns `dcol` (kdim × cols) back into the input gradient `dx` (cin × p_in) of one batch item.
+fn col2im_add<T: Float>(dcol: &[T], g: &ConvGeom, p0: usize, cols: usize, dx: &mut [T]) {
+    let kk = g.kk();
+    let rs = runs(g, p0, cols);
+    let sx = g.stride[2];
     dx.par_chunks_mut(g.p_in())
         .enumerate()
         .for_each(|(c, dxc)| {
-            for run in &rs {
-                for kz in 0..k0 {
-                    for ky in 0..k1 {
-                        let Some(base) = input_row(g, run.oz, run.oy, kz, ky) else {
-                            continue;
-                        };
-                        let r0 = c * kk + (kz * k1 + ky) * k2;
-                        for t in 0..run.len {
-                            let src = &dcolt[(run.j + t) * kd + r0..(run.j + t) * kd + r0 + k2];
-                            let ix0 = (run.ox0 + t) as isize * sx - px;
-                            for (kx, &v) in src.iter().enumerate() {
-                                let ix = ix0 + kx as isize;
-                                if ix >= 0 && ix < wi {
-                                    dxc[base + ix as usize] += v;
-                                }
+            for rem in 0..kk {
+                let row = &dcol[(c * kk + rem) * cols..(c * kk + rem + 1) * cols];
+                let (kz, ky, kx) = kernel_offsets(g, rem);
+                for run in &rs {
+                    if let Some((base, ix0, lo, hi)) = run_span(g, run, kz, ky, kx) {
+                        let start = (base as isize + ix0 + (lo * sx) as isize) as usize;
+                        let seg = &row[run.j + lo..run.j + hi];
+                        if sx == 1 {
+                            dxc[start..start + seg.len()]
+                                .iter_mut()
+                                .zip(seg)
+                                .for_each(|(d, &v)| *d += v);
+                        } else {
+                            for (k, &v) in seg.iter().enumerate() {
+                                dxc[start + k * sx] += v;
                             }
                         }
                     }
@@ -299,29 +270,7 @@ fn rm_mut<T: Float>(s: &mut [T], rows: usize, cols: usize, ld: usize) -> MatMut<
     crate::kernels::gemm::row_major_mut(s, rows, cols, ld)
 }
 
-/// Copies the (rows × cols) block at column `c0` of a row-major matrix with row length `ld` into `dst`
-/// transposed (cols × rows), in parallel over destination rows.
-fn transpose_block<T: Float>(
-    src: &[T],
-    rows: usize,
-    ld: usize,
-    c0: usize,
-    cols: usize,
-    dst: &mut [T],
-) {
-    dst[..cols * rows]
-        .par_chunks_mut(rows)
-        .with_min_len(64)
-        .enumerate()
-        .for_each(|(j, d)| {
-            for (r, v) in d.iter_mut().enumerate() {
-                *v = src[r * ld + c0 + j];
-            }
-        });
-}
-
 /// Forward convolution: x (n, cin, p_in), w (cout, kdim), optional bias (cout) -> y (n, cout, p_out).
-/// Per tile: Yᵀ (cols × cout) = colᵀ · Wᵀ, then transposed into place.
 pub fn conv_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom) -> Vec<T> {
     let (p, pin, kd) = (g.p_out(), g.p_in(), g.kdim());
     assert_eq!(x.len(), g.n * g.cin * pin, "conv input size");
@@ -329,17 +278,12 @@ pub fn conv_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom
     let mut y = vec![T::zero(); g.n * g.cout * p];
     let par = gemm_par();
     let tile = g.tile_cols::<T>();
-    let mut colt = if g.pointwise() {
+    let mut col = if g.pointwise() {
         Vec::new()
     } else {
         vec![T::zero(); kd * tile]
     };
-    let mut yt = if g.pointwise() {
-        Vec::new()
-    } else {
-        vec![T::zero(); g.cout * tile]
-    };
-    let wt = rm(w, g.cout, kd, kd).transpose();
+    let wm = rm(w, g.cout, kd, kd);
     for b in 0..g.n {
         let xb = &x[b * g.cin * pin..(b + 1) * g.cin * pin];
         let yb = &mut y[b * g.cout * p..(b + 1) * g.cout * p];
@@ -347,61 +291,49 @@ pub fn conv_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom
             matmul(
                 rm_mut(yb, g.cout, p, p),
                 Accum::Replace,
-                rm(w, g.cout, kd, kd),
+                wm,
                 rm(xb, kd, p, p),
                 T::one(),
                 par,
             );
-            if let Some(bias) = bias {
-                yb.par_chunks_mut(p)
-                    .zip(bias.par_iter())
-                    .for_each(|(r, &bv)| r.iter_mut().for_each(|v| *v += bv));
+        } else {
+            for p0 in (0..p).step_by(tile) {
+                let cols = tile.min(p - p0);
+                let cb = &mut col[..kd * cols];
+                im2col(xb, g, p0, cols, cb);
+                matmul(
+                    rm_mut(&mut yb[p0..], g.cout, cols, p),
+                    Accum::Replace,
+                    wm,
+                    rm(cb, kd, cols, cols),
+                    T::one(),
+                    par,
+                );
             }
-            continue;
         }
-        for p0 in (0..p).step_by(tile) {
-            let cols = tile.min(p - p0);
-            im2col_t(xb, g, p0, cols, &mut colt);
-            matmul(
-                rm_mut(&mut yt, cols, g.cout, g.cout),
-                Accum::Replace,
-                rm(&colt, cols, kd, kd),
-                wt,
-                T::one(),
-                par,
-            );
-            // scatter Yᵀ into the (cout × p) output, one output channel per task
-            let ytr = &yt;
-            yb.par_chunks_mut(p).enumerate().for_each(|(co, row)| {
-                let bv = bias.map_or(T::zero(), |bb| bb[co]);
-                for j in 0..cols {
-                    row[p0 + j] = ytr[j * g.cout + co] + bv;
-                }
-            });
+        if let Some(bias) = bias {
+            yb.par_chunks_mut(p)
+                .zip(bias.par_iter())
+                .for_each(|(r, &bv)| r.iter_mut().for_each(|v| *v += bv));
         }
     }
     y
 }
 
 /// Input gradient of a convolution (also the forward of a transposed convolution): dy (n, cout, p_out) ->
-/// dx (n, cin, p_in). Per tile: dcolᵀ = dYᵀ · W, then col2im.
+/// dx (n, cin, p_in).
 pub fn conv_backward_data<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Vec<T> {
     let (p, pin, kd) = (g.p_out(), g.p_in(), g.kdim());
     assert_eq!(dy.len(), g.n * g.cout * p, "conv output-gradient size");
     let mut dx = vec![T::zero(); g.n * g.cin * pin];
     let par = gemm_par();
     let tile = g.tile_cols::<T>();
-    let mut dcolt = if g.pointwise() {
+    let mut dcol = if g.pointwise() {
         Vec::new()
     } else {
         vec![T::zero(); kd * tile]
     };
-    let mut dyt = if g.pointwise() {
-        Vec::new()
-    } else {
-        vec![T::zero(); g.cout * tile]
-    };
-    let wm = rm(w, g.cout, kd, kd);
+    let wt = rm(w, g.cout, kd, kd).transpose();
     for b in 0..g.n {
         let dyb = &dy[b * g.cout * p..(b + 1) * g.cout * p];
         let dxb = &mut dx[b * g.cin * pin..(b + 1) * g.cin * pin];
@@ -409,37 +341,37 @@ pub fn conv_backward_data<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Vec<T> {
             matmul(
                 rm_mut(dxb, kd, p, p),
                 Accum::Replace,
-                wm.transpose(),
+                wt,
                 rm(dyb, g.cout, p, p),
                 T::one(),
                 par,
             );
-            continue;
-        }
-        for p0 in (0..p).step_by(tile) {
-            let cols = tile.min(p - p0);
-            transpose_block(dyb, g.cout, p, p0, cols, &mut dyt);
-            matmul(
-                rm_mut(&mut dcolt, cols, kd, kd),
-                Accum::Replace,
-                rm(&dyt, cols, g.cout, g.cout),
-                wm,
-                T::one(),
-                par,
-            );
-            col2im_t_add(&dcolt, g, p0, cols, dxb);
+        } else {
+            for p0 in (0..p).step_by(tile) {
+                let cols = tile.min(p - p0);
+                let cb = &mut dcol[..kd * cols];
+                matmul(
+                    rm_mut(cb, kd, cols, cols),
+                    Accum::Replace,
+                    wt,
+                    rm(&dyb[p0..], g.cout, cols, p),
+                    T::one(),
+                    par,
+                );
+                col2im_add(cb, g, p0, cols, dxb);
+            }
         }
     }
     dx
 }
 
-/// Weight gradient of a convolution: dW (cout, kdim) = Σ_b Σ_tiles dY[:, tile] · colᵀ, in a fixed order.
+/// Weight gradient of a convolution: dW (cout, kdim) = Σ_b Σ_tiles dY[:, tile] · col(x)ᵀ, in a fixed order.
 pub fn conv_backward_weight<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Vec<T> {
     let (p, pin, kd) = (g.p_out(), g.p_in(), g.kdim());
     let mut dw = vec![T::zero(); g.cout * kd];
     let par = gemm_par();
     let tile = g.tile_cols::<T>();
-    let mut colt = if g.pointwise() {
+    let mut col = if g.pointwise() {
         Vec::new()
     } else {
         vec![T::zero(); kd * tile]
@@ -456,19 +388,20 @@ pub fn conv_backward_weight<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Vec<T>
                 T::one(),
                 par,
             );
-            continue;
-        }
-        for p0 in (0..p).step_by(tile) {
-            let cols = tile.min(p - p0);
-            im2col_t(xb, g, p0, cols, &mut colt);
-            matmul(
-                rm_mut(&mut dw, g.cout, kd, kd),
-                Accum::Add,
-                rm(&dyb[p0..], g.cout, cols, p),
-                rm(&colt, cols, kd, kd),
-                T::one(),
-                par,
-            );
+        } else {
+            for p0 in (0..p).step_by(tile) {
+                let cols = tile.min(p - p0);
+                let cb = &mut col[..kd * cols];
+                im2col(xb, g, p0, cols, cb);
+                matmul(
+                    rm_mut(&mut dw, g.cout, kd, kd),
+                    Accum::Add,
+                    rm(&dyb[p0..], g.cout, cols, p),
+                    rm(cb, kd, cols, cols).transpose(),
+                    T::one(),
+                    par,
+                );
+            }
         }
     }
     dw
