@@ -1,7 +1,18 @@
 //! go-n3rdet: a pure-Rust, CPU-only implementation of GO-N3RDet (CVPR 2025), the NeRF-enhanced multi-view indoor
 //! 3D object detector, on an in-house tensor type with reverse-mode autodiff.
 //!
-//! Data flows one way: [`tensor`] values and [`autograd`] graphs, [`ops`] and [`kernels`] that compute on them.
+//! Data flows one way: [`tensor`] values and [`autograd`] graphs, [`ops`] and [`kernels`] that compute on them,
+//! [`data`] (scenes, readers, the synthetic generator, the pipeline), [`nn`] and [`model`] (the detector).
+//!
+//! ```
+//! use go_n3rdet::{SeededRng, Tensor};
+//! let mut rng = SeededRng::new(0);
+//! let x = Tensor::<f32>::randn(&[1, 3, 16, 16], 0.0, 1.0, &mut rng);
+//! let w = Tensor::<f32>::randn(&[8, 3, 3, 3], 0.0, 0.1, &mut rng).with_grad();
+//! let loss = x.conv2d(&w, None, [1, 1], [1, 1]).relu().mean_all();
+//! loss.backward();
+//! assert_eq!(w.grad().unwrap().shape(), [8, 3, 3, 3]);
+//! ```
 
 #![allow(
     clippy::needless_range_loop,

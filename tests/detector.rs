@@ -4,27 +4,12 @@
 mod common;
 use common::in_pool;
 use go_n3rdet::config::Config;
-use go_n3rdet::data::pipeline::{ViewBatch, prepare};
-use go_n3rdet::data::synth::{SynthOptions, generate};
-use go_n3rdet::data::{Layout, scannet};
+use go_n3rdet::data::pipeline::ViewBatch;
 use go_n3rdet::model::Detector;
 use go_n3rdet::nn::Ctx;
 
 fn tiny_batch(cfg: &Config) -> (tempfile::TempDir, ViewBatch) {
-    let dir = tempfile::tempdir().unwrap();
-    let o = SynthOptions {
-        scenes: 1,
-        views: 6,
-        seed: 2,
-        width: 64,
-        height: 48,
-        layout: Layout::Scannet,
-        splits: vec!["train".into()],
-    };
-    generate(dir.path(), &o, &|_, _| {}).unwrap();
-    let s = scannet::read_scene(dir.path(), "scene0000_00").unwrap();
-    let b = prepare(&s, &cfg.data, 1, true).unwrap();
-    (dir, b)
+    common::tiny_scene_batch(cfg, 1)
 }
 
 /// Named loss values and named gradient bits of one training step.

@@ -1,11 +1,10 @@
 //! Gradient check in f64 of the whole `tiny` detection loss with respect to a sample of parameters from every
 //! module: backbone, FPN, PEOM offset MLP and encoder, 3D neck, head.
 
+mod common;
+
 use go_n3rdet::autograd::gradcheck::{GradcheckOpts, gradcheck};
 use go_n3rdet::config::Config;
-use go_n3rdet::data::pipeline::prepare;
-use go_n3rdet::data::synth::{SynthOptions, generate};
-use go_n3rdet::data::{Layout, scannet};
 use go_n3rdet::model::Detector;
 use go_n3rdet::nn::Ctx;
 use go_n3rdet::{SeededRng, Tensor};
@@ -14,19 +13,7 @@ use go_n3rdet::{SeededRng, Tensor};
 fn whole_tiny_detection_loss_matches_finite_differences() {
     let mut cfg = Config::load("tiny").unwrap();
     cfg.data.n_images = 3;
-    let dir = tempfile::tempdir().unwrap();
-    let o = SynthOptions {
-        scenes: 1,
-        views: 6,
-        seed: 2,
-        width: 64,
-        height: 48,
-        layout: Layout::Scannet,
-        splits: vec!["train".into()],
-    };
-    generate(dir.path(), &o, &|_, _| {}).unwrap();
-    let scene = scannet::read_scene(dir.path(), "scene0000_00").unwrap();
-    let batch = prepare(&scene, &cfg.data, 4, true).unwrap();
+    let (_dir, batch) = common::tiny_scene_batch(&cfg, 4);
     let (det, mut store) = Detector::new::<f64>(&cfg, 0);
     // move the offset MLP's output layer off zero so that gradients reach its first layer and the offsets matter
     let w2 = Tensor::<f64>::randn(

@@ -45,3 +45,26 @@ pub fn in_pool<R: Send>(n: usize, f: impl FnOnce() -> R + Send) -> R {
         .unwrap()
         .install(f)
 }
+
+/// A one-scene synthetic data set (6 views of 64x48) and the training batch `cfg` makes of it with `seed`.
+pub fn tiny_scene_batch(
+    cfg: &go_n3rdet::config::Config,
+    seed: u64,
+) -> (tempfile::TempDir, go_n3rdet::data::pipeline::ViewBatch) {
+    use go_n3rdet::data::synth::{SynthOptions, generate};
+    use go_n3rdet::data::{Layout, scannet};
+    let dir = tempfile::tempdir().unwrap();
+    let o = SynthOptions {
+        scenes: 1,
+        views: 6,
+        seed: 2,
+        width: 64,
+        height: 48,
+        layout: Layout::Scannet,
+        splits: vec!["train".into()],
+    };
+    generate(dir.path(), &o, &|_, _| {}).unwrap();
+    let s = scannet::read_scene(dir.path(), "scene0000_00").unwrap();
+    let b = go_n3rdet::data::pipeline::prepare(&s, &cfg.data, seed, true).unwrap();
+    (dir, b)
+}
