@@ -10,82 +10,91 @@ use rayon::prelude::*;
 
 use crate::tensor::{Float, Tensor};
 
-/// Interpolation stencil of one point: up to 8 corners with offsets into a channel plane, weights, and the
-/// derivative of each weight with respect to each coordinate.
+/// Interpolation stencil of one point, kept small (it is re-read once per channel): the offset of the lowest
+/// corner (may lie outside), the fractional position per axis, and which of the 2^d corners are inside.
 #[derive(Clone, Copy)]
 struct Stencil<T> {
-    off: [usize; 8],
-    w: [T; 8],
-    dw: [[T; 3]; 8],
-    valid: u8, // bit per corner
+    base: isize,
+    frac: [T; 3],
+    valid: u8,
+}
+
+/// Per-axis element strides of a plane of spatial size `dims` (D?, H, W order), indexed by point axis
+/// (x = 0 along W, y = 1, z = 2).
+fn axis_strides(dims: &[usize]) -> [isize; 3] {
+    let d = dims.len();
+    let mut st = [0isize; 3];
+    let mut acc = 1isize;
+    for a in 0..d {
+        st[a] = acc;
+        acc *= dims[d - 1 - a] as isize;
+    }
+    st
 }
 
 /// Builds the stencil of a point `c` (x, y[, z]) over a plane of spatial size `dims` (D?, H, W order).
-fn stencil<T: Float>(c: &[T], dims: &[usize]) -> Stencil<T> {
+fn stencil<T: Float>(c: &[T], dims: &[usize], st: &[isize; 3]) -> Stencil<T> {
     let d = c.len();
-    let mut st = Stencil {
-        off: [0; 8],
-        w: [T::zero(); 8],
-        dw: [[T::zero(); 3]; 8],
-        valid: 0,
-    };
-    // axis a of the point (x=0, y=1, z=2) indexes spatial dim dims[d-1-a]
-    let mut base = [0isize; 3];
+    let mut base = 0isize;
     let mut frac = [T::zero(); 3];
+    let mut lo = [0isize; 3];
     for a in 0..d {
         let f = c[a].floor();
-        base[a] = if f.is_finite() {
+        lo[a] = if f.is_finite() {
             f.as_f64().clamp(-1e9, 1e9) as isize
         } else {
             -1_000_000_000
         };
         frac[a] = if f.is_finite() { c[a] - f } else { T::zero() };
+        base += lo[a] * st[a];
     }
+    let mut valid = 0u8;
     for corner in 0..(1usize << d) {
-        let mut w = T::one();
-        let mut inside = true;
-        let mut off = 0usize;
-        let mut stride = 1usize;
-        let mut fac = [T::zero(); 3];
-        for a in 0..d {
-            let bit = (corner >> a) & 1;
-            let idx = base[a] + bit as isize;
-            let size = dims[d - 1 - a];
-            if idx < 0 || idx >= size as isize {
-                inside = false;
-            } else {
-                off += idx as usize * stride;
-            }
-            stride *= size;
-            fac[a] = if bit == 1 {
-                frac[a]
-            } else {
-                T::one() - frac[a]
-            };
-            w *= fac[a];
-        }
-        if !inside {
-            continue;
-        }
-        st.valid |= 1 << corner;
-        st.off[corner] = off;
-        st.w[corner] = w;
-        for a in 0..d {
-            let sign = if (corner >> a) & 1 == 1 {
-                T::one()
-            } else {
-                -T::one()
-            };
-            let mut p = sign;
-            for b in 0..d {
-                if b != a {
-                    p *= fac[b];
-                }
-            }
-            st.dw[corner][a] = p;
+        let inside = (0..d).all(|a| {
+            let i = lo[a] + ((corner >> a) & 1) as isize;
+            i >= 0 && i < dims[d - 1 - a] as isize
+        });
+        if inside {
+            valid |= 1 << corner;
         }
     }
-    st
+    Stencil { base, frac, valid }
+}
+
+/// Offset and weight of corner `k` of a stencil.
+#[inline(always)]
+fn corner<T: Float>(s: &Stencil<T>, k: usize, d: usize, st: &[isize; 3]) -> (usize, T) {
+    let mut off = s.base;
+    let mut w = T::one();
+    for a in 0..d {
+        if (k >> a) & 1 == 1 {
+            off += st[a];
+            w *= s.frac[a];
+        } else {
+            w *= T::one() - s.frac[a];
+        }
+    }
+    (off as usize, w)
+}
+
+/// d(weight of corner k)/d(coordinate a).
+#[inline(always)]
+fn corner_dw<T: Float>(s: &Stencil<T>, k: usize, d: usize, a: usize) -> T {
+    let mut p = if (k >> a) & 1 == 1 {
+        T::one()
+    } else {
+        -T::one()
+    };
+    for b in 0..d {
+        if b != a {
+            p *= if (k >> b) & 1 == 1 {
+                s.frac[b]
+            } else {
+                T::one() - s.frac[b]
+            };
+        }
+    }
+    p
 }
 
 /// Samples `map` (N, C, *dims) at `pts` (N, P, d) -> (N, C, P).
@@ -99,27 +108,29 @@ fn sample_forward<T: Float>(
 ) -> (Vec<T>, Vec<Stencil<T>>) {
     let d = dims.len();
     let plane: usize = dims.iter().product();
-    let st: Vec<Stencil<T>> = pts
+    let st = axis_strides(dims);
+    let sts: Vec<Stencil<T>> = pts
         .par_chunks(d)
         .with_min_len(1024)
-        .map(|q| stencil(q, dims))
+        .map(|q| stencil(q, dims, &st))
         .collect();
     let mut out = vec![T::zero(); n * c * p];
     out.par_chunks_mut(p).enumerate().for_each(|(nc, o)| {
         let b = nc / c;
         let m = &map[nc * plane..(nc + 1) * plane];
         for (j, o) in o.iter_mut().enumerate() {
-            let s = &st[b * p + j];
+            let s = &sts[b * p + j];
             let mut acc = T::zero();
             for k in 0..(1usize << d) {
                 if s.valid >> k & 1 == 1 {
-                    acc += s.w[k] * m[s.off[k]];
+                    let (off, w) = corner(s, k, d, &st);
+                    acc += w * m[off];
                 }
             }
             *o = acc;
         }
     });
-    (out, st)
+    (out, sts)
 }
 
 fn sample_op<T: Float>(
@@ -147,7 +158,7 @@ fn sample_op<T: Float>(
     );
     let p = pts.dim(1);
     let dims = map.shape()[2..].to_vec();
-    let (out, st) = sample_forward(map.data(), n, c, &dims, pts.data(), p);
+    let (out, sts) = sample_forward(map.data(), n, c, &dims, pts.data(), p);
     let (m, pt) = (map.clone(), pts.clone());
     Tensor::from_op(
         out,
@@ -156,6 +167,7 @@ fn sample_op<T: Float>(
         vec![map.clone(), pts.clone()],
         move |g, needs| {
             let plane: usize = dims.iter().product();
+            let st = axis_strides(&dims);
             let corners = 1usize << d;
             let gd = g.data();
             let gmap = needs[0].then(|| {
@@ -164,10 +176,11 @@ fn sample_op<T: Float>(
                     let b = nc / c;
                     let gr = &gd[nc * p..(nc + 1) * p];
                     for (j, &gv) in gr.iter().enumerate() {
-                        let s = &st[b * p + j];
+                        let s = &sts[b * p + j];
                         for k in 0..corners {
                             if s.valid >> k & 1 == 1 {
-                                gmp[s.off[k]] += s.w[k] * gv;
+                                let (off, w) = corner(s, k, d, &st);
+                                gmp[off] += w * gv;
                             }
                         }
                     }
@@ -177,25 +190,42 @@ fn sample_op<T: Float>(
             let gpts = needs[1].then(|| {
                 let md = m.data();
                 let mut gp = vec![T::zero(); pt.numel()];
-                gp.par_chunks_mut(d).enumerate().for_each(|(bj, gq)| {
-                    let (b, j) = (bj / p, bj % p);
-                    let s = &st[bj];
-                    for ch in 0..c {
-                        let gv = gd[(b * c + ch) * p + j];
-                        if gv == T::zero() {
-                            continue;
-                        }
-                        let mp = &md[(b * c + ch) * plane..(b * c + ch + 1) * plane];
-                        for k in 0..corners {
-                            if s.valid >> k & 1 == 1 {
-                                let v = mp[s.off[k]] * gv;
+                gp.par_chunks_mut(d)
+                    .with_min_len(256)
+                    .enumerate()
+                    .for_each(|(bj, gq)| {
+                        let (b, j) = (bj / p, bj % p);
+                        let s = &sts[bj];
+                        let offs: Vec<(usize, usize)> = (0..corners)
+                            .filter(|k| s.valid >> k & 1 == 1)
+                            .map(|k| (k, corner(s, k, d, &st).0))
+                            .collect();
+                        let dws: Vec<[T; 3]> = offs
+                            .iter()
+                            .map(|&(k, _)| {
+                                [0, 1, 2].map(|a| {
+                                    if a < d {
+                                        corner_dw(s, k, d, a)
+                                    } else {
+                                        T::zero()
+                                    }
+                                })
+                            })
+                            .collect();
+                        for ch in 0..c {
+                            let gv = gd[(b * c + ch) * p + j];
+                            if gv == T::zero() {
+                                continue;
+                            }
+                            let mp = &md[(b * c + ch) * plane..(b * c + ch + 1) * plane];
+                            for (&(_, off), dw) in offs.iter().zip(&dws) {
+                                let v = mp[off] * gv;
                                 for a in 0..d {
-                                    gq[a] += s.dw[k][a] * v;
+                                    gq[a] += dw[a] * v;
                                 }
                             }
                         }
-                    }
-                });
+                    });
                 Tensor::from_vec(gp, pt.shape())
             });
             vec![gmap, gpts]
