@@ -17,7 +17,7 @@ use crate::tensor::{Float, Tensor};
 
 /// Upper bound on one im2col (or col2im) tile buffer, in bytes. Kept below glibc's largest mmap threshold
 /// (32 MB) so the buffers are recycled by the allocator instead of being mapped (and page-faulted) anew on
-/// every call, which cost more than the im2col itself (64 MB tiles: conv2d forward 90 -> 132 GFLOP/s).
+/// every call, which cost more than the im2col itself (64 MB tiles: 64-ch conv3d forward 38 GFLOP/s; 16 MB: ~100).
 pub const IM2COL_BUDGET_BYTES: usize = 16 << 20;
 
 thread_local! {
