@@ -16,8 +16,8 @@ use crate::kernels::gemm::gemm_par;
 use crate::tensor::{Float, Tensor};
 
 /// Upper bound on one im2col (or col2im) tile buffer, in bytes. Kept below glibc's largest mmap threshold
-/// (32 MB) so the buffers are recycled by the allocator instead of being mapped (and page-faulted) anew on
-/// every call, which cost more than the im2col itself (64 MB tiles: 64-ch conv3d forward 38 GFLOP/s; 16 MB: ~100).
+/// (32 MB) so the buffers are recycled by the allocator instead of being mapped and page-faulted anew on every
+/// call (measured: first-touch faults on 64 MB tiles cost as much as the im2col itself).
 pub const IM2COL_BUDGET_BYTES: usize = 16 << 20;
 
 thread_local! {
