@@ -24,6 +24,7 @@ pub mod autograd;
 pub mod config;
 pub mod data;
 pub mod error;
+pub mod eval;
 pub mod geometry;
 pub mod kernels;
 pub mod model;

@@ -1,0 +1,3 @@
+//! Evaluation: indoor mAP with mmdet3d semantics (reference §3).
+
+pub mod map;
