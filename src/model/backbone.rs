@@ -74,95 +74,37 @@ impl ResNet {
             for bi in 0..nb {
                 let stride = if bi == 0 && li > 0 { 2 } else { 1 };
                 let p = format!("{prefix}.layer{}.{bi}", li + 1);
-                let mut convs = Vec::new();
-                if bottleneck {
-                    convs.push((
-                        Conv::new(
-                            store,
-                            rng,
-                            &format!("{p}.conv1"),
-                            2,
-                            inplanes,
-                            planes,
-                            1,
-                            1,
-                            0,
-                            false,
-                            Init::KaimingFanOut,
-                            trainable,
-                        ),
-                        bn(store, &format!("{p}.bn1"), planes),
-                    ));
-                    convs.push((
-                        Conv::new(
-                            store,
-                            rng,
-                            &format!("{p}.conv2"),
-                            2,
-                            planes,
-                            planes,
-                            3,
-                            stride,
-                            1,
-                            false,
-                            Init::KaimingFanOut,
-                            trainable,
-                        ),
-                        bn(store, &format!("{p}.bn2"), planes),
-                    ));
-                    convs.push((
-                        Conv::new(
-                            store,
-                            rng,
-                            &format!("{p}.conv3"),
-                            2,
-                            planes,
-                            planes * exp,
-                            1,
-                            1,
-                            0,
-                            false,
-                            Init::KaimingFanOut,
-                            trainable,
-                        ),
-                        bn(store, &format!("{p}.bn3"), planes * exp),
-                    ));
+                // (cin, cout, kernel, stride) of conv1.., torchvision's BasicBlock / Bottleneck (stride on the 3x3)
+                let specs: Vec<(usize, usize, usize, usize)> = if bottleneck {
+                    vec![
+                        (inplanes, planes, 1, 1),
+                        (planes, planes, 3, stride),
+                        (planes, planes * exp, 1, 1),
+                    ]
                 } else {
-                    convs.push((
-                        Conv::new(
+                    vec![(inplanes, planes, 3, stride), (planes, planes, 3, 1)]
+                };
+                let convs = specs
+                    .into_iter()
+                    .enumerate()
+                    .map(|(i, (a, b, k, s))| {
+                        let conv = Conv::new(
                             store,
                             rng,
-                            &format!("{p}.conv1"),
+                            &format!("{p}.conv{}", i + 1),
                             2,
-                            inplanes,
-                            planes,
-                            3,
-                            stride,
-                            1,
+                            a,
+                            b,
+                            k,
+                            s,
+                            k / 2,
                             false,
                             Init::KaimingFanOut,
                             trainable,
-                        ),
-                        bn(store, &format!("{p}.bn1"), planes),
-                    ));
-                    convs.push((
-                        Conv::new(
-                            store,
-                            rng,
-                            &format!("{p}.conv2"),
-                            2,
-                            planes,
-                            planes,
-                            3,
-                            1,
-                            1,
-                            false,
-                            Init::KaimingFanOut,
-                            trainable,
-                        ),
-                        bn(store, &format!("{p}.bn2"), planes),
-                    ));
-                }
+                        );
+                        (conv, bn(store, &format!("{p}.bn{}", i + 1), b))
+                    })
+                    .collect();
                 let down = (stride != 1 || inplanes != planes * exp).then(|| {
                     (
                         Conv::new(
