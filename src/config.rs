@@ -26,6 +26,14 @@ pub struct BackboneConfig {
     pub width: f64,
     /// Frozen stages: 1 = stem + layer1 (the reference).
     pub frozen_stages: usize,
+    /// Every BN in eval mode with frozen affine (the reference, for ImageNet-initialised backbones); `false`
+    /// trains the BN of unfrozen stages with batch statistics over the views (training from scratch).
+    #[serde(default = "default_true")]
+    pub norm_eval: bool,
+}
+
+fn default_true() -> bool {
+    true
 }
 
 /// 2D neck (FPN).
@@ -90,6 +98,46 @@ pub struct HeadConfig {
     pub iou_thr: f64,
 }
 
+/// Optimiser and schedule (reference §5.3-5.4).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// AdamW base learning rate (2e-4).
+    pub lr: f64,
+    /// Decoupled weight decay (0.01).
+    pub weight_decay: f64,
+    /// Learning-rate multiplier of parameters whose name contains "backbone" (0.1).
+    pub backbone_lr_mult: f64,
+    /// Global L2 gradient-norm clip (35; 0 disables).
+    pub grad_clip: f64,
+    /// Epochs (15).
+    pub epochs: usize,
+    /// MultiStepLR milestones in epochs ([8, 11, 13]).
+    pub milestones: Vec<usize>,
+    /// MultiStepLR factor (0.1).
+    pub gamma: f64,
+    /// RepeatDataset factor: passes over the train split per epoch (8).
+    pub repeat: usize,
+    /// Checkpoints kept in a run directory (the newest N).
+    pub keep_checkpoints: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            lr: 2e-4,
+            weight_decay: 0.01,
+            backbone_lr_mult: 0.1,
+            grad_clip: 35.0,
+            epochs: 15,
+            milestones: vec![8, 11, 13],
+            gamma: 0.1,
+            repeat: 8,
+            keep_checkpoints: 2,
+        }
+    }
+}
+
 /// A whole model + data configuration.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -108,6 +156,9 @@ pub struct Config {
     pub head: HeadConfig,
     /// Training-time data pipeline.
     pub data: PipelineConfig,
+    /// Optimiser and schedule (the paper's values when the section is absent).
+    #[serde(default)]
+    pub train: TrainConfig,
     /// Frames drawn per scene at test time (201 in the paper: 200 sources + 1 target).
     pub test_n_images: usize,
 }
@@ -226,6 +277,30 @@ impl Config {
         }
         if d.pad_divisor == 0 {
             return Err("data.pad_divisor must be positive".into());
+        }
+        let t = &self.train;
+        if !(t.lr > 0.0 && t.lr.is_finite()) {
+            return Err(format!("train.lr = {} must be positive", t.lr));
+        }
+        if !(t.weight_decay >= 0.0 && t.backbone_lr_mult >= 0.0 && t.grad_clip >= 0.0) {
+            return Err(
+                "train.weight_decay, train.backbone_lr_mult and train.grad_clip must be non-negative"
+                    .into(),
+            );
+        }
+        if t.epochs == 0 || t.repeat == 0 || t.keep_checkpoints == 0 {
+            return Err(
+                "train.epochs, train.repeat and train.keep_checkpoints must be positive".into(),
+            );
+        }
+        if t.milestones.windows(2).any(|w| w[0] >= w[1]) {
+            return Err(format!(
+                "train.milestones = {:?} must be strictly increasing",
+                t.milestones
+            ));
+        }
+        if !(t.gamma > 0.0 && t.gamma <= 1.0) {
+            return Err(format!("train.gamma = {} must be in (0, 1]", t.gamma));
         }
         Ok(())
     }

@@ -23,15 +23,18 @@
 pub mod autograd;
 pub mod config;
 pub mod data;
+pub mod demo;
 pub mod error;
 pub mod eval;
 pub mod geometry;
+pub mod interchange;
 pub mod kernels;
 pub mod model;
 pub mod nn;
 pub mod ops;
 pub mod sysinfo;
 pub mod tensor;
+pub mod train;
 pub mod viz;
 
 pub use autograd::{NoGradGuard, no_grad};

@@ -36,6 +36,12 @@ impl From<LayoutArg> for Layout {
     }
 }
 
+#[derive(Clone, Copy, ValueEnum, PartialEq, Eq)]
+enum DtypeArg {
+    F32,
+    F64,
+}
+
 #[derive(Subcommand)]
 enum Cmd {
     /// Print the thread count, the detected SIMD level and the build profile.
@@ -69,6 +75,148 @@ enum Cmd {
         #[arg(long, default_value = "train,val")]
         split: String,
     },
+    /// Train a detector on the train split of a data root (resumable; see the run directory's files).
+    Train {
+        /// Preset name or TOML file.
+        #[arg(long, default_value = "small")]
+        config: String,
+        /// Data root (ScanNet or ARKitScenes layout).
+        #[arg(long)]
+        data: PathBuf,
+        /// Run directory (log, checkpoints, loss curve).
+        #[arg(long)]
+        out: PathBuf,
+        /// Optimiser steps (default: the config's epochs).
+        #[arg(long, conflicts_with = "epochs")]
+        steps: Option<u64>,
+        /// Epochs of `repeat` passes over the train split.
+        #[arg(long)]
+        epochs: Option<usize>,
+        /// Seed of initialisation, scene order and view sampling.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Element type.
+        #[arg(long, value_enum, default_value = "f32")]
+        dtype: DtypeArg,
+        /// Continue from the newest checkpoint in --out (bit-identical to an uninterrupted run).
+        #[arg(long)]
+        resume: bool,
+        /// Also checkpoint every N steps.
+        #[arg(long, default_value_t = 0)]
+        checkpoint_every: u64,
+        /// Skip validation at epoch ends.
+        #[arg(long)]
+        no_val: bool,
+        /// ImageNet backbone weights (safetensors, torchvision names) to start from.
+        #[arg(long)]
+        backbone_weights: Option<PathBuf>,
+        /// Layout (default: detected).
+        #[arg(long, value_enum)]
+        layout: Option<LayoutArg>,
+    },
+    /// Evaluate a checkpoint on a split: per-class AP and recall at IoU 0.25 and 0.5, mAP, mAR.
+    Eval {
+        /// Checkpoint (from `train`, `demo` or `import`).
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Data root.
+        #[arg(long)]
+        data: PathBuf,
+        /// Split.
+        #[arg(long, default_value = "val")]
+        split: String,
+        /// Also write the results as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Layout (default: detected).
+        #[arg(long, value_enum)]
+        layout: Option<LayoutArg>,
+    },
+    /// Detect objects in one scene: boxes as JSON, detections drawn on source views with a bird's-eye plot.
+    Predict {
+        /// Checkpoint.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Data root holding the scene.
+        #[arg(long)]
+        data: PathBuf,
+        /// Scene id.
+        #[arg(long)]
+        scene: String,
+        /// Output folder (predictions.json, detections.png).
+        #[arg(long)]
+        out: PathBuf,
+        /// Minimum score of the boxes drawn (all are written to JSON).
+        #[arg(long, default_value_t = 0.3)]
+        min_score: f64,
+        /// Layout (default: detected).
+        #[arg(long, value_enum)]
+        layout: Option<LayoutArg>,
+    },
+    /// Write a checkpoint's parameters and buffers under mmdet3d / NeRF-Det names (safetensors).
+    Export {
+        /// Checkpoint.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Output weights file.
+        #[arg(long)]
+        out: PathBuf,
+        /// Element type written.
+        #[arg(long, value_enum, default_value = "f32")]
+        dtype: DtypeArg,
+    },
+    /// Build a checkpoint from a weights file with mmdet3d / NeRF-Det names and a config.
+    Import {
+        /// Preset or TOML file describing the model.
+        #[arg(long)]
+        config: String,
+        /// Weights (safetensors, reference names).
+        #[arg(long)]
+        weights: PathBuf,
+        /// Output checkpoint.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Dump named inputs, parameters, activations, losses and gradients of one training pass on a generated
+    /// scene (safetensors), for comparing another backend layer by layer.
+    Trace {
+        /// Preset or TOML file.
+        #[arg(long, default_value = "tiny")]
+        config: String,
+        /// Seed of the scene, the view choice and the initialisation.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Output file.
+        #[arg(long)]
+        out: PathBuf,
+        /// Element type.
+        #[arg(long, value_enum, default_value = "f32")]
+        dtype: DtypeArg,
+    },
+    /// Everything on defaults: synthetic rooms -> training of `small` from scratch -> held-out mAP -> pictures.
+    Demo {
+        /// Output folder.
+        #[arg(long, default_value = "demo-out")]
+        out: PathBuf,
+        /// Time budget in minutes.
+        #[arg(long, default_value_t = 15.0)]
+        minutes: f64,
+        /// Preset or TOML file.
+        #[arg(long, default_value = "small")]
+        config: String,
+        /// Rooms to generate (20% held out).
+        #[arg(long, default_value_t = 30)]
+        scenes: usize,
+        /// Views per room.
+        #[arg(long, default_value_t = 40)]
+        views: usize,
+        /// Seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Train exactly this many steps instead of filling the time budget.
+        #[arg(long)]
+        steps: Option<u64>,
+    },
     /// Draw a contact sheet of a scene's views with its GT boxes and a bird's-eye plot.
     ShowScene {
         /// Data root (ScanNet or ARKitScenes layout; detected from its contents).
@@ -99,11 +247,64 @@ fn parse_size(s: &str) -> Result<(usize, usize)> {
 }
 
 fn detect_layout(root: &std::path::Path) -> Layout {
-    if root.join("posed_images").is_dir() {
-        Layout::Scannet
-    } else {
-        Layout::Arkit
-    }
+    data::detect_layout(root)
+}
+
+fn run_train<T: go_n3rdet::Float>(opts: &go_n3rdet::train::trainer::TrainOptions) -> Result<()> {
+    use go_n3rdet::train::trainer::{Event, train};
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:30} {pos}/{len} steps  {elapsed} (eta {eta})  {msg}",
+        )
+        .expect("template"),
+    );
+    let mut rate = 0.0f64;
+    let summary = train::<T>(opts, &mut |ev| match ev {
+        Event::Start(done, total) => {
+            bar.set_length(total);
+            bar.set_position(done);
+            if done > 0 {
+                bar.println(format!("resuming at step {done}"));
+            }
+        }
+        Event::Step(r) => {
+            rate = if rate == 0.0 {
+                1.0 / r.seconds
+            } else {
+                0.9 * rate + 0.1 / r.seconds
+            };
+            let terms: Vec<String> = r
+                .losses
+                .iter()
+                .map(|(n, v)| format!("{}={v:.3}", n.trim_end_matches("_loss")))
+                .collect();
+            bar.set_position(r.step);
+            bar.set_message(format!(
+                "ep {} lr {:.1e} {} |g| {:.2} {:.2} steps/s",
+                r.epoch,
+                r.lr,
+                terms.join(" "),
+                r.grad_norm,
+                rate
+            ));
+        }
+        Event::Validation(epoch, m) => bar.println(format!(
+            "epoch {epoch}: val mAP@0.25 {:.4}  mAP@0.5 {:.4}",
+            m.map[0], m.map[1]
+        )),
+        Event::Checkpoint(_) => {}
+    })?;
+    bar.finish_and_clear();
+    println!(
+        "trained {} steps in {:.0} s; checkpoint {}; log {}; loss curve {}",
+        summary.steps,
+        summary.seconds,
+        summary.checkpoint.display(),
+        opts.out.join("log.jsonl").display(),
+        opts.out.join("loss.png").display()
+    );
+    Ok(())
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -169,6 +370,251 @@ fn run(cli: Cli) -> Result<()> {
                     .collect();
                 println!("  {sp}: {}", names.join(" "));
             }
+        }
+        Cmd::Train {
+            config,
+            data: root,
+            out,
+            steps,
+            epochs,
+            seed,
+            dtype,
+            resume,
+            checkpoint_every,
+            no_val,
+            backbone_weights,
+            layout,
+        } => {
+            use go_n3rdet::train::trainer::{Length, TrainOptions};
+            let layout = layout
+                .map(Layout::from)
+                .unwrap_or_else(|| detect_layout(&root));
+            let opts = TrainOptions {
+                config: go_n3rdet::config::Config::load(&config)?,
+                data: root,
+                layout,
+                out,
+                length: match (steps, epochs) {
+                    (Some(n), _) => Length::Steps(n),
+                    (None, Some(e)) => Length::Epochs(e),
+                    _ => Length::Config,
+                },
+                seed,
+                resume,
+                checkpoint_every,
+                validate: !no_val,
+                backbone_weights,
+                stop_after: None,
+            };
+            match dtype {
+                DtypeArg::F32 => run_train::<f32>(&opts)?,
+                DtypeArg::F64 => run_train::<f64>(&opts)?,
+            }
+        }
+        Cmd::Eval {
+            checkpoint,
+            data: root,
+            split,
+            json,
+            layout,
+        } => {
+            use go_n3rdet::eval::detect::{format_table, predict_scenes, score, to_json};
+            let layout = layout
+                .map(Layout::from)
+                .unwrap_or_else(|| detect_layout(&root));
+            let ck = go_n3rdet::train::checkpoint::load::<f32>(&checkpoint)?;
+            let (det, _) = go_n3rdet::model::detector::Detector::new::<f32>(&ck.config, 0);
+            let scenes = go_n3rdet::train::trainer::load_split(&root, &split, layout)?;
+            let bar = indicatif::ProgressBar::new(scenes.len() as u64);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "eval {bar:30} {pos}/{len} scenes  {elapsed}",
+                )
+                .expect("template"),
+            );
+            let preds = predict_scenes(&det, &ck.store, &scenes, &mut |d, _| {
+                bar.set_position(d as u64)
+            })?;
+            bar.finish_and_clear();
+            let r = score(&preds, &scenes);
+            let classes = scenes[0].classes.clone();
+            print!("{}", format_table(&r, &classes));
+            if let Some(j) = json {
+                let text = serde_json::to_string_pretty(&to_json(&r, &classes)).expect("json");
+                data::io::write_atomic(&j, text.as_bytes())?;
+                println!("wrote {}", j.display());
+            }
+        }
+        Cmd::Predict {
+            checkpoint,
+            data: root,
+            scene,
+            out,
+            min_score,
+            layout,
+        } => {
+            let layout = layout
+                .map(Layout::from)
+                .unwrap_or_else(|| detect_layout(&root));
+            let ck = go_n3rdet::train::checkpoint::load::<f32>(&checkpoint)?;
+            let (det, _) = go_n3rdet::model::detector::Detector::new::<f32>(&ck.config, 0);
+            let s = std::sync::Arc::new(data::read_scene(&root, &scene, layout)?);
+            for w in &s.warnings {
+                eprintln!("warning: {w}");
+            }
+            let preds = go_n3rdet::eval::detect::predict_scenes(
+                &det,
+                &ck.store,
+                std::slice::from_ref(&s),
+                &mut |_, _| {},
+            )?;
+            let p = &preds[0];
+            std::fs::create_dir_all(&out)
+                .map_err(|e| Error::at(&out, format!("cannot create: {e}")))?;
+            let json: Vec<serde_json::Value> = p
+                .detections
+                .iter()
+                .map(|d| {
+                    serde_json::json!({"center": d.center, "size": d.size, "score": d.score,
+                        "label": d.label, "class": s.classes.get(d.label)})
+                })
+                .collect();
+            let jp = out.join("predictions.json");
+            data::io::write_atomic(
+                &jp,
+                serde_json::to_string_pretty(
+                    &serde_json::json!({"scene": s.name, "detections": json}),
+                )
+                .expect("json")
+                .as_bytes(),
+            )?;
+            let frames: Vec<usize> = (0..6.min(s.frames.len()))
+                .map(|i| i * s.frames.len() / 6.min(s.frames.len()))
+                .collect();
+            let cv =
+                go_n3rdet::viz::preview::detection_sheet(&s, &frames, &p.detections, min_score)?;
+            let pp = out.join("detections.png");
+            cv.save_png(&pp)?;
+            println!(
+                "{} detections ({} with score >= {min_score}); wrote {} and {}",
+                p.detections.len(),
+                p.detections.iter().filter(|d| d.score >= min_score).count(),
+                jp.display(),
+                pp.display()
+            );
+        }
+        Cmd::Export {
+            checkpoint,
+            out,
+            dtype,
+        } => {
+            let ck = go_n3rdet::train::checkpoint::load::<f64>(&checkpoint)?;
+            let fd = match dtype {
+                DtypeArg::F32 => go_n3rdet::nn::weights::FileDtype::F32,
+                DtypeArg::F64 => go_n3rdet::nn::weights::FileDtype::F64,
+            };
+            let n = go_n3rdet::interchange::export_weights(&ck.store, &ck.config, &out, fd)?;
+            println!("wrote {n} tensors to {}", out.display());
+        }
+        Cmd::Import {
+            config,
+            weights,
+            out,
+        } => {
+            let cfg = go_n3rdet::config::Config::load(&config)?;
+            let store = go_n3rdet::interchange::import_weights::<f32>(&cfg, &weights)?;
+            let opt = go_n3rdet::train::optim::AdamW::new(
+                go_n3rdet::train::optim::AdamWConfig::from_train(&cfg.train),
+                &store,
+            );
+            let state = go_n3rdet::train::checkpoint::RunState {
+                step: 0,
+                epoch: 0,
+                seed: 0,
+                data_rng: go_n3rdet::SeededRng::new(0).state(),
+            };
+            go_n3rdet::train::checkpoint::save(&out, &cfg, &store, &opt, &state)?;
+            println!(
+                "imported {} tensors into {} (usable by eval, predict and export)",
+                store.entries().len(),
+                out.display()
+            );
+        }
+        Cmd::Trace {
+            config,
+            seed,
+            out,
+            dtype,
+        } => {
+            let cfg = go_n3rdet::config::Config::load(&config)?;
+            let n = match dtype {
+                DtypeArg::F32 => go_n3rdet::interchange::write_trace::<f32>(&cfg, seed, &out)?,
+                DtypeArg::F64 => go_n3rdet::interchange::write_trace::<f64>(&cfg, seed, &out)?,
+            };
+            println!("wrote {n} tensors to {}", out.display());
+        }
+        Cmd::Demo {
+            out,
+            minutes,
+            config,
+            scenes,
+            views,
+            seed,
+            steps,
+        } => {
+            use go_n3rdet::demo::{DemoEvent, DemoOptions, run as run_demo};
+            use go_n3rdet::train::trainer::Event;
+            let opts = DemoOptions {
+                out,
+                minutes,
+                config,
+                scenes,
+                views,
+                seed,
+                steps,
+            };
+            let bar = indicatif::ProgressBar::new(0);
+            bar.set_style(
+                indicatif::ProgressStyle::with_template(
+                    "train {bar:30} {pos}/{len} steps  {elapsed} (eta {eta})  {msg}",
+                )
+                .expect("template"),
+            );
+            let t = std::time::Instant::now();
+            let s = run_demo(&opts, &mut |e| match e {
+                DemoEvent::Phase(p) => {
+                    bar.println(format!("[{:>4.0} s] {p}", t.elapsed().as_secs_f64()))
+                }
+                DemoEvent::Train(Event::Start(_, total)) => bar.set_length(total),
+                DemoEvent::Train(Event::Step(r)) => {
+                    bar.set_position(r.step);
+                    let terms: Vec<String> = r
+                        .losses
+                        .iter()
+                        .map(|(n, v)| format!("{}={v:.3}", n.trim_end_matches("_loss")))
+                        .collect();
+                    bar.set_message(format!(
+                        "ep {} lr {:.0e} {}",
+                        r.epoch,
+                        r.lr,
+                        terms.join(" ")
+                    ));
+                }
+                DemoEvent::Train(_) => {}
+            })?;
+            bar.finish_and_clear();
+            print!(
+                "{}",
+                std::fs::read_to_string(opts.out.join("metrics.txt")).unwrap_or_default()
+            );
+            println!(
+                "demo done in {:.1} min: {} steps, held-out mAP@0.25 {:.4}, mAP@0.5 {:.4}\nreport: {}",
+                s.seconds / 60.0,
+                s.steps,
+                s.map[0],
+                s.map[1],
+                s.report.display()
+            );
         }
         Cmd::ShowScene {
             data: root,

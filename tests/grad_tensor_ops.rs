@@ -30,6 +30,13 @@ proptest! {
     }
 
     #[test]
+    fn sinusoidal_encoding(n in 1usize..6, d in 1usize..4, l in 0usize..11, seed in any::<u64>()) {
+        // large frequencies oscillate fast: keep x small enough that finite differences resolve 2^(L-1)
+        let x = rt(&[n, d], -0.3, 0.3, seed);
+        check(|t| t[0].sinusoidal_encoding(l), vec![x]);
+    }
+
+    #[test]
     fn shape_ops(shape in prop::collection::vec(1usize..4, 2..5), seed in any::<u64>()) {
         let x = rt(&shape, -2.0, 2.0, seed);
         let rank = shape.len();
@@ -135,4 +142,26 @@ fn no_grad_ops_sort_topk_searchsorted() {
     let u = Tensor::<f64>::from_f64s(&[0.0, 0.3, 0.5, 1.0, 1.5], &[5]);
     assert_eq!(cdf.searchsorted(&u, false), vec![0, 2, 2, 4, 5]);
     assert_eq!(cdf.searchsorted(&u, true), vec![1, 2, 4, 5, 5]);
+}
+
+#[test]
+fn sinusoidal_encoding_matches_its_formula() {
+    // [x, sin(2^k x_j), sin(2^k x_j + pi/2)], k-major, checked against direct sin calls in f64
+    let x = Tensor::<f64>::from_f64s(&[0.3, -2.7, 3.1, 1e-3, 2.9, -0.4], &[2, 3]);
+    let l = 10;
+    let e = x.sinusoidal_encoding(l);
+    assert_eq!(e.shape(), [2, 3 + 6 * l]);
+    for r in 0..2 {
+        for j in 0..3 {
+            let xv = x.at(&[r, j]);
+            assert_eq!(e.at(&[r, j]), xv);
+            for k in 0..l {
+                let a = 2f64.powi(k as i32) * xv;
+                let s = e.at(&[r, 3 + 3 * k + j]);
+                let c = e.at(&[r, 3 + 3 * l + 3 * k + j]);
+                assert!((s - a.sin()).abs() < 1e-12, "sin k={k}: {s} vs {}", a.sin());
+                assert!((c - (a + std::f64::consts::FRAC_PI_2).sin()).abs() < 1e-12);
+            }
+        }
+    }
 }

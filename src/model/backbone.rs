@@ -1,6 +1,7 @@
 //! ResNet 18/34/50/101 with torchvision structure and parameter names (`backbone.conv1.weight`,
 //! `backbone.layer1.0.bn1.running_mean`, ...), a channel `width` multiplier for tiny configs, frozen early
-//! stages, and every BN in eval mode with frozen affine (reference §5.1).
+//! stages, and every BN in eval mode with frozen affine (reference §5.1; `norm_eval = false` trains the BN of
+//! unfrozen stages instead, for training from scratch).
 
 use crate::config::BackboneConfig;
 use crate::nn::layers::{BatchNorm, Conv, Init};
@@ -44,8 +45,11 @@ impl ResNet {
         let w = cfg.width;
         let stem_c = scaled(64, w);
         let frozen = |stage: usize| stage < cfg.frozen_stages; // stage 0 = stem + layer1 when frozen_stages = 1
-        let bn = |store: &mut ParamStore<T>, name: &str, c: usize| {
-            BatchNorm::new(store, name, c, false, true)
+        // reference: every BN in eval mode with frozen affine (norm_eval); from scratch, BN of trainable stages
+        // may use batch statistics over the views and learn its affine instead
+        let bn = |store: &mut ParamStore<T>, name: &str, c: usize, stage: usize| {
+            let learn = !cfg.norm_eval && !frozen(stage);
+            BatchNorm::new(store, name, c, learn, !learn)
         };
         let stem = (
             Conv::new(
@@ -62,7 +66,7 @@ impl ResNet {
                 Init::KaimingFanOut,
                 !frozen(0),
             ),
-            bn(store, &format!("{prefix}.bn1"), stem_c),
+            bn(store, &format!("{prefix}.bn1"), stem_c, 0),
         );
         let mut inplanes = stem_c;
         let mut layers = Vec::new();
@@ -102,7 +106,7 @@ impl ResNet {
                             Init::KaimingFanOut,
                             trainable,
                         );
-                        (conv, bn(store, &format!("{p}.bn{}", i + 1), b))
+                        (conv, bn(store, &format!("{p}.bn{}", i + 1), b, li))
                     })
                     .collect();
                 let down = (stride != 1 || inplanes != planes * exp).then(|| {
@@ -121,7 +125,7 @@ impl ResNet {
                             Init::KaimingFanOut,
                             trainable,
                         ),
-                        bn(store, &format!("{p}.downsample.1"), planes * exp),
+                        bn(store, &format!("{p}.downsample.1"), planes * exp, li),
                     )
                 });
                 layer.push(Block { convs, down });

@@ -107,6 +107,15 @@ impl Detector {
 
     /// P2 features cropped to (floor(h/4), floor(w/4)) of the unpadded image (reference §5.2).
     pub fn features<T: Float>(&self, ctx: &Ctx<T>, batch: &ViewBatch) -> Tensor<T> {
+        self.features_with_levels(ctx, batch).0
+    }
+
+    /// P2 (cropped) and the backbone's C2..C5.
+    pub fn features_with_levels<T: Float>(
+        &self,
+        ctx: &Ctx<T>,
+        batch: &ViewBatch,
+    ) -> (Tensor<T>, Vec<Tensor<T>>) {
         let imgs = batch.images.cast::<T>();
         let c = self.backbone.forward(ctx, &imgs);
         let p2 = self.fpn.forward_p2(ctx, &c);
@@ -117,11 +126,12 @@ impl Detector {
         } else {
             p2
         };
-        if p2.dim(3) > wf {
+        let p2 = if p2.dim(3) > wf {
             p2.narrow(3, 0, wf)
         } else {
             p2
-        }
+        };
+        (p2, c)
     }
 
     /// The fused volume.
@@ -138,17 +148,31 @@ impl Detector {
     /// recording a graph, so no activation is kept).
     pub fn forward<T: Float>(&self, ctx: &Ctx<T>, batch: &ViewBatch) -> Output<T> {
         let _no_grad = (!ctx.training).then(crate::autograd::NoGradGuard::new);
-        let feat = self.features(ctx, batch);
+        let (feat, cs) = self.features_with_levels(ctx, batch);
         let vol = self.volume(ctx, &feat, batch);
         let x = vol.features.unsqueeze(0);
         let levels = self.neck.forward(ctx, &x);
         let outs = self.head.forward(ctx, &levels);
-        let mut intermediates = vec![
-            ("p2".to_string(), feat.clone()),
-            ("volume".to_string(), vol.features.clone()),
-        ];
+        let mut intermediates: Vec<(String, Tensor<T>)> = cs
+            .iter()
+            .enumerate()
+            .map(|(i, c)| (format!("backbone.c{}", i + 2), c.clone()))
+            .collect();
+        intermediates.push(("neck.p2".to_string(), feat.clone()));
+        if let Some(off) = &vol.offsets {
+            intermediates.push(("volume.peom.offsets".to_string(), off.clone()));
+        }
+        intermediates.push(("volume.positions".to_string(), vol.positions.clone()));
+        intermediates.push(("volume.features".to_string(), vol.features.clone()));
         for (i, l) in levels.iter().enumerate() {
             intermediates.push((format!("neck_3d.out{i}"), l.clone()));
+        }
+        for (i, o) in outs.iter().enumerate() {
+            intermediates.push((format!("bbox_head.level{i}.cls"), o.cls.clone()));
+            intermediates.push((format!("bbox_head.level{i}.dist"), o.dist.clone()));
+            if let Some(c) = &o.center {
+                intermediates.push((format!("bbox_head.level{i}.center"), c.clone()));
+            }
         }
         let v0 = self.cfg.volume.voxel_size;
         if ctx.training {

@@ -183,14 +183,18 @@ pub fn focal_loss_sum<T: Float>(
 ) -> Tensor<T> {
     let q = logits.sigmoid();
     let one_minus_q = q.neg().add_scalar(1.0);
-    let pos = one_minus_q
-        .powf(gamma)
+    // γ = 2 (the reference) as a product: powf is the slowest op of the loss
+    let pow = |t: &Tensor<T>| {
+        if gamma == 2.0 {
+            t.mul(t)
+        } else {
+            t.powf(gamma)
+        }
+    };
+    let pos = pow(&one_minus_q)
         .mul(&logits.neg().softplus())
         .mul_scalar(alpha);
-    let neg = q
-        .powf(gamma)
-        .mul(&logits.softplus())
-        .mul_scalar(1.0 - alpha);
+    let neg = pow(&q).mul(&logits.softplus()).mul_scalar(1.0 - alpha);
     let t1 = targets;
     let t0 = targets.neg().add_scalar(1.0);
     pos.mul(t1).add(&neg.mul(&t0)).sum_all()

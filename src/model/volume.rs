@@ -91,20 +91,7 @@ pub struct VolumeOut<T: Float> {
 /// Sinusoidal position encoding (reference §6.4): [x, sin(2^k x_j), sin(2^k x_j + π/2)] with k-major blocks,
 /// k = 0..n_freq-1, no π factor: (N, 3) -> (N, 3 + 6·n_freq).
 pub fn positional_encoding<T: Float>(x: &Tensor<T>, n_freq: usize) -> Tensor<T> {
-    let n = x.dim(0);
-    let freqs: Vec<f64> = (0..n_freq).flat_map(|k| [2f64.powi(k as i32); 3]).collect();
-    let f = Tensor::from_f64s(&freqs, &[1, 3 * n_freq]);
-    let rep = Tensor::concat(&vec![x.clone(); n_freq], 1); // (N, 3·n_freq), k-major
-    let scaled = rep.mul(&f);
-    let _ = n;
-    Tensor::concat(
-        &[
-            x.clone(),
-            scaled.sin(),
-            scaled.add_scalar(std::f64::consts::FRAC_PI_2).sin(),
-        ],
-        1,
-    )
+    x.sinusoidal_encoding(n_freq)
 }
 
 /// PEOM parameters (paper §3.2): the offset MLP (Eq. 4) and the position encoder (Eq. 9).

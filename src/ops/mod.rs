@@ -4,6 +4,7 @@
 //! reduction sums in a fixed order, so results are bit-identical at any number of threads.
 
 pub mod elementwise;
+pub mod encoding;
 pub mod index;
 pub mod linalg;
 pub mod reduce;

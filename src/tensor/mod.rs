@@ -279,6 +279,14 @@ impl<T: Float> Tensor<T> {
             .and_then(|n| n.grad.lock().unwrap().clone())
     }
 
+    /// Replaces the accumulated gradient of a leaf (gradient clipping); no effect on tensors without a graph.
+    pub fn set_grad(&self, g: Tensor<T>) {
+        assert_eq!(g.shape(), self.shape(), "set_grad: shape mismatch");
+        if let Some(n) = &self.inner.node {
+            *n.grad.lock().unwrap() = Some(g.detach());
+        }
+    }
+
     /// Clears the accumulated gradient of a leaf.
     pub fn zero_grad(&self) {
         if let Some(n) = &self.inner.node {

@@ -1,7 +1,8 @@
 //! Pictures for people: a small RGB canvas with lines, rectangles and bitmap text, class colours, and the
-//! scene preview of `go-n3rdet show-scene`.
+//! scene preview of `go-n3rdet show-scene`, loss plots, and prediction pictures.
 
 pub mod font;
+pub mod plot;
 pub mod preview;
 
 use image::{Rgb, RgbImage};

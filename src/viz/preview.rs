@@ -1,13 +1,25 @@
 //! `go-n3rdet show-scene`: a contact sheet of views with the GT boxes' edges projected onto them, and a
 //! bird's-eye plot of the boxes and the camera path, so a person can see at a glance that geometry and labels
-//! line up.
+//! line up. The same sheet with predicted boxes over the GT is what `go-n3rdet predict` draws.
 
 use nalgebra::{Vector3, Vector4};
 
 use crate::data::scene::Scene;
 use crate::error::{Error, Result};
 use crate::geometry::{Aabb, Camera};
+use crate::model::head::Detection;
 use crate::viz::{Canvas, class_color};
+
+/// A box to draw: extent, colour and line thickness.
+#[derive(Clone, Copy, Debug)]
+pub struct DrawBox {
+    /// Extent.
+    pub aabb: Aabb,
+    /// Colour.
+    pub color: [u8; 3],
+    /// Line thickness in canvas pixels.
+    pub thick: i64,
+}
 
 /// Draws the edges of a 3D box projected by `cam` onto a canvas region at offset (ox, oy) with pixel `scale`
 /// (image pixels to canvas pixels). Edges are clipped to the near plane z = 0.05 m.
@@ -19,6 +31,7 @@ pub fn draw_box_edges(
     oy: f64,
     scale: f64,
     color: [u8; 3],
+    thick: i64,
     region: (f64, f64),
 ) {
     let w2c = cam.world_to_cam();
@@ -59,7 +72,7 @@ pub fn draw_box_edges(
                         ox + u * scale,
                         oy + v * scale,
                         color,
-                        2,
+                        thick,
                     );
                 }
                 last = Some((u, v));
@@ -83,6 +96,74 @@ pub fn scene_preview(scene: &Scene, views: usize) -> Result<Canvas> {
         )));
     }
     let idx: Vec<usize> = (0..views).map(|i| i * scene.frames.len() / views).collect();
+    let boxes: Vec<DrawBox> = scene
+        .boxes
+        .iter()
+        .map(|b| DrawBox {
+            aabb: b.aabb(),
+            color: class_color(b.label),
+            thick: 2,
+        })
+        .collect();
+    let mut labels: Vec<usize> = scene.boxes.iter().map(|b| b.label).collect();
+    labels.sort_unstable();
+    labels.dedup();
+    let title = format!(
+        "{}  {} frames  {} boxes",
+        scene.name,
+        scene.frames.len(),
+        scene.boxes.len()
+    );
+    sheet(scene, &idx, &boxes, &title, &labels)
+}
+
+/// The sheet of `go-n3rdet predict`: GT boxes thin and white, detections with score >= `min_score` in their
+/// class colours, on the frames `frames` and in the bird's-eye plot.
+pub fn detection_sheet(
+    scene: &Scene,
+    frames: &[usize],
+    dets: &[Detection],
+    min_score: f64,
+) -> Result<Canvas> {
+    if let Some(&f) = frames.iter().find(|&&f| f >= scene.frames.len()) {
+        return Err(Error::msg(format!("scene {} has no frame {f}", scene.name)));
+    }
+    let shown: Vec<&Detection> = dets.iter().filter(|d| d.score >= min_score).collect();
+    let mut boxes: Vec<DrawBox> = scene
+        .boxes
+        .iter()
+        .map(|b| DrawBox {
+            aabb: b.aabb(),
+            color: [235, 235, 235],
+            thick: 1,
+        })
+        .collect();
+    boxes.extend(shown.iter().map(|d| DrawBox {
+        aabb: Aabb::from_center_size(d.center, d.size),
+        color: class_color(d.label),
+        thick: 2,
+    }));
+    let mut labels: Vec<usize> = shown.iter().map(|d| d.label).collect();
+    labels.sort_unstable();
+    labels.dedup();
+    let title = format!(
+        "{}  GT {} (white)  detections {} with score >= {min_score}",
+        scene.name,
+        scene.boxes.len(),
+        shown.len()
+    );
+    sheet(scene, frames, &boxes, &title, &labels)
+}
+
+/// Thumbnails of frames `idx` with `boxes` projected, the bird's-eye plot and a legend of `labels`.
+fn sheet(
+    scene: &Scene,
+    idx: &[usize],
+    boxes: &[DrawBox],
+    title: &str,
+    labels: &[usize],
+) -> Result<Canvas> {
+    let views = idx.len();
     let imgs: Vec<image::RgbImage> = idx
         .iter()
         .map(|&i| scene.load_rgb(i))
@@ -99,18 +180,7 @@ pub fn scene_preview(scene: &Scene, views: usize) -> Result<Canvas> {
     let width = cols * (tw + pad) + bev + pad + legend_w + pad;
     let height = (rows * (th + pad) + pad).max(bev + 2 * pad) + 18;
     let mut cv = Canvas::new(width as u32, height as u32, [24, 24, 28]);
-    cv.text(
-        pad,
-        4,
-        &format!(
-            "{}  {} frames  {} boxes",
-            scene.name,
-            scene.frames.len(),
-            scene.boxes.len()
-        ),
-        [230, 230, 230],
-        2,
-    );
+    cv.text(pad, 4, title, [230, 230, 230], 2);
     let top = 22;
     for (k, (&fi, img)) in idx.iter().zip(&imgs).enumerate() {
         let (r, c) = (k as i64 / cols, k as i64 % cols);
@@ -123,15 +193,16 @@ pub fn scene_preview(scene: &Scene, views: usize) -> Result<Canvas> {
         );
         cv.blit(&thumb, ox, oy);
         let cam = &scene.frames[fi].camera;
-        for b in &scene.boxes {
+        for b in boxes {
             draw_box_edges(
                 &mut cv,
                 cam,
-                &b.aabb(),
+                &b.aabb,
                 ox as f64,
                 oy as f64,
                 scale,
-                class_color(b.label),
+                b.color,
+                b.thick,
                 (w0, h0),
             );
         }
@@ -139,14 +210,11 @@ pub fn scene_preview(scene: &Scene, views: usize) -> Result<Canvas> {
     }
     // bird's-eye view
     let bx0 = pad + cols * (tw + pad);
-    draw_bev(&mut cv, scene, bx0, top, bev, &idx);
+    draw_bev(&mut cv, scene, boxes, bx0, top, bev, idx);
     // legend
     let lx = bx0 + bev + pad;
     let mut ly = top;
-    let mut labels: Vec<usize> = scene.boxes.iter().map(|b| b.label).collect();
-    labels.sort_unstable();
-    labels.dedup();
-    for l in labels {
+    for &l in labels {
         cv.fill_rect(lx, ly, 10, 10, class_color(l));
         let name = scene.classes.get(l).map(String::as_str).unwrap_or("?");
         cv.text(lx + 14, ly + 2, name, [220, 220, 220], 1);
@@ -156,7 +224,15 @@ pub fn scene_preview(scene: &Scene, views: usize) -> Result<Canvas> {
 }
 
 /// The bird's-eye plot: boxes as footprints in class colours, cameras as dots with a heading tick.
-fn draw_bev(cv: &mut Canvas, scene: &Scene, x0: i64, y0: i64, size: i64, highlight: &[usize]) {
+fn draw_bev(
+    cv: &mut Canvas,
+    scene: &Scene,
+    boxes: &[DrawBox],
+    x0: i64,
+    y0: i64,
+    size: i64,
+    highlight: &[usize],
+) {
     cv.fill_rect(x0, y0, size, size, [40, 40, 46]);
     let mut pts: Vec<[f64; 2]> = scene
         .frames
@@ -218,10 +294,10 @@ fn draw_bev(cv: &mut Canvas, scene: &Scene, x0: i64, y0: i64, size: i64, highlig
             );
         }
     }
-    for b in &scene.boxes {
-        let a = b.aabb();
+    for b in boxes {
+        let a = b.aabb;
         let (p, q) = (map(a.min[0], a.min[1]), map(a.max[0], a.max[1]));
-        cv.rect(p.0, p.1, q.0, q.1, class_color(b.label), 2);
+        cv.rect(p.0, p.1, q.0, q.1, b.color, b.thick);
     }
     let mut prev: Option<(f64, f64)> = None;
     for (i, f) in scene.frames.iter().enumerate() {

@@ -1,0 +1,233 @@
+//! `go-n3rdet demo`: the whole tool on built-in defaults. Synthetic train and val rooms are generated, the
+//! `small` preset is trained from scratch for as many steps as fit the time budget (measured on this machine
+//! first, then fixed, so the run itself is deterministic and can be repeated with `train --steps N`), the model
+//! is evaluated on the held-out rooms, and a report with the metrics table, the loss curve and detection
+//! pictures is written.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use crate::config::Config;
+use crate::data::Layout;
+use crate::data::synth::{SynthOptions, generate};
+use crate::error::{Error, Result};
+use crate::eval::detect::{format_table, predict_scenes, score, to_json};
+use crate::model::detector::Detector;
+use crate::nn::Ctx;
+use crate::train::trainer::{Event, Length, TrainOptions, load_split, train};
+
+/// Demo settings.
+#[derive(Clone, Debug)]
+pub struct DemoOptions {
+    /// Output folder.
+    pub out: PathBuf,
+    /// Total time budget in minutes (generation, training, evaluation, pictures).
+    pub minutes: f64,
+    /// Preset or config file.
+    pub config: String,
+    /// Rooms to generate; 20% of them are held out for evaluation.
+    pub scenes: usize,
+    /// Views per generated scene.
+    pub views: usize,
+    /// Seed of the data and the run.
+    pub seed: u64,
+    /// Fixed number of steps instead of the time-budget estimate.
+    pub steps: Option<u64>,
+}
+
+impl Default for DemoOptions {
+    fn default() -> Self {
+        Self {
+            out: PathBuf::from("demo-out"),
+            minutes: 15.0,
+            config: "small".into(),
+            scenes: 30,
+            views: 40,
+            seed: 0,
+            steps: None,
+        }
+    }
+}
+
+/// What the demo reports on the way.
+pub enum DemoEvent<'a> {
+    /// A phase starts.
+    Phase(&'a str),
+    /// A training event.
+    Train(Event<'a>),
+}
+
+/// What the demo produced.
+#[derive(Clone, Debug)]
+pub struct DemoSummary {
+    /// mAP@0.25 and mAP@0.5 on the held-out scenes.
+    pub map: [f64; 2],
+    /// The report (Markdown).
+    pub report: PathBuf,
+    /// Steps trained.
+    pub steps: u64,
+    /// Seconds in total.
+    pub seconds: f64,
+}
+
+/// Seconds per training step of `cfg` on this machine (a throwaway model on one prepared scene, the mean of two
+/// steps after a warm-up).
+fn step_seconds(cfg: &Config, data: &Path) -> Result<f64> {
+    let scenes = load_split(data, "train", Layout::Scannet)?;
+    let batch = crate::data::pipeline::prepare(&scenes[0], &cfg.data, 1, true)?;
+    let (det, store) = Detector::new::<f32>(cfg, 1);
+    let mut times = Vec::new();
+    for _ in 0..3 {
+        let t = Instant::now();
+        let ctx = Ctx::new(&store, true);
+        let out = det.forward(&ctx, &batch);
+        out.total_loss().backward();
+        store.zero_grad();
+        times.push(t.elapsed().as_secs_f64());
+    }
+    Ok((times[1] + times[2]) / 2.0)
+}
+
+/// Runs the demo.
+pub fn run(opts: &DemoOptions, on_event: &mut dyn FnMut(DemoEvent)) -> Result<DemoSummary> {
+    let t0 = Instant::now();
+    let budget = opts.minutes * 60.0;
+    if !(budget > 0.0) {
+        return Err(Error::msg("--minutes must be positive"));
+    }
+    let mut cfg = Config::load(&opts.config)?;
+    std::fs::create_dir_all(&opts.out)
+        .map_err(|e| Error::at(&opts.out, format!("cannot create output folder: {e}")))?;
+    let data = opts.out.join("data");
+    let run_dir = opts.out.join("run");
+    if run_dir.join("checkpoints").is_dir() {
+        std::fs::remove_dir_all(&run_dir)
+            .map_err(|e| Error::at(&run_dir, format!("cannot clear the previous demo run: {e}")))?;
+    }
+
+    on_event(DemoEvent::Phase("generating synthetic rooms"));
+    let n = opts.scenes;
+    if n < 2 {
+        return Err(Error::msg(
+            "the demo needs at least 2 scenes (train and val)",
+        ));
+    }
+    let [w, h] = cfg.data.image_size;
+    let synth = SynthOptions {
+        scenes: n,
+        views: opts.views,
+        seed: opts.seed,
+        width: w,
+        height: h,
+        layout: Layout::Scannet,
+        splits: vec!["train".into(), "val".into()],
+    };
+    let _ = std::fs::remove_dir_all(&data);
+    let made = generate(&data, &synth, &|_, _| {})?;
+    let n_val = made.iter().filter(|s| s.split == "val").count();
+
+    on_event(DemoEvent::Phase("measuring the training speed"));
+    let sps = step_seconds(&cfg, &data)?;
+    // keep time for the final evaluation and the pictures (forward passes over the held-out rooms), and 8%
+    // slack for steps slower than the measured ones
+    let reserve = 15.0 + n_val as f64 * sps * 2.0;
+    let steps = opts.steps.unwrap_or_else(|| {
+        let avail = (budget - t0.elapsed().as_secs_f64() - reserve).max(60.0);
+        ((avail / (sps * 1.08)).floor() as u64).max(20)
+    });
+    let n_train = made.len() - n_val;
+    // fit the config's epochs to the step count: repeat = steps / (epochs · scenes), at least one pass
+    let per_epoch = (steps as f64 / cfg.train.epochs as f64).max(1.0);
+    cfg.train.repeat = ((per_epoch / n_train as f64).round() as usize).max(1);
+
+    on_event(DemoEvent::Phase("training"));
+    let topts = TrainOptions {
+        config: cfg.clone(),
+        data: data.clone(),
+        layout: Layout::Scannet,
+        out: run_dir.clone(),
+        length: Length::Steps(steps),
+        seed: opts.seed,
+        resume: false,
+        checkpoint_every: 0,
+        validate: false,
+        backbone_weights: None,
+        stop_after: None,
+    };
+    let summary = train::<f32>(&topts, &mut |e| on_event(DemoEvent::Train(e)))?;
+
+    on_event(DemoEvent::Phase("evaluating on the held-out rooms"));
+    let ck = crate::train::checkpoint::load::<f32>(&summary.checkpoint)?;
+    let (det, _) = Detector::new::<f32>(&ck.config, 0);
+    let val: Vec<Arc<crate::data::Scene>> = load_split(&data, "val", Layout::Scannet)?;
+    let preds = predict_scenes(&det, &ck.store, &val, &mut |_, _| {})?;
+    let result = score(&preds, &val);
+    let classes = val[0].classes.clone();
+    let table = format_table(&result, &classes);
+    crate::data::io::write_atomic(&opts.out.join("metrics.txt"), table.as_bytes())?;
+    let json = serde_json::to_string_pretty(&to_json(&result, &classes)).expect("json");
+    crate::data::io::write_atomic(&opts.out.join("metrics.json"), json.as_bytes())?;
+    crate::data::io::write_atomic(
+        &opts.out.join("predictions.json"),
+        serde_json::to_string_pretty(&preds)
+            .expect("json")
+            .as_bytes(),
+    )?;
+
+    on_event(DemoEvent::Phase("drawing"));
+    let mut pictures = Vec::new();
+    for (p, s) in preds.iter().zip(&val).take(3) {
+        let frames: Vec<usize> = (0..6).map(|i| i * s.frames.len() / 6).collect();
+        let cv = crate::viz::preview::detection_sheet(s, &frames, &p.detections, 0.3)?;
+        let path = opts.out.join(format!("detections_{}.png", s.name));
+        cv.save_png(&path)?;
+        pictures.push(path);
+    }
+    let loss_png = run_dir.join("loss.png");
+    let seconds = t0.elapsed().as_secs_f64();
+    let report = opts.out.join("report.md");
+    let rel = |p: &Path| p.strip_prefix(&opts.out).unwrap_or(p).display().to_string();
+    let mut md = format!(
+        "# go-n3rdet demo\n\n`{}` trained from scratch for {} steps on {} synthetic rooms ({} views each, {}x{}), \
+         evaluated on {} held-out rooms. Total time {:.1} min (training {:.1} min, {:.2} s/step measured before \
+         training), {} threads.\n\n\
+         Repeat this training exactly with\n\n    go-n3rdet train --config run/config.toml --data data --out run2 --steps {} --seed {} --no-val\n\n\
+         ## Held-out mAP\n\nmAP@0.25 = **{:.4}**, mAP@0.5 = **{:.4}** (mAR {:.4} / {:.4})\n\n```\n{}```\n\n\
+         ## Loss curve\n\n![loss]({})\n\n## Detections (coloured; GT in white)\n\n",
+        cfg.name,
+        summary.steps,
+        n_train,
+        opts.views,
+        w,
+        h,
+        val.len(),
+        seconds / 60.0,
+        summary.seconds / 60.0,
+        sps,
+        rayon::current_num_threads(),
+        summary.steps,
+        opts.seed,
+        result.map[0],
+        result.map[1],
+        result.mar[0],
+        result.mar[1],
+        table,
+        rel(&loss_png),
+    );
+    for p in &pictures {
+        md.push_str(&format!("![detections]({})\n\n", rel(p)));
+    }
+    md.push_str(
+        "## NeRF renders\n\nNot produced: the NeRF branch (rendered RGB and depth of target views) is not \
+         implemented yet, so this model is the detection path only.\n",
+    );
+    crate::data::io::write_atomic(&run_dir.join("config.toml"), cfg.to_toml().as_bytes())?;
+    crate::data::io::write_atomic(&report, md.as_bytes())?;
+    Ok(DemoSummary {
+        map: [result.map[0], result.map[1]],
+        report,
+        steps: summary.steps,
+        seconds,
+    })
+}

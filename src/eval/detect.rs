@@ -1,0 +1,162 @@
+//! Running a detector over scenes and scoring it: the test-time pipeline (no origin shift, `test_n_images`
+//! frames, no NeRF targets), predictions per scene, and the indoor mAP at IoU 0.25 and 0.5 (reference §3).
+
+use crate::config::Config;
+use crate::data::Scene;
+use crate::data::pipeline::{PipelineConfig, Prefetcher};
+use crate::error::Result;
+use crate::eval::map::{EvalDet, EvalGt, MapResult, evaluate};
+use crate::geometry::Aabb;
+use crate::model::detector::Detector;
+use crate::model::head::Detection;
+use crate::nn::{Ctx, ParamStore};
+use crate::tensor::Float;
+
+/// The IoU thresholds reported everywhere.
+pub const THRESHOLDS: [f64; 2] = [0.25, 0.5];
+
+/// The pipeline used at test time.
+pub fn test_pipeline(cfg: &Config) -> PipelineConfig {
+    PipelineConfig {
+        n_images: cfg.test_n_images,
+        nerf_target_views: 0,
+        ..cfg.data.clone()
+    }
+}
+
+/// The view-selection seed of scene `i` at test time (fixed, so evaluation is reproducible).
+pub fn test_seed(i: usize) -> u64 {
+    0x7e57_0000 + i as u64
+}
+
+/// One scene's predictions.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct ScenePrediction {
+    /// Scene id.
+    pub scene: String,
+    /// Detections after NMS.
+    pub detections: Vec<Detection>,
+    /// Source frame indices the model saw.
+    pub source_frames: Vec<usize>,
+}
+
+/// Predicts every scene (in order), calling `progress(done, total)` after each.
+pub fn predict_scenes<T: Float>(
+    det: &Detector,
+    store: &ParamStore<T>,
+    scenes: &[std::sync::Arc<Scene>],
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<Vec<ScenePrediction>> {
+    let jobs = scenes
+        .iter()
+        .enumerate()
+        .map(|(i, s)| (s.clone(), test_seed(i)))
+        .collect();
+    let mut out = Vec::with_capacity(scenes.len());
+    for batch in Prefetcher::new(jobs, test_pipeline(&det.cfg), false) {
+        let batch = batch?;
+        let ctx = Ctx::new(store, false);
+        let o = det.forward(&ctx, &batch);
+        out.push(ScenePrediction {
+            scene: batch.scene.clone(),
+            detections: o.detections,
+            source_frames: batch.source_frames.clone(),
+        });
+        progress(out.len(), scenes.len());
+    }
+    Ok(out)
+}
+
+/// mAP@0.25 / 0.5 of predictions against their scenes' GT.
+pub fn score(preds: &[ScenePrediction], scenes: &[std::sync::Arc<Scene>]) -> MapResult {
+    let dets: Vec<Vec<EvalDet>> = preds
+        .iter()
+        .map(|p| {
+            p.detections
+                .iter()
+                .map(|d| EvalDet {
+                    aabb: Aabb::from_center_size(d.center, d.size),
+                    score: d.score,
+                    label: d.label,
+                })
+                .collect()
+        })
+        .collect();
+    let gts: Vec<Vec<EvalGt>> = scenes
+        .iter()
+        .map(|s| {
+            s.boxes
+                .iter()
+                .map(|b| EvalGt {
+                    aabb: b.aabb(),
+                    label: b.label,
+                })
+                .collect()
+        })
+        .collect();
+    evaluate(&dets, &gts, &THRESHOLDS)
+}
+
+/// The per-class table as text (class, GT count, AP and recall at each threshold, then the means).
+pub fn format_table(r: &MapResult, class_names: &[String]) -> String {
+    let name = |l: usize| {
+        class_names
+            .get(l)
+            .cloned()
+            .unwrap_or_else(|| format!("class {l}"))
+    };
+    let mut s = format!(
+        "{:<16} {:>5} {:>6} {:>8} {:>8} {:>8} {:>8}\n",
+        "class", "gt", "dets", "AP@0.25", "AR@0.25", "AP@0.5", "AR@0.5"
+    );
+    for c in &r.classes {
+        s.push_str(&format!(
+            "{:<16} {:>5} {:>6} {:>8.4} {:>8.4} {:>8.4} {:>8.4}\n",
+            name(c.label),
+            c.n_gt,
+            c.n_det,
+            c.ap[0],
+            c.recall[0],
+            c.ap[1],
+            c.recall[1]
+        ));
+    }
+    s.push_str(&format!(
+        "{:<16} {:>5} {:>6} {:>8.4} {:>8.4} {:>8.4} {:>8.4}\n",
+        "overall",
+        r.classes.iter().map(|c| c.n_gt).sum::<usize>(),
+        r.classes.iter().map(|c| c.n_det).sum::<usize>(),
+        r.map[0],
+        r.mar[0],
+        r.map[1],
+        r.mar[1]
+    ));
+    if !r.skipped.is_empty() {
+        let names: Vec<String> = r.skipped.iter().map(|&l| name(l)).collect();
+        s.push_str(&format!(
+            "skipped (predicted, but no GT in these scenes): {}\n",
+            names.join(", ")
+        ));
+    }
+    s
+}
+
+/// The results as JSON: thresholds, mAP, mAR, per-class AP and recall with names, skipped classes.
+pub fn to_json(r: &MapResult, class_names: &[String]) -> serde_json::Value {
+    let name = |l: usize| {
+        class_names
+            .get(l)
+            .cloned()
+            .unwrap_or_else(|| format!("class {l}"))
+    };
+    serde_json::json!({
+        "thresholds": r.thresholds,
+        "mAP": r.map,
+        "mAR": r.mar,
+        "classes": r.classes.iter().map(|c| serde_json::json!({
+            "label": c.label, "name": name(c.label), "n_gt": c.n_gt, "n_det": c.n_det,
+            "ap": c.ap, "recall": c.recall,
+        })).collect::<Vec<_>>(),
+        "skipped": r.skipped.iter().map(|&l| name(l)).collect::<Vec<_>>(),
+    })
+}

@@ -1,0 +1,405 @@
+//! The training loop (reference §5.3-5.4): RepeatDataset-style epochs over the train split in a seeded order,
+//! seeded view sampling, one scene per step, AdamW + clipping + MultiStepLR by epoch, a JSONL log of every loss
+//! term, a loss-curve PNG, checkpoints, validation mAP at epoch ends, and `resume` that continues bit for bit.
+//!
+//! Run directory: `manifest.json` (config, seed, data, dtype, the epoch seeds), `log.jsonl` (one line per step),
+//! `val.jsonl` (one line per validation), `loss.png`, `checkpoints/step-NNNNNNN.safetensors`.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use crate::config::Config;
+use crate::data::pipeline::Prefetcher;
+use crate::data::{Layout, Scene};
+use crate::error::{Error, Result};
+use crate::eval::map::MapResult;
+use crate::model::detector::Detector;
+use crate::nn::{Ctx, ParamStore};
+use crate::tensor::{Float, SeededRng};
+use crate::train::checkpoint::{self, RunState};
+use crate::train::optim::{AdamW, AdamWConfig, clip_grad_norm, multistep_lr};
+
+/// How long to train.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Length {
+    /// The config's `train.epochs`.
+    Config,
+    /// A number of epochs.
+    Epochs(usize),
+    /// A number of optimiser steps (the schedule still counts epochs of `n_train · repeat` steps).
+    Steps(u64),
+}
+
+/// What to train on and where to write.
+#[derive(Clone, Debug)]
+pub struct TrainOptions {
+    /// Model and optimiser config.
+    pub config: Config,
+    /// Data root.
+    pub data: PathBuf,
+    /// Its layout.
+    pub layout: Layout,
+    /// Run directory.
+    pub out: PathBuf,
+    /// Length.
+    pub length: Length,
+    /// Seed of initialisation, order and view sampling.
+    pub seed: u64,
+    /// Continue from the newest checkpoint in `out`.
+    pub resume: bool,
+    /// Also checkpoint every N steps (0: only at epoch ends and at the end).
+    pub checkpoint_every: u64,
+    /// Validate on the val split at epoch ends when it exists.
+    pub validate: bool,
+    /// ImageNet backbone weights (torchvision names) to start from.
+    pub backbone_weights: Option<PathBuf>,
+    /// Stop cleanly (checkpoint, plot) after this step even if the length is not reached (for tests of resume).
+    pub stop_after: Option<u64>,
+}
+
+/// Progress after each step.
+#[derive(Clone, Debug)]
+pub struct StepReport {
+    /// Steps done.
+    pub step: u64,
+    /// Total steps of the run.
+    pub total: u64,
+    /// Epoch of the step.
+    pub epoch: usize,
+    /// Base learning rate used.
+    pub lr: f64,
+    /// Named loss values.
+    pub losses: Vec<(String, f64)>,
+    /// Gradient norm before clipping.
+    pub grad_norm: f64,
+    /// Seconds of this step.
+    pub seconds: f64,
+}
+
+/// Events reported to the caller.
+pub enum Event<'a> {
+    /// Training starts (steps already done, total steps).
+    Start(u64, u64),
+    /// A step finished.
+    Step(&'a StepReport),
+    /// Validation finished.
+    Validation(usize, &'a MapResult),
+    /// A checkpoint was written.
+    Checkpoint(&'a Path),
+}
+
+/// What a run ends with.
+#[derive(Clone, Debug)]
+pub struct TrainSummary {
+    /// Steps done.
+    pub steps: u64,
+    /// The last checkpoint.
+    pub checkpoint: PathBuf,
+    /// The last validation, if any.
+    pub last_val: Option<MapResult>,
+    /// Seconds spent in this invocation.
+    pub seconds: f64,
+}
+
+/// One epoch's order: (scene index, pipeline seed) per step.
+pub fn epoch_plan(n_scenes: usize, repeat: usize, rng: &mut SeededRng) -> Vec<(usize, u64)> {
+    let mut order: Vec<usize> = (0..n_scenes * repeat).map(|i| i % n_scenes).collect();
+    rng.shuffle(&mut order);
+    order.into_iter().map(|s| (s, rng.next_u64())).collect()
+}
+
+fn total_steps(opts: &TrainOptions, steps_per_epoch: u64) -> u64 {
+    match opts.length {
+        Length::Config => opts.config.train.epochs as u64 * steps_per_epoch,
+        Length::Epochs(e) => e as u64 * steps_per_epoch,
+        Length::Steps(n) => n,
+    }
+}
+
+/// The JSONL log lines up to and including `step` (the rest belonged to an interrupted run).
+fn truncate_log(path: &Path, step: u64) -> Result<()> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(());
+    };
+    let kept: String = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v["step"].as_u64())
+                .is_some_and(|s| s <= step)
+        })
+        .map(|l| format!("{l}\n"))
+        .collect();
+    crate::data::io::write_atomic(path, kept.as_bytes())
+}
+
+fn append_line(path: &Path, v: &serde_json::Value) -> Result<()> {
+    use std::io::Write;
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .map_err(|e| Error::at(path, format!("cannot open log: {e}")))?;
+    writeln!(f, "{v}").map_err(|e| Error::at(path, format!("cannot write log: {e}")))
+}
+
+/// Reads the loss series of a JSONL log: (term name, [(step, value)]), terms in first-seen order.
+pub fn read_log_series(path: &Path) -> Result<Vec<(String, Vec<(f64, f64)>)>> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| Error::at(path, format!("cannot read log: {e}")))?;
+    let mut series: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
+    for line in text.lines() {
+        let Ok(v) = serde_json::from_str::<serde_json::Value>(line) else {
+            continue;
+        };
+        let (Some(step), Some(losses)) = (v["step"].as_f64(), v["losses"].as_object()) else {
+            continue;
+        };
+        for (k, val) in losses {
+            let Some(y) = val.as_f64() else { continue };
+            match series.iter_mut().find(|s| &s.0 == k) {
+                Some(s) => s.1.push((step, y)),
+                None => series.push((k.clone(), vec![(step, y)])),
+            }
+        }
+    }
+    Ok(series)
+}
+
+/// Draws the loss curves of a run's log into `loss.png` beside it.
+pub fn plot_losses(run: &Path) -> Result<PathBuf> {
+    let series = read_log_series(&run.join("log.jsonl"))?;
+    let png = run.join("loss.png");
+    crate::viz::plot::line_plot(&series, "training loss (EMA 0.9)", 0.9).save_png(&png)?;
+    Ok(png)
+}
+
+/// Reads the scenes of a split, sharing them between threads.
+pub fn load_split(root: &Path, split: &str, layout: Layout) -> Result<Vec<Arc<Scene>>> {
+    let scenes = crate::data::read_split_scenes(root, split, layout)?;
+    Ok(scenes.into_iter().map(Arc::new).collect())
+}
+
+/// Validation mAP of the current parameters on `scenes`.
+pub fn validate<T: Float>(
+    det: &Detector,
+    store: &ParamStore<T>,
+    scenes: &[Arc<Scene>],
+) -> Result<MapResult> {
+    let preds = crate::eval::detect::predict_scenes(det, store, scenes, &mut |_, _| {})?;
+    Ok(crate::eval::detect::score(&preds, scenes))
+}
+
+/// Trains (or resumes) a run. Every step is reported through `on_event`.
+pub fn train<T: Float>(
+    opts: &TrainOptions,
+    on_event: &mut dyn FnMut(Event),
+) -> Result<TrainSummary> {
+    let t0 = Instant::now();
+    let train_scenes = load_split(&opts.data, "train", opts.layout)?;
+    let val_scenes = if opts.validate {
+        match crate::data::split_scene_ids(&opts.data, "val", opts.layout) {
+            Ok(ids) if !ids.is_empty() => load_split(&opts.data, "val", opts.layout)?,
+            _ => Vec::new(),
+        }
+    } else {
+        Vec::new()
+    };
+    let ckpt_dir = opts.out.join("checkpoints");
+    std::fs::create_dir_all(&ckpt_dir)
+        .map_err(|e| Error::at(&ckpt_dir, format!("cannot create run directory: {e}")))?;
+    let log_path = opts.out.join("log.jsonl");
+    let val_path = opts.out.join("val.jsonl");
+
+    // state: fresh or from the newest checkpoint
+    let (cfg, mut store, mut opt, mut state) = match checkpoint::list(&ckpt_dir).last() {
+        Some((_, path)) if opts.resume => {
+            let ck = checkpoint::load::<T>(path)?;
+            if ck.dtype != T::NAME {
+                return Err(Error::at(
+                    path,
+                    format!("checkpoint is {}, the run asks for {}", ck.dtype, T::NAME),
+                ));
+            }
+            let opt = ck.optimizer(AdamWConfig::from_train(&ck.config.train), path)?;
+            truncate_log(&log_path, ck.state.step)?;
+            truncate_log(&val_path, ck.state.step)?;
+            (ck.config, ck.store, opt, ck.state)
+        }
+        Some((_, path)) if !opts.resume => {
+            return Err(Error::at(
+                path.parent().unwrap_or(path),
+                "run directory already has checkpoints: pass --resume to continue, or choose a new --out",
+            ));
+        }
+        _ => {
+            let cfg = opts.config.clone();
+            let (_, mut store) = Detector::new::<T>(&cfg, opts.seed);
+            if let Some(w) = &opts.backbone_weights {
+                Detector::load_backbone_weights(&mut store, w)?;
+            }
+            let opt = AdamW::new(AdamWConfig::from_train(&cfg.train), &store);
+            let state = RunState {
+                step: 0,
+                epoch: 0,
+                seed: opts.seed,
+                data_rng: SeededRng::new(opts.seed ^ 0xda7a_5eed).state(),
+            };
+            for p in [&log_path, &val_path] {
+                let _ = std::fs::remove_file(p);
+            }
+            (cfg, store, opt, state)
+        }
+    };
+    let (det, _) = Detector::new::<T>(&cfg, 0);
+    let tc = cfg.train.clone();
+    let spe = (train_scenes.len() * tc.repeat) as u64;
+    let total = total_steps(opts, spe);
+    write_manifest(opts, T::NAME, &cfg, &train_scenes, spe, total)?;
+    on_event(Event::Start(state.step, total));
+
+    let mut last_ckpt: Option<PathBuf> = checkpoint::list(&ckpt_dir).last().map(|c| c.1.clone());
+    let mut last_val = None;
+    let stop = opts.stop_after.unwrap_or(u64::MAX).min(total);
+    let save = |store: &ParamStore<T>, opt: &AdamW<T>, state: &RunState| -> Result<PathBuf> {
+        let p = ckpt_dir.join(checkpoint::file_name(state.step));
+        checkpoint::save(&p, &cfg, store, opt, state)?;
+        checkpoint::prune(&ckpt_dir, tc.keep_checkpoints)?;
+        Ok(p)
+    };
+    while state.step < stop {
+        let mut epoch_rng = SeededRng::from_state(&state.data_rng);
+        let plan = epoch_plan(train_scenes.len(), tc.repeat, &mut epoch_rng);
+        let first = (state.step - state.epoch as u64 * spe) as usize;
+        let last = ((stop - state.epoch as u64 * spe) as usize).min(plan.len());
+        let jobs = plan[first..last]
+            .iter()
+            .map(|&(s, seed)| (train_scenes[s].clone(), seed))
+            .collect();
+        let lr = multistep_lr(tc.lr, state.epoch, &tc.milestones, tc.gamma);
+        for batch in Prefetcher::new(jobs, cfg.data.clone(), true) {
+            let batch = batch?;
+            let ts = Instant::now();
+            let ctx = Ctx::new(&store, true);
+            let out = det.forward(&ctx, &batch);
+            let losses: Vec<(String, f64)> = out
+                .losses
+                .iter()
+                .map(|(n, l)| (n.clone(), l.item().as_f64()))
+                .collect();
+            if let Some((name, v)) = losses.iter().find(|(_, v)| !v.is_finite()) {
+                let kept = last_ckpt
+                    .as_ref()
+                    .map_or("none yet".to_string(), |p| p.display().to_string());
+                return Err(Error::msg(format!(
+                    "step {}: loss {name} is {v} (scene {}); training stopped. Last good checkpoint: {kept}",
+                    state.step + 1,
+                    batch.scene
+                )));
+            }
+            out.total_loss().backward();
+            drop(out);
+            let updates = ctx.buffer_updates.into_inner();
+            for (n, v) in updates {
+                store.set(&n, v)?;
+            }
+            let grad_norm = if tc.grad_clip > 0.0 {
+                clip_grad_norm(&store, tc.grad_clip)
+            } else {
+                clip_grad_norm(&store, f64::INFINITY)
+            };
+            opt.step(&mut store, lr);
+            store.zero_grad();
+            state.step += 1;
+            let report = StepReport {
+                step: state.step,
+                total,
+                epoch: state.epoch,
+                lr,
+                losses,
+                grad_norm,
+                seconds: ts.elapsed().as_secs_f64(),
+            };
+            append_line(&log_path, &step_json(&report))?;
+            on_event(Event::Step(&report));
+            let epoch_done = state.step == (state.epoch as u64 + 1) * spe;
+            if epoch_done {
+                state.epoch += 1;
+                state.data_rng = epoch_rng.state();
+                if !val_scenes.is_empty() {
+                    let r = validate(&det, &store, &val_scenes)?;
+                    append_line(
+                        &val_path,
+                        &serde_json::json!({"step": state.step, "epoch": state.epoch,
+                            "mAP": r.map, "mAR": r.mar}),
+                    )?;
+                    on_event(Event::Validation(state.epoch, &r));
+                    last_val = Some(r);
+                }
+            }
+            let periodic = opts.checkpoint_every > 0 && state.step % opts.checkpoint_every == 0;
+            if epoch_done || periodic || state.step == stop {
+                let p = save(&store, &opt, &state)?;
+                on_event(Event::Checkpoint(&p));
+                last_ckpt = Some(p);
+            }
+        }
+    }
+    if last_ckpt.is_none() {
+        last_ckpt = Some(save(&store, &opt, &state)?);
+    }
+    if log_path.exists() {
+        plot_losses(&opts.out)?;
+    }
+    Ok(TrainSummary {
+        steps: state.step,
+        checkpoint: last_ckpt.expect("a checkpoint exists"),
+        last_val,
+        seconds: t0.elapsed().as_secs_f64(),
+    })
+}
+
+fn step_json(r: &StepReport) -> serde_json::Value {
+    let losses: serde_json::Map<String, serde_json::Value> = r
+        .losses
+        .iter()
+        .map(|(n, v)| (n.clone(), serde_json::json!(v)))
+        .chain(std::iter::once((
+            "total".to_string(),
+            serde_json::json!(r.losses.iter().map(|l| l.1).sum::<f64>()),
+        )))
+        .collect();
+    serde_json::json!({
+        "step": r.step, "epoch": r.epoch, "lr": r.lr, "grad_norm": r.grad_norm,
+        "seconds": r.seconds, "losses": losses,
+    })
+}
+
+fn write_manifest(
+    opts: &TrainOptions,
+    dtype: &str,
+    cfg: &Config,
+    train_scenes: &[Arc<Scene>],
+    spe: u64,
+    total: u64,
+) -> Result<()> {
+    let m = serde_json::json!({
+        "format": "go-n3rdet-run-1",
+        "version": env!("CARGO_PKG_VERSION"),
+        "seed": opts.seed,
+        "data_rng_seed": opts.seed ^ 0xda7a_5eed,
+        "init_seed": opts.seed,
+        "dtype": dtype,
+        "data": opts.data.display().to_string(),
+        "layout": opts.layout,
+        "train_scenes": train_scenes.iter().map(|s| s.name.clone()).collect::<Vec<_>>(),
+        "steps_per_epoch": spe,
+        "total_steps": total,
+        "threads": rayon::current_num_threads(),
+        "config": cfg.to_toml(),
+    });
+    let text = serde_json::to_string_pretty(&m).expect("manifest serialises");
+    crate::data::io::write_atomic(&opts.out.join("manifest.json"), text.as_bytes())
+}
