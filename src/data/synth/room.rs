@@ -495,7 +495,9 @@ pub fn furnish(room: &mut Room, index: usize, cameras: &[Vector3<f64>], rng: &mu
         });
         cam_clear && placed.iter().all(|p| !grown.overlaps(p))
     };
-    // wall objects: one door, 1-2 windows, 1-2 pictures, 0-1 curtain
+    // wall objects: one door, 1-2 windows, 1-2 pictures, 0-1 curtain. Their depths from the wall follow ScanNet's
+    // boxes, which include frames, sills and folds (doors, windows and curtains 0.15-0.3 m, pictures 6 cm),
+    // not the few centimetres of a bare leaf or pane
     let mut wall_list = vec![5usize, 6, 8];
     if rng.uniform() < 0.5 {
         wall_list.push(6);
@@ -515,7 +517,7 @@ pub fn furnish(room: &mut Room, index: usize, cameras: &[Vector3<f64>], rng: &mu
                     rng.uniform_range(0.8, 0.95),
                     0.0,
                     rng.uniform_range(2.0, 2.1),
-                    0.06,
+                    rng.uniform_range(0.15, 0.25),
                 ),
                 6 => {
                     let z0 = rng.uniform_range(0.85, 1.0);
@@ -523,19 +525,19 @@ pub fn furnish(room: &mut Room, index: usize, cameras: &[Vector3<f64>], rng: &mu
                         rng.uniform_range(0.8, 1.4),
                         z0,
                         z0 + rng.uniform_range(0.9, 1.2),
-                        0.07,
+                        rng.uniform_range(0.15, 0.25),
                     )
                 }
                 8 => {
                     let zc = rng.uniform_range(1.35, 1.65);
                     let hh = rng.uniform_range(0.3, 0.7) / 2.0;
-                    (rng.uniform_range(0.4, 0.9), zc - hh, zc + hh, 0.03)
+                    (rng.uniform_range(0.4, 0.9), zc - hh, zc + hh, 0.06)
                 }
                 _ => (
                     rng.uniform_range(0.9, 1.6),
                     rng.uniform_range(0.1, 0.3),
                     rng.uniform_range(2.2, 2.4),
-                    0.08,
+                    rng.uniform_range(0.15, 0.3),
                 ),
             };
             let along = if wall % 2 == 0 { sx } else { sy };

@@ -1,0 +1,249 @@
+//! The training loop end to end on `tiny`: an interrupted and resumed run equals an uninterrupted one bit for
+//! bit; a checkpoint write killed midway leaves the previous checkpoint loadable; training on one scene drives
+//! its detection loss down and its mAP@0.25 up.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use go_n3rdet::config::Config;
+use go_n3rdet::data::Layout;
+use go_n3rdet::data::synth::{SynthOptions, generate};
+use go_n3rdet::train::checkpoint;
+use go_n3rdet::train::trainer::{Event, Length, TrainOptions, train};
+
+fn make_data(dir: &Path, scenes: usize, views: usize) {
+    let o = SynthOptions {
+        scenes,
+        views,
+        seed: 5,
+        width: 64,
+        height: 48,
+        layout: Layout::Scannet,
+        splits: vec!["train".into()],
+    };
+    generate(dir, &o, &|_, _| {}).unwrap();
+}
+
+fn options(data: &Path, out: &Path, cfg: Config, steps: u64) -> TrainOptions {
+    TrainOptions {
+        config: cfg,
+        data: data.to_path_buf(),
+        layout: Layout::Scannet,
+        out: out.to_path_buf(),
+        length: Length::Steps(steps),
+        seed: 11,
+        resume: false,
+        checkpoint_every: 0,
+        validate: false,
+        backbone_weights: None,
+        stop_after: None,
+    }
+}
+
+fn log_without_times(run: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run.join("log.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            v.as_object_mut().unwrap().remove("seconds");
+            v
+        })
+        .collect()
+}
+
+#[test]
+fn resumed_run_is_bit_identical_to_an_uninterrupted_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    make_data(&data, 2, 6);
+    let mut cfg = Config::load("tiny").unwrap();
+    cfg.train.repeat = 2; // 4 steps per epoch: the run crosses an epoch boundary and a milestone
+    cfg.train.milestones = vec![1];
+    let full = options(&data, &dir.path().join("full"), cfg.clone(), 7);
+    let a = train::<f32>(&full, &mut |_| {}).unwrap();
+    // interrupted after 3 steps (mid-epoch), then resumed in a new call
+    let mut part = options(&data, &dir.path().join("part"), cfg, 7);
+    part.stop_after = Some(3);
+    let first = train::<f32>(&part, &mut |_| {}).unwrap();
+    assert_eq!(first.steps, 3);
+    // a fresh call without --resume refuses to overwrite the run
+    let err = train::<f32>(&part, &mut |_| {}).unwrap_err();
+    assert!(err.to_string().contains("--resume"), "{err}");
+    part.stop_after = None;
+    part.resume = true;
+    let mut started_at = None;
+    let b = train::<f32>(&part, &mut |e| {
+        if let Event::Start(done, _) = e {
+            started_at = Some(done)
+        }
+    })
+    .unwrap();
+    assert_eq!(started_at, Some(3));
+    assert_eq!((a.steps, b.steps), (7, 7));
+    let ca = checkpoint::load::<f32>(&a.checkpoint).unwrap();
+    let cb = checkpoint::load::<f32>(&b.checkpoint).unwrap();
+    assert_eq!(ca.state, cb.state);
+    assert_eq!(ca.state.epoch, 1);
+    let mut compared = 0;
+    for (ea, eb) in ca.store.entries().iter().zip(cb.store.entries()) {
+        assert_eq!(ea.name, eb.name);
+        assert!(ea.value.bit_eq(&eb.value), "{} differs", ea.name);
+        compared += 1;
+    }
+    assert!(compared > 50);
+    assert_eq!(ca.moments.len(), cb.moments.len());
+    for (n, (m, v)) in &ca.moments {
+        let (m2, v2) = &cb.moments[n];
+        let bits = |x: &[f32]| x.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(m), bits(m2), "exp_avg of {n}");
+        assert_eq!(bits(v), bits(v2), "exp_avg_sq of {n}");
+    }
+    // training moved the parameters away from their initial values
+    let (_, init) = go_n3rdet::model::detector::Detector::new::<f32>(&ca.config, 11);
+    let moved = ca
+        .store
+        .entries()
+        .iter()
+        .filter(|e| e.trainable && !e.value.bit_eq(&init.get(&e.name)))
+        .count();
+    assert!(moved > 20, "only {moved} parameters changed");
+    // the logs agree line for line (apart from timings), with the lr drop at the milestone
+    let (la, lb) = (
+        log_without_times(&dir.path().join("full")),
+        log_without_times(&dir.path().join("part")),
+    );
+    assert_eq!(la, lb);
+    assert_eq!(la.len(), 7);
+    assert_eq!(la[3]["lr"].as_f64(), Some(2e-4));
+    assert!((la[4]["lr"].as_f64().unwrap() - 2e-5).abs() < 1e-12);
+    // the loss curve was drawn
+    assert!(dir.path().join("part/loss.png").is_file());
+}
+
+/// Child half of the killed-write test: writes large checkpoints in a loop until killed.
+#[test]
+fn checkpoint_writer_child() {
+    let Ok(dir) = std::env::var("GO_N3RDET_KILL_DIR") else {
+        return; // only does something when spawned by the test below
+    };
+    let cfg = Config::load("small").unwrap();
+    let (_, store) = go_n3rdet::model::detector::Detector::new::<f64>(&cfg, 3);
+    let opt = go_n3rdet::train::optim::AdamW::new(
+        go_n3rdet::train::optim::AdamWConfig::from_train(&cfg.train),
+        &store,
+    );
+    for step in 2.. {
+        let state = checkpoint::RunState {
+            step,
+            epoch: 0,
+            seed: 3,
+            data_rng: go_n3rdet::SeededRng::new(3).state(),
+        };
+        let p = Path::new(&dir).join(checkpoint::file_name(step));
+        checkpoint::save(&p, &cfg, &store, &opt, &state).unwrap();
+    }
+}
+
+#[test]
+fn a_checkpoint_write_killed_midway_leaves_the_previous_one_loadable() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = Config::load("tiny").unwrap();
+    let (_, store) = go_n3rdet::model::detector::Detector::new::<f32>(&cfg, 1);
+    let opt = go_n3rdet::train::optim::AdamW::new(
+        go_n3rdet::train::optim::AdamWConfig::from_train(&cfg.train),
+        &store,
+    );
+    let state = checkpoint::RunState {
+        step: 1,
+        epoch: 0,
+        seed: 1,
+        data_rng: go_n3rdet::SeededRng::new(1).state(),
+    };
+    let first = dir.path().join(checkpoint::file_name(1));
+    checkpoint::save(&first, &cfg, &store, &opt, &state).unwrap();
+    let mut child = std::process::Command::new(std::env::current_exe().unwrap())
+        .args(["--exact", "checkpoint_writer_child", "--nocapture"])
+        .env("GO_N3RDET_KILL_DIR", dir.path())
+        .spawn()
+        .unwrap();
+    // wait until a write is under way, then kill the writer without warning
+    let t = std::time::Instant::now();
+    let tmp = loop {
+        let found = std::fs::read_dir(dir.path())
+            .unwrap()
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .find(|p| p.to_string_lossy().ends_with(".tmp") && p.metadata().is_ok_and(|m| m.len() > 0));
+        if let Some(p) = found {
+            break p;
+        }
+        assert!(t.elapsed().as_secs() < 120, "the child never started writing");
+        std::thread::sleep(std::time::Duration::from_millis(1));
+    };
+    child.kill().unwrap();
+    child.wait().unwrap();
+    // the half-written file is not a checkpoint; every listed checkpoint loads; the first is intact
+    let listed = checkpoint::list(dir.path());
+    assert!(listed.iter().all(|(_, p)| !p.to_string_lossy().ends_with(".tmp")));
+    assert_eq!(listed[0].1, first);
+    for (_, p) in &listed {
+        if *p == first {
+            let ck = checkpoint::load::<f32>(p).unwrap();
+            assert_eq!(ck.state, state);
+            for e in store.entries() {
+                assert!(ck.store.get(&e.name).bit_eq(&e.value), "{}", e.name);
+            }
+        } else {
+            checkpoint::load::<f64>(p).unwrap();
+        }
+    }
+    if tmp.exists() {
+        // what the killed write left behind is rejected with a message naming it
+        let err = match checkpoint::load::<f64>(&tmp) {
+            Err(e) => e.to_string(),
+            Ok(_) => panic!("a killed write produced a complete file"),
+        };
+        assert!(err.contains(&tmp.display().to_string()), "{err}");
+    }
+}
+
+#[test]
+fn overfitting_one_scene_lowers_its_loss_and_raises_its_map() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    make_data(&data, 1, 10);
+    let mut cfg = Config::load("tiny").unwrap();
+    cfg.train.lr = 2e-3;
+    cfg.backbone.frozen_stages = 0;
+    cfg.backbone.norm_eval = false;
+    cfg.train.backbone_lr_mult = 1.0;
+    cfg.data.origin_shift_std = 0.0;
+    cfg.train.repeat = 1;
+    let scenes: Vec<Arc<go_n3rdet::data::Scene>> =
+        go_n3rdet::train::trainer::load_split(&data, "train", Layout::Scannet).unwrap();
+    let (det, init) = go_n3rdet::model::detector::Detector::new::<f32>(&cfg, 11);
+    let before = go_n3rdet::train::trainer::validate(&det, &init, &scenes).unwrap();
+    let opts = options(&data, &dir.path().join("run"), cfg, 100);
+    let mut losses = Vec::new();
+    let s = train::<f32>(&opts, &mut |e| {
+        if let Event::Step(r) = e {
+            losses.push(r.losses.iter().map(|l| l.1).sum::<f64>());
+        }
+    })
+    .unwrap();
+    let ck = checkpoint::load::<f32>(&s.checkpoint).unwrap();
+    let after = go_n3rdet::train::trainer::validate(&det, &ck.store, &scenes).unwrap();
+    let mean = |x: &[f64]| x.iter().sum::<f64>() / x.len() as f64;
+    let (first, last) = (mean(&losses[..8]), mean(&losses[losses.len() - 8..]));
+    eprintln!(
+        "loss {first:.3} -> {last:.3}; mAP@0.25 {:.3} -> {:.3}",
+        before.map[0], after.map[0]
+    );
+    assert!(last < 0.8 * first, "loss {first} -> {last}");
+    assert!(
+        after.map[0] > before.map[0] + 0.2 && after.map[0] > 0.3,
+        "mAP@0.25 {} -> {}",
+        before.map[0],
+        after.map[0]
+    );
+}
