@@ -67,19 +67,21 @@ pub struct DemoSummary {
     pub report: PathBuf,
     /// Steps trained.
     pub steps: u64,
+    /// Steps planned (more than `steps` when the time budget stopped training early).
+    pub planned_steps: u64,
     /// Seconds in total.
     pub seconds: f64,
 }
 
-/// Seconds per training step of `cfg` on this machine (a throwaway model on one prepared scene, the mean of two
-/// steps after a warm-up).
+/// Seconds per training step of `cfg` on this machine: a throwaway model, scene preparation included, the
+/// mean of two steps after a warm-up.
 fn step_seconds(cfg: &Config, data: &Path) -> Result<f64> {
     let scenes = load_split(data, "train", Layout::Scannet)?;
-    let batch = crate::data::pipeline::prepare(&scenes[0], &cfg.data, 1, true)?;
     let (det, store) = Detector::new::<f32>(cfg, 1);
     let mut times = Vec::new();
-    for _ in 0..3 {
+    for i in 0..3 {
         let t = Instant::now();
+        let batch = crate::data::pipeline::prepare(&scenes[i % scenes.len()], &cfg.data, 1, true)?;
         let ctx = Ctx::new(&store, true);
         let out = det.forward(&ctx, &batch);
         out.total_loss().backward();
@@ -129,12 +131,14 @@ pub fn run(opts: &DemoOptions, on_event: &mut dyn FnMut(DemoEvent)) -> Result<De
 
     on_event(DemoEvent::Phase("measuring the training speed"));
     let sps = step_seconds(&cfg, &data)?;
-    // keep time for the final evaluation and the pictures (forward passes over the held-out rooms), and 8%
-    // slack for steps slower than the measured ones
+    // keep time for the final evaluation and the pictures (forward passes over the held-out rooms), and 15%
+    // slack for steps slower than the measured ones (the prefetch thread competes for the cores); a deadline
+    // stops training cleanly if it still runs over
     let reserve = 15.0 + n_val as f64 * sps * 2.0;
+    let train_end = budget - reserve;
     let steps = opts.steps.unwrap_or_else(|| {
-        let avail = (budget - t0.elapsed().as_secs_f64() - reserve).max(60.0);
-        ((avail / (sps * 1.08)).floor() as u64).max(20)
+        let avail = (train_end - t0.elapsed().as_secs_f64()).max(60.0);
+        ((avail / (sps * 1.15)).floor() as u64).max(20)
     });
     let n_train = made.len() - n_val;
     // fit the config's epochs to the step count: repeat = steps / (epochs · scenes), at least one pass
@@ -154,6 +158,10 @@ pub fn run(opts: &DemoOptions, on_event: &mut dyn FnMut(DemoEvent)) -> Result<De
         validate: false,
         backbone_weights: None,
         stop_after: None,
+        deadline: opts
+            .steps
+            .is_none()
+            .then(|| t0 + std::time::Duration::from_secs_f64(train_end.max(60.0))),
     };
     let summary = train::<f32>(&topts, &mut |e| on_event(DemoEvent::Train(e)))?;
 
@@ -188,8 +196,13 @@ pub fn run(opts: &DemoOptions, on_event: &mut dyn FnMut(DemoEvent)) -> Result<De
     let seconds = t0.elapsed().as_secs_f64();
     let report = opts.out.join("report.md");
     let rel = |p: &Path| p.strip_prefix(&opts.out).unwrap_or(p).display().to_string();
+    let stopped = if summary.stopped_at_deadline {
+        format!(" (of {steps} planned: the time budget stopped training early)")
+    } else {
+        String::new()
+    };
     let mut md = format!(
-        "# go-n3rdet demo\n\n`{}` trained from scratch for {} steps on {} synthetic rooms ({} views each, {}x{}), \
+        "# go-n3rdet demo\n\n`{}` trained from scratch for {} steps{} on {} synthetic rooms ({} views each, {}x{}), \
          evaluated on {} held-out rooms. Total time {:.1} min (training {:.1} min, {:.2} s/step measured before \
          training), {} threads.\n\n\
          Repeat this training exactly with\n\n    go-n3rdet train --config run/config.toml --data data --out run2 --steps {} --seed {} --no-val\n\n\
@@ -197,6 +210,7 @@ pub fn run(opts: &DemoOptions, on_event: &mut dyn FnMut(DemoEvent)) -> Result<De
          ## Loss curve\n\n![loss]({})\n\n## Detections (coloured; GT in white)\n\n",
         cfg.name,
         summary.steps,
+        stopped,
         n_train,
         opts.views,
         w,
@@ -228,6 +242,7 @@ pub fn run(opts: &DemoOptions, on_event: &mut dyn FnMut(DemoEvent)) -> Result<De
         map: [result.map[0], result.map[1]],
         report,
         steps: summary.steps,
+        planned_steps: steps,
         seconds,
     })
 }

@@ -265,7 +265,7 @@ fn run_train<T: go_n3rdet::Float>(opts: &go_n3rdet::train::trainer::TrainOptions
             bar.set_length(total);
             bar.set_position(done);
             if done > 0 {
-                bar.println(format!("resuming at step {done}"));
+                bar.suspend(|| eprintln!("resuming at step {done}"));
             }
         }
         Event::Step(r) => {
@@ -280,6 +280,21 @@ fn run_train<T: go_n3rdet::Float>(opts: &go_n3rdet::train::trainer::TrainOptions
                 .map(|(n, v)| format!("{}={v:.3}", n.trim_end_matches("_loss")))
                 .collect();
             bar.set_position(r.step);
+            if bar.is_hidden() && (r.step % 25 == 0 || r.step == r.total) {
+                eprintln!(
+                    "step {}/{} epoch {} lr {:.2e} {} |g| {:.2}",
+                    r.step,
+                    r.total,
+                    r.epoch,
+                    r.lr,
+                    r.losses
+                        .iter()
+                        .map(|(n, v)| format!("{n} {v:.4}"))
+                        .collect::<Vec<_>>()
+                        .join(" "),
+                    r.grad_norm
+                );
+            }
             bar.set_message(format!(
                 "ep {} lr {:.1e} {} |g| {:.2} {:.2} steps/s",
                 r.epoch,
@@ -289,10 +304,12 @@ fn run_train<T: go_n3rdet::Float>(opts: &go_n3rdet::train::trainer::TrainOptions
                 rate
             ));
         }
-        Event::Validation(epoch, m) => bar.println(format!(
-            "epoch {epoch}: val mAP@0.25 {:.4}  mAP@0.5 {:.4}",
-            m.map[0], m.map[1]
-        )),
+        Event::Validation(epoch, m) => bar.suspend(|| {
+            eprintln!(
+                "epoch {epoch}: val mAP@0.25 {:.4}  mAP@0.5 {:.4}",
+                m.map[0], m.map[1]
+            )
+        }),
         Event::Checkpoint(_) => {}
     })?;
     bar.finish_and_clear();
@@ -405,6 +422,7 @@ fn run(cli: Cli) -> Result<()> {
                 validate: !no_val,
                 backbone_weights,
                 stop_after: None,
+                deadline: None,
             };
             match dtype {
                 DtypeArg::F32 => run_train::<f32>(&opts)?,
@@ -588,6 +606,9 @@ fn run(cli: Cli) -> Result<()> {
                 DemoEvent::Train(Event::Start(_, total)) => bar.set_length(total),
                 DemoEvent::Train(Event::Step(r)) => {
                     bar.set_position(r.step);
+                    if bar.is_hidden() && r.step % 50 == 0 {
+                        eprintln!("  step {}/{}", r.step, r.total);
+                    }
                     let terms: Vec<String> = r
                         .losses
                         .iter()

@@ -37,6 +37,7 @@ fn options(data: &Path, out: &Path, cfg: Config, steps: u64) -> TrainOptions {
         validate: false,
         backbone_weights: None,
         stop_after: None,
+        deadline: None,
     }
 }
 
@@ -173,18 +174,27 @@ fn a_checkpoint_write_killed_midway_leaves_the_previous_one_loadable() {
         let found = std::fs::read_dir(dir.path())
             .unwrap()
             .filter_map(|e| e.ok().map(|e| e.path()))
-            .find(|p| p.to_string_lossy().ends_with(".tmp") && p.metadata().is_ok_and(|m| m.len() > 0));
+            .find(|p| {
+                p.to_string_lossy().ends_with(".tmp") && p.metadata().is_ok_and(|m| m.len() > 0)
+            });
         if let Some(p) = found {
             break p;
         }
-        assert!(t.elapsed().as_secs() < 120, "the child never started writing");
+        assert!(
+            t.elapsed().as_secs() < 120,
+            "the child never started writing"
+        );
         std::thread::sleep(std::time::Duration::from_millis(1));
     };
     child.kill().unwrap();
     child.wait().unwrap();
     // the half-written file is not a checkpoint; every listed checkpoint loads; the first is intact
     let listed = checkpoint::list(dir.path());
-    assert!(listed.iter().all(|(_, p)| !p.to_string_lossy().ends_with(".tmp")));
+    assert!(
+        listed
+            .iter()
+            .all(|(_, p)| !p.to_string_lossy().ends_with(".tmp"))
+    );
     assert_eq!(listed[0].1, first);
     for (_, p) in &listed {
         if *p == first {

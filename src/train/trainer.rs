@@ -56,6 +56,8 @@ pub struct TrainOptions {
     pub backbone_weights: Option<PathBuf>,
     /// Stop cleanly (checkpoint, plot) after this step even if the length is not reached (for tests of resume).
     pub stop_after: Option<u64>,
+    /// Stop cleanly after the first step that ends past this instant (the demo's time budget).
+    pub deadline: Option<Instant>,
 }
 
 /// Progress after each step.
@@ -100,6 +102,8 @@ pub struct TrainSummary {
     pub last_val: Option<MapResult>,
     /// Seconds spent in this invocation.
     pub seconds: f64,
+    /// True when the deadline stopped the run before its length.
+    pub stopped_at_deadline: bool,
 }
 
 /// One epoch's order: (scene index, pipeline seed) per step.
@@ -262,7 +266,8 @@ pub fn train<T: Float>(
 
     let mut last_ckpt: Option<PathBuf> = checkpoint::list(&ckpt_dir).last().map(|c| c.1.clone());
     let mut last_val = None;
-    let stop = opts.stop_after.unwrap_or(u64::MAX).min(total);
+    let mut stop = opts.stop_after.unwrap_or(u64::MAX).min(total);
+    let mut stopped_at_deadline = false;
     let save = |store: &ParamStore<T>, opt: &AdamW<T>, state: &RunState| -> Result<PathBuf> {
         let p = ckpt_dir.join(checkpoint::file_name(state.step));
         checkpoint::save(&p, &cfg, store, opt, state)?;
@@ -339,11 +344,18 @@ pub fn train<T: Float>(
                     last_val = Some(r);
                 }
             }
+            if opts.deadline.is_some_and(|d| Instant::now() >= d) && state.step < stop {
+                stop = state.step;
+                stopped_at_deadline = true;
+            }
             let periodic = opts.checkpoint_every > 0 && state.step % opts.checkpoint_every == 0;
             if epoch_done || periodic || state.step == stop {
                 let p = save(&store, &opt, &state)?;
                 on_event(Event::Checkpoint(&p));
                 last_ckpt = Some(p);
+            }
+            if state.step >= stop {
+                break;
             }
         }
     }
@@ -358,6 +370,7 @@ pub fn train<T: Float>(
         checkpoint: last_ckpt.expect("a checkpoint exists"),
         last_val,
         seconds: t0.elapsed().as_secs_f64(),
+        stopped_at_deadline,
     })
 }
 
