@@ -98,6 +98,74 @@ pub struct HeadConfig {
     pub iou_thr: f64,
 }
 
+/// Ray samplers (design §4.5).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Sampler {
+    /// Render the stratified uniform samples (NeRF-Det).
+    Uniform,
+    /// Double Importance Sampling (paper Eqs. 10-18).
+    Dis,
+}
+
+/// Which samples DIS renders from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RenderFrom {
+    /// The importance samples only ("DIS 128").
+    Importance,
+    /// Importance and uniform samples merged ("Us 64 + DIS 64").
+    Union,
+}
+
+/// The NeRF branch (design §4.4-4.6): shared MLP, voxel opacity, rendering, DIS, OOM.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NerfConfig {
+    /// Channels of the shared `mapping` Linear (32); the NeRF feature is 2·(3 + this).
+    pub mapping_channels: usize,
+    /// Hidden width of the base MLP (256).
+    pub net_width: usize,
+    /// Base layers (4); the input is concatenated after the last.
+    pub net_depth: usize,
+    /// Width of the colour head's hidden layer (128).
+    pub net_width_condition: usize,
+    /// Position-encoding frequencies (10).
+    pub pos_freqs: usize,
+    /// View-direction encoding frequencies (4).
+    pub dir_freqs: usize,
+    /// Rays per step, drawn from the target views' pixels with depth (2048).
+    pub n_rays: usize,
+    /// Near and far ray bounds in metres (0.2, 8.0).
+    pub near: f64,
+    /// Far bound.
+    pub far: f64,
+    /// Stratified uniform samples per ray (128 paper, 64 NeRF-Det).
+    pub n_uniform: usize,
+    /// `uniform` or `dis`.
+    pub sampler: Sampler,
+    /// DIS samples per ray (128).
+    pub n_importance: usize,
+    /// `importance` or `union`.
+    pub render_from: RenderFrom,
+    /// DIS voxel-proximity neighbours k (8).
+    pub dis_knn: usize,
+    /// DIS weight of the ray density α (0.5).
+    pub dis_alpha: f64,
+    /// DIS weight of the voxel-proximity density β (0.5).
+    pub dis_beta: f64,
+    /// Depth loss on rendered depth (L_d).
+    pub depth_loss: bool,
+    /// Scale the voxel features by the opacity (Eq. 22; off is the "without opacity" ablation).
+    pub opacity_scaling: bool,
+    /// OOM: per-view opacities, the consistency loss and the distance-weighted opacity (Eqs. 19-21).
+    pub oom: bool,
+    /// OOM views per voxel K (8): the nearest valid views.
+    pub oom_views: usize,
+    /// Weight of L_opacity (1).
+    pub oom_loss_weight: f64,
+}
+
 /// Optimiser and schedule (reference §5.3-5.4).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -154,6 +222,9 @@ pub struct Config {
     pub neck: NeckConfig,
     /// Head.
     pub head: HeadConfig,
+    /// NeRF branch (absent: the detection path only, as ImVoxelNet).
+    #[serde(default)]
+    pub nerf: Option<NerfConfig>,
     /// Training-time data pipeline.
     pub data: PipelineConfig,
     /// Optimiser and schedule (the paper's values when the section is absent).
@@ -277,6 +348,40 @@ impl Config {
         }
         if d.pad_divisor == 0 {
             return Err("data.pad_divisor must be positive".into());
+        }
+        if let Some(nf) = &self.nerf {
+            if nf.mapping_channels == 0
+                || nf.net_width == 0
+                || nf.net_depth == 0
+                || nf.net_width_condition == 0
+            {
+                return Err("nerf: mapping_channels, net_width, net_depth and net_width_condition must be positive".into());
+            }
+            if nf.n_rays == 0 || nf.n_uniform < 2 {
+                return Err("nerf.n_rays must be positive and nerf.n_uniform at least 2".into());
+            }
+            if !(nf.near > 0.0 && nf.far > nf.near) {
+                return Err(format!(
+                    "nerf.near = {} and nerf.far = {} need 0 < near < far",
+                    nf.near, nf.far
+                ));
+            }
+            if nf.sampler == Sampler::Dis && (nf.n_importance == 0 || nf.dis_knn == 0) {
+                return Err(
+                    "nerf.sampler = \"dis\" needs nerf.n_importance and nerf.dis_knn > 0".into(),
+                );
+            }
+            if !(nf.dis_alpha >= 0.0 && nf.dis_beta >= 0.0 && nf.dis_alpha + nf.dis_beta > 0.0) {
+                return Err(
+                    "nerf.dis_alpha and nerf.dis_beta must be non-negative, not both 0".into(),
+                );
+            }
+            if nf.oom && nf.oom_views == 0 {
+                return Err("nerf.oom needs nerf.oom_views > 0".into());
+            }
+            if d.nerf_target_views == 0 {
+                return Err("a config with [nerf] needs data.nerf_target_views > 0".into());
+            }
         }
         let t = &self.train;
         if !(t.lr > 0.0 && t.lr.is_finite()) {

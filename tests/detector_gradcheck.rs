@@ -1,5 +1,6 @@
 //! Gradient check in f64 of the whole `tiny` detection loss with respect to a sample of parameters from every
-//! module: backbone, FPN, PEOM offset MLP and encoder, 3D neck, head.
+//! module: backbone, FPN, PEOM offset MLP and encoder, 3D neck, head. PEOM selects a view per voxel (a discrete
+//! choice), so the loss is piecewise smooth: up to two elements that sit within eps of a switch are skipped.
 
 mod common;
 
@@ -13,6 +14,7 @@ use go_n3rdet::{SeededRng, Tensor};
 fn whole_tiny_detection_loss_matches_finite_differences() {
     let mut cfg = Config::load("tiny").unwrap();
     cfg.data.n_images = 3;
+    cfg.nerf = None; // the detection path alone; tests/nerf.rs checks the loss with the NeRF branch
     let (_dir, batch) = common::tiny_scene_batch(&cfg, 4);
     let (det, mut store) = Detector::new::<f64>(&cfg, 0);
     // move the offset MLP's output layer off zero so that gradients reach its first layer and the offsets matter
@@ -56,6 +58,7 @@ fn whole_tiny_detection_loss_matches_finite_differences() {
         rtol: 1e-4,
         seed: 1,
         max_elems: 3,
+        max_discontinuities: 2,
     };
     if let Err(e) = gradcheck(f, &inputs, opts) {
         panic!("{} ({}): {e}", names[e.input], e.input);

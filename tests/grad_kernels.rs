@@ -84,4 +84,20 @@ proptest! {
             check(|t| t[0].grid_sample(&t[1], ac), vec![map.clone(), grid.clone()]);
         }
     }
+
+    #[test]
+    fn multi_view_mean_var_gradients(v in 1usize..4, c in 1usize..4, h in 2usize..6, w in 2usize..6, p in 1usize..10, seed in any::<u64>()) {
+        use go_n3rdet::kernels::fusion::bilinear_mean_var;
+        let maps = rt(&[v, h, w, c], -1.0, 1.0, seed);
+        let mut r = go_n3rdet::SeededRng::new(seed ^ 7);
+        let pts: Vec<f64> = (0..v * p * 2).map(|i| {
+            let size = if i % 2 == 0 { w } else { h } as f64;
+            (r.uniform_range(-0.5, size - 0.5)).floor().max(0.0) + r.uniform_range(0.05, 0.95)
+        }).collect();
+        let valid: Vec<bool> = (0..v * p).map(|_| r.uniform() < 0.7).collect();
+        let pts = Tensor::from_vec(pts, &[v, p, 2]);
+        // a non-uniform weighting of mean and var so both halves of the output are checked
+        let wts = rt(&[p, 2 * c], 0.5, 1.5, seed ^ 3);
+        check(|t| bilinear_mean_var(&t[0], &t[1], &valid).0.mul(&wts), vec![maps.clone(), pts.clone()]);
+    }
 }

@@ -346,3 +346,32 @@ fn batch_norm_train_and_eval_match_their_formulas() {
     let e = x.batch_norm_eval(&g, &b, &[0.5, -0.5], &[4.0, 0.25], 0.0);
     assert!((e.at(&[1, 1, 2, 3]) - ((x.at(&[1, 1, 2, 3]) + 0.5) / 0.5 * 2.0 - 1.0)).abs() < 1e-12);
 }
+
+#[test]
+fn multi_view_mean_var_matches_brute_force() {
+    use go_n3rdet::kernels::fusion::bilinear_mean_var;
+    let (v, h, w, c, p) = (3, 4, 5, 2, 6);
+    let mut r = go_n3rdet::SeededRng::new(3);
+    let maps = Tensor::<f64>::rand_uniform(&[v, h, w, c], -1.0, 1.0, &mut r);
+    let pts: Vec<f64> = (0..v * p * 2)
+        .map(|i| r.uniform_range(0.0, if i % 2 == 0 { 4.0 } else { 3.0 }))
+        .collect();
+    let valid: Vec<bool> = (0..v * p).map(|i| i % 4 != 1).collect();
+    let pts_t = Tensor::from_vec(pts.clone(), &[v, p, 2]);
+    let (out, count) = bilinear_mean_var(&maps, &pts_t, &valid);
+    // brute force: sample each view with the plain bilinear op on (C, H, W) maps
+    let chw = maps.permute(&[0, 3, 1, 2]); // (V, C, H, W)
+    let sampled = chw.bilinear_sample(&pts_t); // (V, C, P)
+    for j in 0..p {
+        let views: Vec<usize> = (0..v).filter(|&i| valid[i * p + j]).collect();
+        assert_eq!(count[j] as usize, views.len());
+        for ch in 0..c {
+            let f: Vec<f64> = views.iter().map(|&i| sampled.at(&[i, ch, j])).collect();
+            let d = f.len() as f64 + 1e-8;
+            let mean = f.iter().sum::<f64>() / d;
+            let var = f.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>() / d;
+            assert!((out.at(&[j, ch]) - mean).abs() < 1e-12);
+            assert!((out.at(&[j, c + ch]) - var).abs() < 1e-12);
+        }
+    }
+}

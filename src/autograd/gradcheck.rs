@@ -16,6 +16,10 @@ pub struct GradcheckOpts {
     pub seed: u64,
     /// Check at most this many elements per input (evenly spread), to bound the cost on large inputs.
     pub max_elems: usize,
+    /// For piecewise-smooth functions (discrete view selection, validity masks): each element is also
+    /// differenced with step eps/2, and where the two estimates disagree the function has a jump or kink within
+    /// eps of the point, so the element is skipped; at most this many may be skipped in total (0: plain check).
+    pub max_discontinuities: usize,
 }
 
 impl Default for GradcheckOpts {
@@ -26,6 +30,7 @@ impl Default for GradcheckOpts {
             rtol: 1e-5,
             seed: 7,
             max_elems: 400,
+            max_discontinuities: 0,
         }
     }
 }
@@ -57,12 +62,13 @@ impl std::fmt::Display for GradMismatch {
 ///
 /// The output is reduced to a scalar with fixed random weights, L = Σ w ⊙ f(x), so every output element's
 /// gradient is exercised. Each checked input element is perturbed by ±eps; the numeric derivative
-/// (L(x+eps) - L(x-eps)) / 2eps must match the analytic one within `atol + rtol * max(|a|, |n|)`.
+/// (L(x+eps) - L(x-eps)) / 2eps must match the analytic one within `atol + rtol * max(|a|, |n|)`. Returns the
+/// number of elements skipped as discontinuities (see [`GradcheckOpts::max_discontinuities`]).
 pub fn gradcheck(
     f: impl Fn(&[Tensor<f64>]) -> Tensor<f64>,
     inputs: &[Tensor<f64>],
     opts: GradcheckOpts,
-) -> Result<(), GradMismatch> {
+) -> Result<usize, GradMismatch> {
     let leaves: Vec<Tensor<f64>> = inputs.iter().map(|t| t.detach().with_grad()).collect();
     let out = f(&leaves);
     let mut rng = SeededRng::new(opts.seed);
@@ -78,21 +84,33 @@ pub fn gradcheck(
         })
         .collect();
     let eval = |xs: &[Tensor<f64>]| no_grad(|| f(xs).mul(&w).sum_all().item());
+    let central = |ii: usize, e: usize, eps: f64| {
+        let inp = &inputs[ii];
+        let mut plus: Vec<Tensor<f64>> = inputs.iter().map(|t| t.detach()).collect();
+        let mut minus = plus.clone();
+        let mut dp = inp.to_vec();
+        dp[e] += eps;
+        plus[ii] = Tensor::from_vec(dp, inp.shape());
+        let mut dm = inp.to_vec();
+        dm[e] -= eps;
+        minus[ii] = Tensor::from_vec(dm, inp.shape());
+        (eval(&plus) - eval(&minus)) / (2.0 * eps)
+    };
+    let mut skipped = 0;
     for (ii, inp) in inputs.iter().enumerate() {
         let n = inp.numel();
         let step = n.div_ceil(opts.max_elems.max(1)).max(1);
         for e in (0..n).step_by(step) {
-            let mut plus: Vec<Tensor<f64>> = inputs.iter().map(|t| t.detach()).collect();
-            let mut minus = plus.clone();
-            let mut dp = inp.to_vec();
-            dp[e] += opts.eps;
-            plus[ii] = Tensor::from_vec(dp, inp.shape());
-            let mut dm = inp.to_vec();
-            dm[e] -= opts.eps;
-            minus[ii] = Tensor::from_vec(dm, inp.shape());
-            let numeric = (eval(&plus) - eval(&minus)) / (2.0 * opts.eps);
+            let numeric = central(ii, e, opts.eps);
             let a = analytic[ii][e];
             let tol = opts.atol + opts.rtol * a.abs().max(numeric.abs());
+            if opts.max_discontinuities > 0 && (a - numeric).abs() > tol {
+                let half = central(ii, e, opts.eps / 2.0);
+                if (half - numeric).abs() > tol && skipped < opts.max_discontinuities {
+                    skipped += 1;
+                    continue;
+                }
+            }
             if (a - numeric).abs() > tol || a.is_nan() != numeric.is_nan() {
                 return Err(GradMismatch {
                     input: ii,
@@ -103,7 +121,7 @@ pub fn gradcheck(
             }
         }
     }
-    Ok(())
+    Ok(skipped)
 }
 
 #[cfg(test)]

@@ -95,6 +95,8 @@ pub struct ViewBatch {
     pub origin: [f64; 3],
     /// Ground-truth boxes.
     pub boxes: Vec<GtBox>,
+    /// The seed the sample was prepared with (the NeRF branch draws its rays and jitter from it).
+    pub seed: u64,
 }
 
 /// Reference §4.4 view choice: `n_images` draws (without replacement unless the scene has fewer frames), of
@@ -315,6 +317,7 @@ pub fn prepare(
         targets: target_rays,
         origin,
         boxes: scene.boxes.clone(),
+        seed,
     })
 }
 

@@ -240,3 +240,151 @@ pub fn bilinear_max<T: Float>(
     );
     (out, MaxFusionInfo { count, best_view })
 }
+
+/// The bilinear sample of one channel-last map plane at a stencil, written to `out` (C values).
+fn sample_into<T: Float>(plane: &[T], s: &Corners<T>, out: &mut [T]) {
+    let c = out.len();
+    out.iter_mut().for_each(|x| *x = T::zero());
+    for k in 0..4 {
+        if s.valid >> k & 1 == 1 {
+            let base = s.off[k] * c;
+            let wk = s.w[k];
+            out.iter_mut()
+                .zip(&plane[base..base + c])
+                .for_each(|(a, &b)| *a += wk * b);
+        }
+    }
+}
+
+/// Bilinear sampling of `maps` (V, H, W, C) at `pts` (V, P, 2) pixel coordinates, then per point the masked
+/// mean and variance over the views with `valid[v * P + p]` (design §4.4; reference §6.3 and §6.5 aggregation):
+/// mean = Σ f_v / (n + 1e-8), var = Σ (f_v − mean)² / (n + 1e-8), both over the n valid views only. Returns
+/// (P, 2C) = [mean, var] (zeros where no view is valid) and the valid-view count per point. Differentiable in
+/// the maps and the points; nothing per view is stored: backward recomputes the samples.
+pub fn bilinear_mean_var<T: Float>(
+    maps: &Tensor<T>,
+    pts: &Tensor<T>,
+    valid: &[bool],
+) -> (Tensor<T>, Vec<u32>) {
+    assert_eq!(
+        maps.rank(),
+        4,
+        "bilinear_mean_var: maps must be (V, H, W, C)"
+    );
+    let (v, h, w, c) = (maps.dim(0), maps.dim(1), maps.dim(2), maps.dim(3));
+    assert!(
+        pts.rank() == 3 && pts.dim(0) == v && pts.dim(2) == 2,
+        "bilinear_mean_var: points must be (V, P, 2)"
+    );
+    let n = pts.dim(1);
+    assert_eq!(valid.len(), v * n);
+    let plane = h * w * c;
+    let pd = pts.data();
+    let stencils: Vec<Corners<T>> = (0..v * n)
+        .into_par_iter()
+        .with_min_len(1024)
+        .map(|i| corners(pd[2 * i], pd[2 * i + 1], h, w))
+        .collect();
+    let count: Vec<u32> = (0..n)
+        .map(|j| (0..v).filter(|&i| valid[i * n + j]).count() as u32)
+        .collect();
+    let eps = T::from_f64(1e-8);
+    let fd = maps.data();
+    let mut out = vec![T::zero(); n * 2 * c];
+    out.par_chunks_mut(2 * c)
+        .enumerate()
+        .with_min_len(64)
+        .for_each(|(j, o)| {
+            if count[j] == 0 {
+                return;
+            }
+            let inv = T::one() / (T::from_f64(count[j] as f64) + eps);
+            let mut f = vec![T::zero(); c];
+            let (mean, var) = o.split_at_mut(c);
+            for i in (0..v).filter(|&i| valid[i * n + j]) {
+                sample_into(&fd[i * plane..], &stencils[i * n + j], &mut f);
+                mean.iter_mut().zip(&f).for_each(|(a, &b)| *a += b);
+            }
+            mean.iter_mut().for_each(|a| *a *= inv);
+            for i in (0..v).filter(|&i| valid[i * n + j]) {
+                sample_into(&fd[i * plane..], &stencils[i * n + j], &mut f);
+                var.iter_mut()
+                    .zip(f.iter().zip(mean.iter()))
+                    .for_each(|(a, (&b, &m))| *a += (b - m) * (b - m));
+            }
+            var.iter_mut().for_each(|a| *a *= inv);
+        });
+    let (mshape, pshape) = (maps.shape().to_vec(), pts.shape().to_vec());
+    let (m2, valid) = (maps.clone(), valid.to_vec());
+    let mean_of: Vec<T> = out.chunks(2 * c).flat_map(|o| o[..c].to_vec()).collect();
+    let cnt = count.clone();
+    let res = Tensor::from_op(
+        out,
+        vec![n, 2 * c],
+        "bilinear_mean_var",
+        vec![maps.clone(), pts.clone()],
+        move |g, needs| {
+            let gd = g.data();
+            let fd = m2.data();
+            let mut gm = if needs[0] {
+                vec![T::zero(); v * plane]
+            } else {
+                Vec::new()
+            };
+            let mut gp = vec![T::zero(); v * n * 2];
+            let two = T::from_f64(2.0);
+            let work = |i: usize, gmp: Option<&mut [T]>, gpv: &mut [T]| {
+                let mut gmp = gmp;
+                let mut f = vec![T::zero(); c];
+                let mut gf = vec![T::zero(); c];
+                for j in (0..n).filter(|&j| valid[i * n + j]) {
+                    let d = T::from_f64(cnt[j] as f64) + eps;
+                    let inv = T::one() / d;
+                    sample_into(&fd[i * plane..], &stencils[i * n + j], &mut f);
+                    let m = &mean_of[j * c..(j + 1) * c];
+                    let (g_mean, g_var) = gd[j * 2 * c..(j + 1) * 2 * c].split_at(c);
+                    // d/df_v: g_mean/D + g_var·(2/D)·(f_v − m − Σ_u(f_u − m)/D), Σ_u(f_u − m) = ε·m
+                    for ch in 0..c {
+                        gf[ch] = g_mean[ch] * inv
+                            + g_var[ch] * two * inv * (f[ch] - m[ch] - eps * m[ch] * inv);
+                    }
+                    let s = &stencils[i * n + j];
+                    let (mut dx, mut dy) = (T::zero(), T::zero());
+                    for k in 0..4 {
+                        if s.valid >> k & 1 == 1 {
+                            let base = s.off[k] * c;
+                            if let Some(gmp) = gmp.as_deref_mut() {
+                                let wk = s.w[k];
+                                gmp[base..base + c]
+                                    .iter_mut()
+                                    .zip(&gf)
+                                    .for_each(|(a, &b)| *a += wk * b);
+                            }
+                            let src = &fd[i * plane + base..i * plane + base + c];
+                            let dot = src.iter().zip(&gf).fold(T::zero(), |a, (&x, &y)| a + x * y);
+                            dx += s.dwx[k] * dot;
+                            dy += s.dwy[k] * dot;
+                        }
+                    }
+                    gpv[2 * j] = dx;
+                    gpv[2 * j + 1] = dy;
+                }
+            };
+            if needs[0] {
+                gm.par_chunks_mut(plane)
+                    .zip(gp.par_chunks_mut(2 * n))
+                    .enumerate()
+                    .for_each(|(i, (gmp, gpv))| work(i, Some(gmp), gpv));
+            } else {
+                gp.par_chunks_mut(2 * n)
+                    .enumerate()
+                    .for_each(|(i, gpv)| work(i, None, gpv));
+            }
+            vec![
+                needs[0].then(|| Tensor::from_vec(gm, &mshape)),
+                needs[1].then(|| Tensor::from_vec(gp, &pshape)),
+            ]
+        },
+    );
+    (res, count)
+}

@@ -7,6 +7,7 @@ use crate::model::backbone::ResNet;
 use crate::model::fpn::Fpn;
 use crate::model::head::{Detection, Head};
 use crate::model::neck3d::Neck3d;
+use crate::model::nerf::NerfBranch;
 use crate::model::volume::{Volume, VolumeOut};
 use crate::nn::{Ctx, ParamStore};
 use crate::tensor::{Float, SeededRng, Tensor};
@@ -23,6 +24,8 @@ pub struct Detector {
     neck: Neck3d,
     /// Detection head.
     pub head: Head,
+    /// NeRF branch, when configured.
+    pub nerf: Option<NerfBranch>,
 }
 
 /// What a forward pass returns.
@@ -82,6 +85,10 @@ impl Detector {
             cfg.neck.out_channels,
             &cfg.head,
         );
+        let nerf = cfg
+            .nerf
+            .as_ref()
+            .map(|n| NerfBranch::new(&mut store, &mut rng, cfg.fpn.out_channels, n));
         (
             Self {
                 cfg: cfg.clone(),
@@ -90,6 +97,7 @@ impl Detector {
                 volume,
                 neck,
                 head,
+                nerf,
             },
             store,
         )
@@ -150,7 +158,42 @@ impl Detector {
         let _no_grad = (!ctx.training).then(crate::autograd::NoGradGuard::new);
         let (feat, cs) = self.features_with_levels(ctx, batch);
         let vol = self.volume(ctx, &feat, batch);
-        let x = vol.features.unsqueeze(0);
+        let mut nerf_losses: Vec<(String, Tensor<T>)> = Vec::new();
+        let mut nerf_acts: Vec<(String, Tensor<T>)> = Vec::new();
+        let features = match &self.nerf {
+            None => vol.features.clone(),
+            Some(nb) => {
+                let maps = nb.source_maps(ctx, &feat, batch);
+                let op = nb.voxel_opacity(ctx, &maps, &vol, batch);
+                let [nx, ny, nz] = self.cfg.volume.n_voxels;
+                nerf_acts.push(("nerf.voxel_opacity".into(), op.opacity.clone()));
+                if let Some(c) = op.consistency {
+                    nerf_losses.push(("opacity_loss".into(), c.mul_scalar(nb.cfg.oom_loss_weight)));
+                }
+                if ctx.training {
+                    let pos = vol.positions.to_f64_vec();
+                    let seen: Vec<[f64; 3]> = (0..vol.count.len())
+                        .filter(|&j| vol.count[j] > 0)
+                        .map(|j| [pos[3 * j], pos[3 * j + 1], pos[3 * j + 2]])
+                        .collect();
+                    let mut rng = SeededRng::new(batch.seed ^ 0x4e45_5246);
+                    if let Some(ro) = nb.render_rays(ctx, &maps, batch, &seen, &mut rng, true) {
+                        nerf_acts.push(("nerf.ray_rgb".into(), ro.rgb.clone()));
+                        nerf_acts.push(("nerf.ray_depth".into(), ro.depth.clone()));
+                        nerf_losses.insert(0, ("nvs_loss".into(), ro.rgb_loss));
+                        if nb.cfg.depth_loss {
+                            nerf_losses.insert(1, ("depth_loss".into(), ro.depth_loss));
+                        }
+                    }
+                }
+                if nb.cfg.opacity_scaling {
+                    vol.features.mul(&op.opacity.reshape(&[1, nx, ny, nz]))
+                } else {
+                    vol.features.clone()
+                }
+            }
+        };
+        let x = features.unsqueeze(0);
         let levels = self.neck.forward(ctx, &x);
         let outs = self.head.forward(ctx, &levels);
         let mut intermediates: Vec<(String, Tensor<T>)> = cs
@@ -164,6 +207,7 @@ impl Detector {
         }
         intermediates.push(("volume.positions".to_string(), vol.positions.clone()));
         intermediates.push(("volume.features".to_string(), vol.features.clone()));
+        intermediates.extend(nerf_acts);
         for (i, l) in levels.iter().enumerate() {
             intermediates.push((format!("neck_3d.out{i}"), l.clone()));
         }
@@ -181,7 +225,8 @@ impl Detector {
                 .iter()
                 .map(|b| (b.center, b.size, b.label))
                 .collect();
-            let losses = self.head.loss(&outs, &vol.count, batch.origin, v0, &gt);
+            let mut losses = self.head.loss(&outs, &vol.count, batch.origin, v0, &gt);
+            losses.extend(nerf_losses);
             Output {
                 losses,
                 detections: Vec::new(),

@@ -6,6 +6,7 @@ pub mod detector;
 pub mod fpn;
 pub mod head;
 pub mod neck3d;
+pub mod nerf;
 pub mod volume;
 
 pub use detector::Detector;

@@ -86,6 +86,10 @@ pub struct VolumeOut<T: Float> {
     pub positions: Tensor<T>,
     /// PEOM offsets in feature pixels (V, N, 2), when PEOM is on.
     pub offsets: Option<Tensor<T>>,
+    /// Per view and voxel, the feature pixel the view contributes from (PEOM-adjusted or projected), (V, N, 2).
+    pub pixels: Tensor<T>,
+    /// Whether view v contributes to voxel n, `valid[v * N + n]`.
+    pub valid: Vec<bool>,
 }
 
 /// Sinusoidal position encoding (reference §6.4): [x, sin(2^k x_j), sin(2^k x_j + π/2)] with k-major blocks,
@@ -262,11 +266,21 @@ impl Volume {
                     .map(|j| (0..v).filter(|&i| pix[i * n + j].is_some()).count() as u32)
                     .collect();
                 let vol = gather_mean(&hwc, &pix, n); // (N, C)
+                let pixels = Tensor::<T>::from_f64s(
+                    &proj
+                        .uv
+                        .iter()
+                        .flat_map(|p| [p[0].clamp(-1e6, 1e6), p[1].clamp(-1e6, 1e6)])
+                        .collect::<Vec<_>>(),
+                    &[v, n, 2],
+                );
                 VolumeOut {
                     features: vol.transpose(0, 1).reshape(&[c, nx, ny, nz]),
                     count,
                     positions: grid,
                     offsets: None,
+                    pixels,
+                    valid: pix.iter().map(Option::is_some).collect(),
                 }
             }
             Some(peom) => {
@@ -308,6 +322,8 @@ impl Volume {
                     count: info.count,
                     positions: ps,
                     offsets: Some(off),
+                    pixels: adj,
+                    valid,
                 }
             }
         }

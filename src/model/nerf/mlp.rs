@@ -1,0 +1,129 @@
+//! VanillaNeRF (reference §6.4): base MLP over [PE(x), feature] with the input concatenated after the last base
+//! layer, a density head (ReLU), a bottleneck, and a colour head over [bottleneck, PE(view)] (sigmoid).
+//! Parameter names follow NeRF-Det (`nerf_mlp.mlp.base.hidden_layers.i`, ...); every Linear is xavier-uniform
+//! with zero bias.
+
+use crate::config::NerfConfig;
+use crate::nn::layers::{Init, Linear};
+use crate::nn::{Ctx, ParamStore};
+use crate::tensor::{Float, SeededRng, Tensor};
+
+/// The shared NeRF MLP.
+#[derive(Clone, Debug)]
+pub struct VanillaNerf {
+    base: Vec<Linear>,
+    sigma: Linear,
+    bottleneck: Linear,
+    rgb_hidden: Linear,
+    rgb_out: Linear,
+    /// Position-encoding frequencies.
+    pub pos_freqs: usize,
+    /// View-encoding frequencies.
+    pub dir_freqs: usize,
+}
+
+/// Output width of the sinusoidal encoding of a 3-vector with `l` frequencies.
+pub fn encoded_dim(l: usize) -> usize {
+    3 + 6 * l
+}
+
+impl VanillaNerf {
+    /// Registers the MLP under `prefix` (`nerf_mlp.mlp`) for `feature_dim`-wide conditioning features.
+    pub fn new<T: Float>(
+        store: &mut ParamStore<T>,
+        rng: &mut SeededRng,
+        prefix: &str,
+        feature_dim: usize,
+        cfg: &NerfConfig,
+    ) -> Self {
+        let nin = encoded_dim(cfg.pos_freqs) + feature_dim;
+        let w = cfg.net_width;
+        let lin =
+            |store: &mut ParamStore<T>, rng: &mut SeededRng, name: String, a: usize, b: usize| {
+                Linear::new(store, rng, &name, a, b, true, Init::Xavier, true)
+            };
+        let base = (0..cfg.net_depth)
+            .map(|i| {
+                let a = if i == 0 { nin } else { w };
+                lin(store, rng, format!("{prefix}.base.hidden_layers.{i}"), a, w)
+            })
+            .collect();
+        let skip = w + nin;
+        let sigma = lin(
+            store,
+            rng,
+            format!("{prefix}.sigma_layer.output_layer"),
+            skip,
+            1,
+        );
+        let bottleneck = lin(
+            store,
+            rng,
+            format!("{prefix}.bottleneck_layer.output_layer"),
+            skip,
+            w,
+        );
+        let rgb_hidden = lin(
+            store,
+            rng,
+            format!("{prefix}.rgb_layer.hidden_layers.0"),
+            w + encoded_dim(cfg.dir_freqs),
+            cfg.net_width_condition,
+        );
+        let rgb_out = lin(
+            store,
+            rng,
+            format!("{prefix}.rgb_layer.output_layer"),
+            cfg.net_width_condition,
+            3,
+        );
+        Self {
+            base,
+            sigma,
+            bottleneck,
+            rgb_hidden,
+            rgb_out,
+            pos_freqs: cfg.pos_freqs,
+            dir_freqs: cfg.dir_freqs,
+        }
+    }
+
+    /// The base MLP's output concatenated with its input: (N, W + in).
+    fn base_out<T: Float>(&self, ctx: &Ctx<T>, x: &Tensor<T>, feat: &Tensor<T>) -> Tensor<T> {
+        let inp = Tensor::concat(&[x.sinusoidal_encoding(self.pos_freqs), feat.clone()], 1);
+        let mut h = inp.clone();
+        for l in &self.base {
+            h = l.forward(ctx, &h).relu();
+        }
+        Tensor::concat(&[h, inp], 1)
+    }
+
+    /// Density σ = ReLU(sigma(base)) at points `x` (N, 3) with features `feat` (N, F): (N, 1).
+    pub fn query_density<T: Float>(
+        &self,
+        ctx: &Ctx<T>,
+        x: &Tensor<T>,
+        feat: &Tensor<T>,
+    ) -> Tensor<T> {
+        self.sigma.forward(ctx, &self.base_out(ctx, x, feat)).relu()
+    }
+
+    /// (rgb (N, 3) in (0, 1), σ (N, 1)) at points `x` seen along directions `dirs` (N, 3).
+    pub fn forward<T: Float>(
+        &self,
+        ctx: &Ctx<T>,
+        x: &Tensor<T>,
+        dirs: &Tensor<T>,
+        feat: &Tensor<T>,
+    ) -> (Tensor<T>, Tensor<T>) {
+        let b = self.base_out(ctx, x, feat);
+        let sigma = self.sigma.forward(ctx, &b).relu();
+        let bott = self.bottleneck.forward(ctx, &b);
+        let h = Tensor::concat(&[bott, dirs.sinusoidal_encoding(self.dir_freqs)], 1);
+        let rgb = self
+            .rgb_out
+            .forward(ctx, &self.rgb_hidden.forward(ctx, &h).relu())
+            .sigmoid();
+        (rgb, sigma)
+    }
+}

@@ -1,0 +1,489 @@
+//! The NeRF branch (paper §3.3; design §4.4-4.6; reference §6.3-6.5): the shared `mapping` Linear and
+//! [`mlp::VanillaNerf`], the voxel opacity that scales the volume (NeRF-Det mechanism, or OOM's
+//! distance-weighted per-view opacity with its consistency loss), and the rendering of target rays with
+//! uniform or Double Importance Sampling, supervised by the photometric and depth losses.
+//!
+//! Decisions (design.md is followed; where it is silent): the multi-view mean and variance are taken over the
+//! valid views only (the reference lets invalid views contribute the mapping bias and, for the variance, all
+//! views); voxels sample colours and features bilinearly at the same pixel the volume used (PEOM-adjusted);
+//! rays are drawn from the target pixels with depth > 0 with the batch's seed; a ray counts in the losses when
+//! more than S/16 of its S samples are seen by at least two views (the reference's 8 of 128).
+
+pub mod dis;
+pub mod mlp;
+pub mod render;
+
+use nalgebra::Vector4;
+
+use crate::config::{NerfConfig, RenderFrom, Sampler};
+use crate::data::pipeline::ViewBatch;
+use crate::kernels::fusion::bilinear_mean_var;
+use crate::model::volume::{FEATURE_STRIDE, VolumeOut};
+use crate::nn::layers::{Init, Linear};
+use crate::nn::{Ctx, ParamStore};
+use crate::tensor::{Float, SeededRng, Tensor};
+use mlp::VanillaNerf;
+use render::{inverse_cdf, masked_losses, stratified_depths, volume_render};
+
+/// The NeRF branch's modules.
+#[derive(Clone, Debug)]
+pub struct NerfBranch {
+    /// Config.
+    pub cfg: NerfConfig,
+    mapping: Linear,
+    /// The shared MLP.
+    pub mlp: VanillaNerf,
+}
+
+/// Channel-last maps of one scene: source colours at image resolution and mapped P2 features.
+pub struct SourceMaps<T: Float> {
+    /// (V, H, W, 3) colours in [0, 1].
+    pub rgb: Tensor<T>,
+    /// (V, Hf, Wf, M) mapped features.
+    pub feat: Tensor<T>,
+    /// Image size (h, w) without padding.
+    pub image_hw: (usize, usize),
+}
+
+/// What the voxel part returns.
+pub struct VoxelOpacity<T: Float> {
+    /// Opacity per voxel (N, 1): α, or OOM's distance-weighted ᾱ^w; 0 where no view is valid.
+    pub opacity: Tensor<T>,
+    /// OOM consistency loss (Eq. 19), when OOM is on.
+    pub consistency: Option<Tensor<T>>,
+}
+
+/// The rendered rays of a training step.
+pub struct RayOutput<T: Float> {
+    /// Photometric loss L_c.
+    pub rgb_loss: Tensor<T>,
+    /// Depth loss L_d.
+    pub depth_loss: Tensor<T>,
+    /// Rendered colours (R, 3).
+    pub rgb: Tensor<T>,
+    /// Rendered depths (R).
+    pub depth: Tensor<T>,
+    /// Rays that count in the losses.
+    pub mask: Vec<bool>,
+}
+
+/// [mean, exp(−var)] from a (P, 2C) mean/var block, zero var-slot where `count` is 0 (var = 1e6 there).
+fn mean_and_expvar<T: Float>(mv: &Tensor<T>, count: &[u32]) -> (Tensor<T>, Tensor<T>) {
+    let c = mv.dim(1) / 2;
+    let has: Vec<f64> = count.iter().map(|&k| (k > 0) as u8 as f64).collect();
+    let m = Tensor::<T>::from_f64s(&has, &[count.len(), 1]);
+    (mv.narrow(1, 0, c), mv.narrow(1, c, c).neg().exp().mul(&m))
+}
+
+/// OOM's per-voxel combination of per-view opacities `alpha` (P, 1) of pairs (view, `voxel[p]`) at camera
+/// distances `dist[p]`: the distance-weighted opacity ᾱ^w_j = Σ_i w_ij α_ij / Σ_i w_ij with w_ij = 1/(d_ij + 1e−5)
+/// (Eqs. 20-21), (N, 1), 0 for voxels without pairs; and the consistency loss (Eq. 19)
+/// (1/M) Σ_j Σ_i (α_ij − ᾱ_j)², ᾱ_j the plain mean, M the voxels with pairs.
+pub fn oom_combine<T: Float>(
+    alpha: &Tensor<T>,
+    voxel: &[usize],
+    dist: &[f64],
+    n: usize,
+) -> (Tensor<T>, Tensor<T>) {
+    let np = voxel.len();
+    let w: Vec<f64> = dist.iter().map(|d| 1.0 / (d + 1e-5)).collect();
+    let (mut k, mut wsum) = (vec![0.0; n], vec![0.0; n]);
+    for (p, &j) in voxel.iter().enumerate() {
+        k[j] += 1.0;
+        wsum[j] += w[p];
+    }
+    let zeros = Tensor::<T>::zeros(&[n, 1]);
+    let inv_k: Vec<f64> = k
+        .iter()
+        .map(|&c| if c > 0.0 { 1.0 / c } else { 0.0 })
+        .collect();
+    let mean = zeros
+        .scatter_add(0, voxel, alpha)
+        .mul(&Tensor::from_f64s(&inv_k, &[n, 1]));
+    let dev = alpha.sub(&mean.index_select(0, voxel));
+    let m = k.iter().filter(|&&c| c > 0.0).count().max(1) as f64;
+    let consistency = dev.mul(&dev).sum_all().mul_scalar(1.0 / m);
+    let wn: Vec<f64> = (0..np).map(|p| w[p] / wsum[voxel[p]]).collect();
+    let weighted = zeros.scatter_add(0, voxel, &alpha.mul(&Tensor::from_f64s(&wn, &[np, 1])));
+    (weighted, consistency)
+}
+
+impl NerfBranch {
+    /// Registers `mapping` (C -> M, PyTorch default init) and `nerf_mlp.mlp.*`.
+    pub fn new<T: Float>(
+        store: &mut ParamStore<T>,
+        rng: &mut SeededRng,
+        c: usize,
+        cfg: &NerfConfig,
+    ) -> Self {
+        let mapping = Linear::new(
+            store,
+            rng,
+            "mapping",
+            c,
+            cfg.mapping_channels,
+            true,
+            Init::Default,
+            true,
+        );
+        let mlp = VanillaNerf::new(
+            store,
+            rng,
+            "nerf_mlp.mlp",
+            2 * (3 + cfg.mapping_channels),
+            cfg,
+        );
+        Self {
+            cfg: cfg.clone(),
+            mapping,
+            mlp,
+        }
+    }
+
+    /// Maps P2 (V, C, Hf, Wf) with the shared Linear (as a 1x1 conv) and puts maps channel-last.
+    pub fn source_maps<T: Float>(
+        &self,
+        ctx: &Ctx<T>,
+        p2: &Tensor<T>,
+        batch: &ViewBatch,
+    ) -> SourceMaps<T> {
+        let w = ctx.p(&format!("{}.weight", self.mapping.name));
+        let b = ctx.p(&format!("{}.bias", self.mapping.name));
+        let (m, c) = (w.dim(0), w.dim(1));
+        let feat = p2.conv2d(&w.reshape(&[m, c, 1, 1]), Some(&b), [1, 1], [0, 0]);
+        SourceMaps {
+            rgb: batch.colors.cast::<T>().permute(&[0, 2, 3, 1]),
+            feat: feat.permute(&[0, 2, 3, 1]),
+            image_hw: batch.image_hw,
+        }
+    }
+
+    /// Per-point NeRF feature g = [mean (3 + M), exp(−var) (3 + M)] over the views, from colour pixels `rgb_px`
+    /// and feature pixels `feat_px` (V, P, 2) with `valid`. Returns (g (P, 2(3+M)), count).
+    fn aggregate<T: Float>(
+        &self,
+        maps: &SourceMaps<T>,
+        rgb_px: &Tensor<T>,
+        feat_px: &Tensor<T>,
+        valid: &[bool],
+    ) -> (Tensor<T>, Vec<u32>) {
+        let (mv_rgb, count) = bilinear_mean_var(&maps.rgb, rgb_px, valid);
+        let (mv_feat, _) = bilinear_mean_var(&maps.feat, feat_px, valid);
+        let (m0, v0) = mean_and_expvar(&mv_rgb, &count);
+        let (m1, v1) = mean_and_expvar(&mv_feat, &count);
+        (Tensor::concat(&[m0, m1, v0, v1], 1), count)
+    }
+
+    /// Voxel opacity (reference §6.3; OOM Eqs. 19-21 when `oom`): density at the volume's positions p_s from the
+    /// multi-view feature there.
+    pub fn voxel_opacity<T: Float>(
+        &self,
+        ctx: &Ctx<T>,
+        maps: &SourceMaps<T>,
+        vol: &VolumeOut<T>,
+        batch: &ViewBatch,
+    ) -> VoxelOpacity<T> {
+        let rgb_px = vol.pixels.mul_scalar(FEATURE_STRIDE);
+        let (g, count) = self.aggregate(maps, &rgb_px, &vol.pixels, &vol.valid);
+        let n = count.len();
+        let has: Vec<f64> = count.iter().map(|&k| (k > 0) as u8 as f64).collect();
+        let has_t = Tensor::<T>::from_f64s(&has, &[n, 1]);
+        if !self.cfg.oom {
+            let sigma = self.mlp.query_density(ctx, &vol.positions, &g);
+            let alpha = sigma.neg().exp().neg().add_scalar(1.0).mul(&has_t);
+            return VoxelOpacity {
+                opacity: alpha,
+                consistency: None,
+            };
+        }
+        // OOM: the K nearest valid views of each voxel (ties by index), their single-view features in the mean
+        // slot and the multi-view exp(−var) in the var slot
+        let v = batch.cameras.len();
+        let pos = vol.positions.data();
+        let centers: Vec<[f64; 3]> = batch
+            .cameras
+            .iter()
+            .map(|c| {
+                let o = c.center();
+                [o.x, o.y, o.z]
+            })
+            .collect();
+        let (mut pair_view, mut pair_voxel, mut pair_dist) = (Vec::new(), Vec::new(), Vec::new());
+        for j in 0..n {
+            let p = [
+                pos[3 * j].as_f64(),
+                pos[3 * j + 1].as_f64(),
+                pos[3 * j + 2].as_f64(),
+            ];
+            let mut views: Vec<(f64, usize)> = (0..v)
+                .filter(|&i| vol.valid[i * n + j])
+                .map(|i| {
+                    let d = ((0..3).map(|a| (centers[i][a] - p[a]).powi(2)).sum::<f64>()).sqrt();
+                    (d, i)
+                })
+                .collect();
+            views.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
+            for &(d, i) in views.iter().take(self.cfg.oom_views) {
+                pair_view.push(i);
+                pair_voxel.push(j);
+                pair_dist.push(d);
+            }
+        }
+        let rows: Vec<usize> = pair_view
+            .iter()
+            .zip(&pair_voxel)
+            .map(|(&i, &j)| i * n + j)
+            .collect();
+        // per-view samples of colours and mapped features, (V·N, 3 + M) then the chosen pairs
+        let chw = |t: &Tensor<T>| t.permute(&[0, 3, 1, 2]);
+        let s_rgb = chw(&maps.rgb).bilinear_sample(&rgb_px); // (V, 3, N)
+        let s_feat = chw(&maps.feat).bilinear_sample(&vol.pixels); // (V, M, N)
+        let x = Tensor::concat(&[s_rgb, s_feat], 1).permute(&[0, 2, 1]);
+        let xw = x.dim(2);
+        let x = x.reshape(&[v * n, xw]).index_select(0, &rows); // (P, 3 + M)
+        let varslot = g.narrow(1, xw, xw).index_select(0, &pair_voxel);
+        let gij = Tensor::concat(&[x, varslot], 1);
+        let pij = vol.positions.index_select(0, &pair_voxel);
+        let sigma = self.mlp.query_density(ctx, &pij, &gij); // (P, 1)
+        let a = sigma.neg().exp().neg().add_scalar(1.0); // α_ij
+        let (weighted, consistency) = oom_combine(&a, &pair_voxel, &pair_dist, n);
+        VoxelOpacity {
+            opacity: weighted.mul(&has_t),
+            consistency: Some(consistency),
+        }
+    }
+
+    /// Projects world points into every source view: colour pixels and feature pixels (V, P, 2) and validity
+    /// (in front, inside the unpadded image), reference §6.5 "Projector" with align-corners feature scaling.
+    fn project_points<T: Float>(
+        &self,
+        pts: &[[f64; 3]],
+        batch: &ViewBatch,
+        maps: &SourceMaps<T>,
+    ) -> (Tensor<T>, Tensor<T>, Vec<bool>) {
+        let (h, w) = maps.image_hw;
+        let (hf, wf) = (maps.feat.dim(1), maps.feat.dim(2));
+        let sx = (wf.max(2) - 1) as f64 / (w.max(2) - 1) as f64;
+        let sy = (hf.max(2) - 1) as f64 / (h.max(2) - 1) as f64;
+        let v = batch.cameras.len();
+        let n = pts.len();
+        let mut rgb = Vec::with_capacity(v * n * 2);
+        let mut feat = Vec::with_capacity(v * n * 2);
+        let mut valid = Vec::with_capacity(v * n);
+        for cam in &batch.cameras {
+            let m = cam.intrinsic * cam.world_to_cam();
+            for p in pts {
+                let q = m * Vector4::new(p[0], p[1], p[2], 1.0);
+                let px = (q.x / q.z.max(1e-8)).clamp(-1e6, 1e6);
+                let py = (q.y / q.z.max(1e-8)).clamp(-1e6, 1e6);
+                valid.push(
+                    q.z > 0.0
+                        && px >= 0.0
+                        && py >= 0.0
+                        && px <= (w - 1) as f64
+                        && py <= (h - 1) as f64,
+                );
+                rgb.extend([px, py]);
+                feat.extend([px * sx, py * sy]);
+            }
+        }
+        (
+            Tensor::from_f64s(&rgb, &[v, n, 2]),
+            Tensor::from_f64s(&feat, &[v, n, 2]),
+            valid,
+        )
+    }
+
+    /// Colour and density at the samples `z` (R·S) of rays (origins, dirs): (rgb (R, S, 3), σ (R, S), pixel mask).
+    fn shade<T: Float>(
+        &self,
+        ctx: &Ctx<T>,
+        maps: &SourceMaps<T>,
+        batch: &ViewBatch,
+        rays: &[([f64; 3], [f64; 3])],
+        z: &[f64],
+    ) -> (Tensor<T>, Tensor<T>, Vec<bool>) {
+        let r = rays.len();
+        let s = z.len() / r;
+        let pts: Vec<[f64; 3]> = (0..r * s)
+            .map(|i| {
+                let (o, d) = &rays[i / s];
+                [0, 1, 2].map(|a| o[a] + z[i] * d[a])
+            })
+            .collect();
+        let (rgb_px, feat_px, valid) = self.project_points(&pts, batch, maps);
+        let (g, count) = self.aggregate(maps, &rgb_px, &feat_px, &valid);
+        let x = Tensor::<T>::from_f64s(
+            &pts.iter().flatten().copied().collect::<Vec<_>>(),
+            &[r * s, 3],
+        );
+        let dirs: Vec<f64> = (0..r * s).flat_map(|i| rays[i / s].1).collect();
+        let (rgb, sigma) = self
+            .mlp
+            .forward(ctx, &x, &Tensor::from_f64s(&dirs, &[r * s, 3]), &g);
+        let pix_mask = count.iter().map(|&c| c >= 2).collect();
+        (rgb.reshape(&[r, s, 3]), sigma.reshape(&[r, s]), pix_mask)
+    }
+
+    /// Training-time rendering of `n_rays` target rays with the configured sampler, and the losses.
+    /// `voxel_pts` are the volume positions of voxels seen by some view (DIS's voxel term).
+    pub fn render_rays<T: Float>(
+        &self,
+        ctx: &Ctx<T>,
+        maps: &SourceMaps<T>,
+        batch: &ViewBatch,
+        voxel_pts: &[[f64; 3]],
+        rng: &mut SeededRng,
+        training: bool,
+    ) -> Option<RayOutput<T>> {
+        // the ray batch: target pixels with depth, n_rays without replacement
+        let all: Vec<(usize, usize)> = batch
+            .targets
+            .iter()
+            .enumerate()
+            .flat_map(|(t, tr)| {
+                (0..tr.depth.len())
+                    .filter(move |&i| tr.depth[i] > 0.0)
+                    .map(move |i| (t, i))
+            })
+            .collect();
+        if all.is_empty() {
+            return None;
+        }
+        let k = self.cfg.n_rays.min(all.len());
+        let picked: Vec<(usize, usize)> = rng
+            .choose_distinct(all.len(), k)
+            .into_iter()
+            .map(|i| all[i])
+            .collect();
+        let rays: Vec<([f64; 3], [f64; 3])> = picked
+            .iter()
+            .map(|&(t, i)| {
+                let tr = &batch.targets[t];
+                (tr.origin.map(|x| x as f64), tr.dirs[i].map(|x| x as f64))
+            })
+            .collect();
+        let gt_rgb: Vec<f64> = picked
+            .iter()
+            .flat_map(|&(t, i)| batch.targets[t].rgb[i].map(|x| x as f64))
+            .collect();
+        let gt_depth: Vec<f64> = picked
+            .iter()
+            .map(|&(t, i)| batch.targets[t].depth[i] as f64)
+            .collect();
+        Some(self.render_given(
+            ctx, maps, batch, voxel_pts, &rays, &gt_rgb, &gt_depth, rng, training,
+        ))
+    }
+
+    /// Renders the given rays (see [`NerfBranch::render_rays`]); `rng` jitters samples when `training`.
+    pub fn render_given<T: Float>(
+        &self,
+        ctx: &Ctx<T>,
+        maps: &SourceMaps<T>,
+        batch: &ViewBatch,
+        voxel_pts: &[[f64; 3]],
+        rays: &[([f64; 3], [f64; 3])],
+        gt_rgb: &[f64],
+        gt_depth: &[f64],
+        rng: &mut SeededRng,
+        training: bool,
+    ) -> RayOutput<T> {
+        let z = self.sample_depths(ctx, maps, batch, voxel_pts, rays, rng, training);
+        self.render_at(ctx, maps, batch, rays, &z, gt_rgb, gt_depth)
+    }
+
+    /// The sample depths of the configured sampler (R·S): stratified uniform, or DIS (design §4.5) from the
+    /// coarse density (computed without gradient, as the reference does) and the voxel proximity; a function of
+    /// the parameters through which no gradient flows.
+    pub fn sample_depths<T: Float>(
+        &self,
+        ctx: &Ctx<T>,
+        maps: &SourceMaps<T>,
+        batch: &ViewBatch,
+        voxel_pts: &[[f64; 3]],
+        rays: &[([f64; 3], [f64; 3])],
+        rng: &mut SeededRng,
+        training: bool,
+    ) -> Vec<f64> {
+        let cfg = &self.cfg;
+        let r = rays.len();
+        let nu = cfg.n_uniform;
+        let z_u = stratified_depths(r, nu, cfg.near, cfg.far, training.then_some(&mut *rng));
+        let z = match cfg.sampler {
+            Sampler::Uniform => z_u,
+            Sampler::Dis => {
+                // coarse density ρ^m (no gradient) and voxel proximity ρ^v at the uniform samples
+                let rho_m: Vec<f64> = crate::autograd::no_grad(|| {
+                    let (_, sigma, _) = self.shade(ctx, maps, batch, rays, &z_u);
+                    sigma.to_f64_vec()
+                });
+                let grid = dis::BucketGrid::new(voxel_pts, 0.25);
+                let rho_v: Vec<f64> = (0..r * nu)
+                    .map(|i| {
+                        let (o, d) = &rays[i / nu];
+                        let p = [0, 1, 2].map(|a| o[a] + z_u[i] * d[a]);
+                        1.0 / (grid.knn_mean_distance(&p, cfg.dis_knn) + dis::PROXIMITY_EPS)
+                    })
+                    .collect();
+                let w = dis::mix_densities(&rho_m, &rho_v, nu, cfg.dis_alpha, cfg.dis_beta);
+                let zi = inverse_cdf(
+                    &z_u,
+                    &w,
+                    nu,
+                    cfg.n_importance,
+                    training.then_some(&mut *rng),
+                );
+                match cfg.render_from {
+                    RenderFrom::Importance => zi,
+                    RenderFrom::Union => {
+                        let m = cfg.n_importance;
+                        let mut out = Vec::with_capacity(r * (nu + m));
+                        for ray in 0..r {
+                            let mut row: Vec<f64> = z_u[ray * nu..(ray + 1) * nu]
+                                .iter()
+                                .chain(&zi[ray * m..(ray + 1) * m])
+                                .copied()
+                                .collect();
+                            row.sort_by(|a, b| {
+                                a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal)
+                            });
+                            out.extend(row);
+                        }
+                        out
+                    }
+                }
+            }
+        };
+        z
+    }
+
+    /// Shades and renders rays at given sample depths `z` (R·S) and computes the masked losses.
+    pub fn render_at<T: Float>(
+        &self,
+        ctx: &Ctx<T>,
+        maps: &SourceMaps<T>,
+        batch: &ViewBatch,
+        rays: &[([f64; 3], [f64; 3])],
+        z: &[f64],
+        gt_rgb: &[f64],
+        gt_depth: &[f64],
+    ) -> RayOutput<T> {
+        let r = rays.len();
+        let s = z.len() / r;
+        let (rgb, sigma, pix_mask) = self.shade(ctx, maps, batch, rays, z);
+        let out = volume_render(&sigma, &rgb, z);
+        let need = s / 16;
+        let mask: Vec<bool> = (0..r)
+            .map(|i| pix_mask[i * s..(i + 1) * s].iter().filter(|&&b| b).count() > need)
+            .collect();
+        let (rgb_loss, depth_loss) = masked_losses(&out, gt_rgb, gt_depth, &mask);
+        RayOutput {
+            rgb_loss,
+            depth_loss,
+            rgb: out.rgb,
+            depth: out.depth,
+            mask,
+        }
+    }
+}

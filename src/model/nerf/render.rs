@@ -1,0 +1,152 @@
+//! Ray sampling and volume rendering (reference §6.5, `raw2outputs`): stratified uniform depths, inverse-CDF
+//! importance depths, α = 1 − exp(−σ) (no interval length), T_j = Π_{i<j}(1 − α_i + 1e−10), w = α·T,
+//! rgb = Σ w·c, depth = Σ w·z / (Σ w + 1e−8) clamped to the sampled range, and the masked photometric and depth
+//! losses.
+
+use crate::tensor::{Float, SeededRng, Tensor};
+
+/// `n` depths per ray in [near, far]: linspace, jittered uniformly within [mid_{j−1}, mid_j] (half intervals at
+/// the ends) when `rng` is given (training), exact at test. Row-major (rays, n).
+pub fn stratified_depths(
+    rays: usize,
+    n: usize,
+    near: f64,
+    far: f64,
+    rng: Option<&mut SeededRng>,
+) -> Vec<f64> {
+    let base: Vec<f64> = (0..n)
+        .map(|j| near + (far - near) * j as f64 / (n.max(2) - 1) as f64)
+        .collect();
+    let mut out = Vec::with_capacity(rays * n);
+    match rng {
+        None => (0..rays).for_each(|_| out.extend_from_slice(&base)),
+        Some(rng) => {
+            for _ in 0..rays {
+                for j in 0..n {
+                    let lo = if j == 0 {
+                        base[0]
+                    } else {
+                        0.5 * (base[j - 1] + base[j])
+                    };
+                    let hi = if j == n - 1 {
+                        base[n - 1]
+                    } else {
+                        0.5 * (base[j] + base[j + 1])
+                    };
+                    out.push(lo + (hi - lo) * rng.uniform());
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Inverse-CDF sampling (reference §6.5 "DIS, as implemented", step 4): per ray, weights `w` over the `n`
+/// sample depths `z` (bins [z_0 … z_{n−1}, z_{n−1}]), pdf = w / (Σ w + 1e−5), cdf = [0, cumsum]; `m` values
+/// u ~ U[0, 1) (or linspace when `rng` is None), idx = searchsorted(cdf, u, right), and the depth interpolated
+/// linearly inside the bin (denominators below 1e−5 replaced by 1). Returned sorted per ray.
+pub fn inverse_cdf(
+    z: &[f64],
+    w: &[f64],
+    n: usize,
+    m: usize,
+    mut rng: Option<&mut SeededRng>,
+) -> Vec<f64> {
+    let rays = z.len() / n;
+    let mut out = Vec::with_capacity(rays * m);
+    for r in 0..rays {
+        let zr = &z[r * n..(r + 1) * n];
+        let wr = &w[r * n..(r + 1) * n];
+        let total: f64 = wr.iter().sum::<f64>() + 1e-5;
+        let mut cdf = Vec::with_capacity(n + 1);
+        cdf.push(0.0);
+        for &x in wr {
+            cdf.push(cdf.last().unwrap() + x / total);
+        }
+        let bins: Vec<f64> = zr
+            .iter()
+            .copied()
+            .chain(std::iter::once(zr[n - 1]))
+            .collect();
+        let mut zs: Vec<f64> = (0..m)
+            .map(|k| {
+                let u = match rng.as_deref_mut() {
+                    Some(g) => g.uniform(),
+                    None => k as f64 / (m.max(2) - 1) as f64,
+                };
+                let idx = cdf.partition_point(|&c| c <= u); // searchsorted right
+                let below = idx.saturating_sub(1);
+                let above = idx.min(n);
+                let denom = cdf[above] - cdf[below];
+                let denom = if denom < 1e-5 { 1.0 } else { denom };
+                bins[below] + (u - cdf[below]) / denom * (bins[above] - bins[below])
+            })
+            .collect();
+        zs.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
+        out.extend(zs);
+    }
+    out
+}
+
+/// What volume rendering returns.
+pub struct Rendered<T: Float> {
+    /// Colour per ray (R, 3).
+    pub rgb: Tensor<T>,
+    /// Depth per ray (R).
+    pub depth: Tensor<T>,
+    /// Sample weights (R, S).
+    pub weights: Tensor<T>,
+}
+
+/// `raw2outputs`: σ (R, S), colours (R, S, 3), sample depths `z` (R·S, constant) -> rgb, depth, weights.
+pub fn volume_render<T: Float>(sigma: &Tensor<T>, rgb: &Tensor<T>, z: &[f64]) -> Rendered<T> {
+    let (r, s) = (sigma.dim(0), sigma.dim(1));
+    let alpha = sigma.neg().exp().neg().add_scalar(1.0);
+    let trans = alpha.neg().add_scalar(1.0 + 1e-10).cumprod(1, true);
+    let weights = alpha.mul(&trans);
+    let col = weights.unsqueeze(2).mul(rgb).sum_axis(1, false);
+    let zt = Tensor::<T>::from_f64s(z, &[r, s]);
+    let (zmin, zmax) = z
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
+            (a.min(v), b.max(v))
+        });
+    let depth = weights
+        .mul(&zt)
+        .sum_axis(1, false)
+        .div(&weights.sum_axis(1, false).add_scalar(1e-8))
+        .clamp(zmin, zmax);
+    Rendered {
+        rgb: col,
+        depth,
+        weights,
+    }
+}
+
+/// Masked losses (reference §6.5): Σ mask·‖rgb − gt‖² / (Σ mask + 1e−6) and Σ mask·|d − gt_d| / (Σ mask + 1e−6).
+pub fn masked_losses<T: Float>(
+    out: &Rendered<T>,
+    gt_rgb: &[f64],
+    gt_depth: &[f64],
+    mask: &[bool],
+) -> (Tensor<T>, Tensor<T>) {
+    let r = mask.len();
+    let m: Vec<f64> = mask.iter().map(|&b| b as u8 as f64).collect();
+    let denom = m.iter().sum::<f64>() + 1e-6;
+    let mt = Tensor::<T>::from_f64s(&m, &[r]);
+    let diff = out.rgb.sub(&Tensor::from_f64s(gt_rgb, &[r, 3]));
+    let l_rgb = diff
+        .mul(&diff)
+        .sum_axis(1, false)
+        .mul(&mt)
+        .sum_all()
+        .mul_scalar(1.0 / denom);
+    let l_depth = out
+        .depth
+        .sub(&Tensor::from_f64s(gt_depth, &[r]))
+        .abs()
+        .mul(&mt)
+        .sum_all()
+        .mul_scalar(1.0 / denom);
+    (l_rgb, l_depth)
+}
