@@ -62,6 +62,7 @@ fn bench_steps(c: &mut Criterion) {
             depth: 18,
             width: 1.0,
             frozen_stages: 1,
+            norm_eval: true,
         },
     );
     let neck = Neck3d::new(&mut store, &mut rng, "neck_3d", 64, 64);

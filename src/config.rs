@@ -14,6 +14,12 @@ pub const PRESETS: &[(&str, &str)] = &[
         "imvoxelnet-r50",
         include_str!("presets/imvoxelnet-r50.toml"),
     ),
+    ("nerf-det-r50", include_str!("presets/nerf-det-r50.toml")),
+    ("go-n3rdet-r50", include_str!("presets/go-n3rdet-r50.toml")),
+    (
+        "go-n3rdet-r101",
+        include_str!("presets/go-n3rdet-r101.toml"),
+    ),
 ];
 
 /// Image backbone (ResNet).

@@ -63,6 +63,8 @@ pub enum DemoEvent<'a> {
 pub struct DemoSummary {
     /// mAP@0.25 and mAP@0.5 on the held-out scenes.
     pub map: [f64; 2],
+    /// Mean novel-view PSNR and depth RMSE, with a NeRF branch.
+    pub novel_view: Option<(f64, f64)>,
     /// The report (Markdown).
     pub report: PathBuf,
     /// Steps trained.
@@ -73,29 +75,30 @@ pub struct DemoSummary {
     pub seconds: f64,
 }
 
-/// Seconds per training step of `cfg` on this machine: a throwaway model, scene preparation included, the
-/// mean of two steps after a warm-up.
+/// Seconds per training step of `cfg` on this machine: a throwaway model on one prepared scene (in training the
+/// next scene is prepared on a background thread meanwhile), the fastest of three steps after a warm-up step
+/// (a fresh process's first steps also pay for page faults; a deadline covers optimism).
 fn step_seconds(cfg: &Config, data: &Path) -> Result<f64> {
     let scenes = load_split(data, "train", Layout::Scannet)?;
     let (det, store) = Detector::new::<f32>(cfg, 1);
+    let batch = crate::data::pipeline::prepare(&scenes[0], &cfg.data, 1, true)?;
     let mut times = Vec::new();
-    for i in 0..3 {
+    for _ in 0..4 {
         let t = Instant::now();
-        let batch = crate::data::pipeline::prepare(&scenes[i % scenes.len()], &cfg.data, 1, true)?;
         let ctx = Ctx::new(&store, true);
         let out = det.forward(&ctx, &batch);
         out.total_loss().backward();
         store.zero_grad();
         times.push(t.elapsed().as_secs_f64());
     }
-    Ok((times[1] + times[2]) / 2.0)
+    Ok(times[1..].iter().copied().fold(f64::INFINITY, f64::min))
 }
 
 /// Runs the demo.
 pub fn run(opts: &DemoOptions, on_event: &mut dyn FnMut(DemoEvent)) -> Result<DemoSummary> {
     let t0 = Instant::now();
     let budget = opts.minutes * 60.0;
-    if !(budget > 0.0) {
+    if budget.is_nan() || budget <= 0.0 {
         return Err(Error::msg("--minutes must be positive"));
     }
     let mut cfg = Config::load(&opts.config)?;
@@ -131,14 +134,19 @@ pub fn run(opts: &DemoOptions, on_event: &mut dyn FnMut(DemoEvent)) -> Result<De
 
     on_event(DemoEvent::Phase("measuring the training speed"));
     let sps = step_seconds(&cfg, &data)?;
-    // keep time for the final evaluation and the pictures (forward passes over the held-out rooms), and 15%
-    // slack for steps slower than the measured ones (the prefetch thread competes for the cores); a deadline
-    // stops training cleanly if it still runs over
-    let reserve = 15.0 + n_val as f64 * sps * 2.0;
+    // keep time for the final evaluation and the pictures (forward passes over the held-out rooms), and 10%
+    // slack for steps slower than the fastest measured one (the prefetch thread competes for the cores); a
+    // deadline stops training cleanly if it still runs over
+    let renders = if cfg.nerf.is_some() {
+        3.0 * sps * 4.0
+    } else {
+        0.0
+    };
+    let reserve = 20.0 + n_val as f64 * sps * 2.0 + renders;
     let train_end = budget - reserve;
     let steps = opts.steps.unwrap_or_else(|| {
         let avail = (train_end - t0.elapsed().as_secs_f64()).max(60.0);
-        ((avail / (sps * 1.15)).floor() as u64).max(20)
+        ((avail / (sps * 1.10)).floor() as u64).max(20)
     });
     let n_train = made.len() - n_val;
     // fit the config's epochs to the step count: repeat = steps / (epochs · scenes), at least one pass
@@ -192,6 +200,14 @@ pub fn run(opts: &DemoOptions, on_event: &mut dyn FnMut(DemoEvent)) -> Result<De
         cv.save_png(&path)?;
         pictures.push(path);
     }
+    let views = crate::eval::detect::render_scenes(&det, &ck.store, &val[..val.len().min(3)])?;
+    let mut renders = Vec::new();
+    for (scene, frame, v) in &views {
+        let path = opts.out.join(format!("render_{scene}.png"));
+        crate::viz::render_sheet(v, &format!("{scene} frame {frame}")).save_png(&path)?;
+        renders.push(path);
+    }
+    let nvs = crate::eval::detect::render_scores(&views);
     let loss_png = run_dir.join("loss.png");
     let seconds = t0.elapsed().as_secs_f64();
     let report = opts.out.join("report.md");
@@ -205,7 +221,7 @@ pub fn run(opts: &DemoOptions, on_event: &mut dyn FnMut(DemoEvent)) -> Result<De
         "# go-n3rdet demo\n\n`{}` trained from scratch for {} steps{} on {} synthetic rooms ({} views each, {}x{}), \
          evaluated on {} held-out rooms. Total time {:.1} min (training {:.1} min, {:.2} s/step measured before \
          training), {} threads.\n\n\
-         Repeat this training exactly with\n\n    go-n3rdet train --config run/config.toml --data data --out run2 --steps {} --seed {} --no-val\n\n\
+         Repeat this training exactly with (from this folder)\n\n    go-n3rdet train --config run/config.toml --data data --out run2 --steps {} --seed {} --no-val\n\n\
          ## Held-out mAP\n\nmAP@0.25 = **{:.4}**, mAP@0.5 = **{:.4}** (mAR {:.4} / {:.4})\n\n```\n{}```\n\n\
          ## Loss curve\n\n![loss]({})\n\n## Detections (coloured; GT in white)\n\n",
         cfg.name,
@@ -232,14 +248,23 @@ pub fn run(opts: &DemoOptions, on_event: &mut dyn FnMut(DemoEvent)) -> Result<De
     for p in &pictures {
         md.push_str(&format!("![detections]({})\n\n", rel(p)));
     }
-    md.push_str(
-        "## NeRF renders\n\nNot produced: the NeRF branch (rendered RGB and depth of target views) is not \
-         implemented yet, so this model is the detection path only.\n",
-    );
+    match nvs {
+        Some((psnr, rmse)) => {
+            md.push_str(&format!(
+                "## NeRF renders (held-out target views)\n\nMean PSNR {psnr:.2} dB, depth RMSE {rmse:.3} m \
+                 (ground truth, rendering, GT depth, rendered depth):\n\n"
+            ));
+            for p in &renders {
+                md.push_str(&format!("![render]({})\n\n", rel(p)));
+            }
+        }
+        None => md.push_str("## NeRF renders\n\nThis config has no NeRF branch.\n"),
+    }
     crate::data::io::write_atomic(&run_dir.join("config.toml"), cfg.to_toml().as_bytes())?;
     crate::data::io::write_atomic(&report, md.as_bytes())?;
     Ok(DemoSummary {
         map: [result.map[0], result.map[1]],
+        novel_view: nvs,
         report,
         steps: summary.steps,
         planned_steps: steps,

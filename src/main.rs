@@ -153,6 +153,27 @@ enum Cmd {
         #[arg(long, value_enum)]
         layout: Option<LayoutArg>,
     },
+    /// Render a novel view of a scene with the NeRF branch beside its ground truth (RGB and depth).
+    Render {
+        /// Checkpoint of a model with a NeRF branch.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Data root holding the scene.
+        #[arg(long)]
+        data: PathBuf,
+        /// Scene id.
+        #[arg(long)]
+        scene: String,
+        /// Output PNG.
+        #[arg(long)]
+        out: PathBuf,
+        /// Seed of the view choice (which frame is the target).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Layout (default: detected).
+        #[arg(long, value_enum)]
+        layout: Option<LayoutArg>,
+    },
     /// Write a checkpoint's parameters and buffers under mmdet3d / NeRF-Det names (safetensors).
     Export {
         /// Checkpoint.
@@ -246,6 +267,15 @@ fn parse_size(s: &str) -> Result<(usize, usize)> {
     ))
 }
 
+/// A line above the progress bar, or on stderr when there is no terminal (the bar is hidden then).
+fn note(bar: &indicatif::ProgressBar, line: String) {
+    if bar.is_hidden() {
+        eprintln!("{line}");
+    } else {
+        bar.println(line);
+    }
+}
+
 fn detect_layout(root: &std::path::Path) -> Layout {
     data::detect_layout(root)
 }
@@ -265,7 +295,7 @@ fn run_train<T: go_n3rdet::Float>(opts: &go_n3rdet::train::trainer::TrainOptions
             bar.set_length(total);
             bar.set_position(done);
             if done > 0 {
-                bar.suspend(|| eprintln!("resuming at step {done}"));
+                note(&bar, format!("resuming at step {done}"));
             }
         }
         Event::Step(r) => {
@@ -304,12 +334,13 @@ fn run_train<T: go_n3rdet::Float>(opts: &go_n3rdet::train::trainer::TrainOptions
                 rate
             ));
         }
-        Event::Validation(epoch, m) => bar.suspend(|| {
-            eprintln!(
+        Event::Validation(epoch, m) => note(
+            &bar,
+            format!(
                 "epoch {epoch}: val mAP@0.25 {:.4}  mAP@0.5 {:.4}",
                 m.map[0], m.map[1]
-            )
-        }),
+            ),
+        ),
         Event::Checkpoint(_) => {}
     })?;
     bar.finish_and_clear();
@@ -457,8 +488,21 @@ fn run(cli: Cli) -> Result<()> {
             let r = score(&preds, &scenes);
             let classes = scenes[0].classes.clone();
             print!("{}", format_table(&r, &classes));
+            let views = go_n3rdet::eval::detect::render_scenes(&det, &ck.store, &scenes)?;
+            let nvs = go_n3rdet::eval::detect::render_scores(&views);
+            if let Some((psnr, rmse)) = nvs {
+                println!(
+                    "novel views ({} scenes): PSNR {psnr:.2} dB, depth RMSE {rmse:.3} m",
+                    views.len()
+                );
+            }
             if let Some(j) = json {
-                let text = serde_json::to_string_pretty(&to_json(&r, &classes)).expect("json");
+                let mut v = to_json(&r, &classes);
+                if let Some((psnr, rmse)) = nvs {
+                    v["novel_view_psnr"] = serde_json::json!(psnr);
+                    v["novel_view_depth_rmse"] = serde_json::json!(rmse);
+                }
+                let text = serde_json::to_string_pretty(&v).expect("json");
                 data::io::write_atomic(&j, text.as_bytes())?;
                 println!("wrote {}", j.display());
             }
@@ -519,6 +563,47 @@ fn run(cli: Cli) -> Result<()> {
                 p.detections.iter().filter(|d| d.score >= min_score).count(),
                 jp.display(),
                 pp.display()
+            );
+        }
+        Cmd::Render {
+            checkpoint,
+            data: root,
+            scene,
+            out,
+            seed,
+            layout,
+        } => {
+            let layout = layout
+                .map(Layout::from)
+                .unwrap_or_else(|| detect_layout(&root));
+            let ck = go_n3rdet::train::checkpoint::load::<f32>(&checkpoint)?;
+            let (det, _) = go_n3rdet::model::detector::Detector::new::<f32>(&ck.config, 0);
+            if det.nerf.is_none() {
+                return Err(Error::at(
+                    &checkpoint,
+                    format!(
+                        "config '{}' has no NeRF branch, so nothing can be rendered",
+                        ck.config.name
+                    ),
+                ));
+            }
+            let s = data::read_scene(&root, &scene, layout)?;
+            let pc = data::pipeline::PipelineConfig {
+                n_images: ck.config.test_n_images + 1,
+                nerf_target_views: 1,
+                ..ck.config.data.clone()
+            };
+            let batch = data::pipeline::prepare(&s, &pc, seed, false)?;
+            let v = det
+                .render_target(&ck.store, &batch, 0)
+                .ok_or_else(|| Error::msg(format!("scene {scene}: no target view")))?;
+            let frame = &s.frames[batch.targets[0].frame].name;
+            go_n3rdet::viz::render_sheet(&v, &format!("{scene} frame {frame}")).save_png(&out)?;
+            println!(
+                "rendered frame {frame} of {scene}: PSNR {:.2} dB, depth RMSE {:.3} m; wrote {}",
+                v.psnr,
+                v.depth_rmse,
+                out.display()
             );
         }
         Cmd::Export {
@@ -601,7 +686,7 @@ fn run(cli: Cli) -> Result<()> {
             let t = std::time::Instant::now();
             let s = run_demo(&opts, &mut |e| match e {
                 DemoEvent::Phase(p) => {
-                    bar.println(format!("[{:>4.0} s] {p}", t.elapsed().as_secs_f64()))
+                    note(&bar, format!("[{:>4.0} s] {p}", t.elapsed().as_secs_f64()))
                 }
                 DemoEvent::Train(Event::Start(_, total)) => bar.set_length(total),
                 DemoEvent::Train(Event::Step(r)) => {

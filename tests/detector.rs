@@ -46,7 +46,16 @@ fn tiny_training_step_gives_finite_losses_and_gradients_to_every_module() {
     let (_d, batch) = tiny_batch(&cfg);
     let (losses, grads) = step(&cfg, &batch);
     let names: Vec<&str> = losses.iter().map(|(n, _)| n.as_str()).collect();
-    assert_eq!(names, ["cls_loss", "bbox_loss"]);
+    assert_eq!(
+        names,
+        [
+            "cls_loss",
+            "bbox_loss",
+            "nvs_loss",
+            "depth_loss",
+            "opacity_loss"
+        ]
+    );
     for (n, v) in &losses {
         assert!(v.is_finite() && *v > 0.0, "{n} = {v}");
     }
@@ -67,6 +76,10 @@ fn tiny_training_step_gives_finite_losses_and_gradients_to_every_module() {
         "bbox_head.conv_cls",
         "bbox_head.conv_reg",
         "bbox_head.scales.0",
+        "mapping",
+        "nerf_mlp.mlp.base.hidden_layers.0",
+        "nerf_mlp.mlp.sigma_layer",
+        "nerf_mlp.mlp.rgb_layer.output_layer",
     ] {
         assert!(has(m), "no gradient reached {m}");
     }

@@ -56,6 +56,9 @@ fn faer_gemm_is_bit_identical_sequential_and_parallel() {
         (64, 3000, 576),
         (513, 7, 1031),
         (1000, 1000, 300),
+        // vector products with a long reduction (a 1-output linear layer's weight gradient)
+        (1, 93, 40000),
+        (77, 1, 30000),
     ]
     .iter()
     .enumerate()

@@ -93,11 +93,15 @@ fn traces_are_complete_and_reproducible() {
         "act.volume.peom.offsets",
         "act.neck_3d.out2",
         "act.bbox_head.level0.cls",
+        "act.nerf.voxel_opacity",
+        "act.nerf.ray_rgb",
+        "act.nerf.ray_depth",
     ] {
         assert!(!get(n).data.is_empty());
     }
     let total = get("loss.total").data[0];
-    let sum = get("loss.cls_loss").data[0] + get("loss.bbox_loss").data[0];
+    let terms = ["cls_loss", "bbox_loss", "nvs_loss", "depth_loss", "opacity_loss"];
+    let sum: f64 = terms.iter().map(|t| get(&format!("loss.{t}")).data[0]).sum();
     assert!((total - sum).abs() < 1e-12 && total > 0.0);
     // every module has gradients, with the parameters' shapes
     for prefix in [
@@ -107,6 +111,9 @@ fn traces_are_complete_and_reproducible() {
         "volume.peom.pos_encoder",
         "neck_3d",
         "bbox_head.conv_cls",
+        "mapping",
+        "nerf_mlp.mlp.base",
+        "nerf_mlp.mlp.rgb_layer",
     ] {
         let g: Vec<_> = arrays
             .iter()

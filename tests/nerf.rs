@@ -2,6 +2,8 @@
 //! opaque slab, the inverse-CDF sampler's distribution, kNN over the bucket grid, OOM's combination by hand,
 //! the NeRF MLP's shapes and names, and the whole branch inside the `tiny` detector.
 
+#![allow(clippy::needless_range_loop)]
+
 mod common;
 
 use go_n3rdet::config::Config;

@@ -11,20 +11,8 @@ use go_n3rdet::nn::{Ctx, ParamStore};
 use go_n3rdet::{Float, SeededRng, Tensor};
 use safetensors::SafeTensors;
 
-fn key(name: &str) -> u64 {
-    name.chars()
-        .fold(0u64, |k, c| (k * 31 + c as u64) % 1_000_003)
-}
-
-fn formula(name: &str, n: usize, scale: f64, offset: f64) -> Vec<f64> {
-    (0..n)
-        .map(|i| offset + scale * (0.7 * i as f64 + 0.001 * key(name) as f64).sin())
-        .collect()
-}
-
-fn input<T: Float>(name: &str, shape: &[usize]) -> Tensor<T> {
-    Tensor::from_f64s(&formula(name, shape.iter().product(), 1.0, 0.0), shape)
-}
+mod common;
+use common::{formula, input};
 
 /// The same fill rules as `fill` in make_fixtures.py.
 fn fill_store<T: Float>(store: &mut ParamStore<T>) {
@@ -128,6 +116,7 @@ fn resnet_case<T: Float>(g: &Golden, tag: &str, width: f64, shape: &[usize], wit
             depth: 18,
             width,
             frozen_stages: 1,
+            norm_eval: true,
         },
     );
     let fpn = with_fpn.then(|| Fpn::new(&mut store, &mut rng, "neck", net.out_channels, 16));

@@ -2,6 +2,8 @@
 //! (`fixtures/torch_optim/make_fixture.py`: torch.optim.AdamW + MultiStepLR + clip_grad_norm_), and the
 //! schedule's closed form.
 
+#![allow(clippy::needless_range_loop)]
+
 use std::collections::HashMap;
 
 use go_n3rdet::Tensor;

@@ -223,6 +223,9 @@ fn overfitting_one_scene_lowers_its_loss_and_raises_its_map() {
     let data = dir.path().join("data");
     make_data(&data, 1, 10);
     let mut cfg = Config::load("tiny").unwrap();
+    cfg.nerf = None; // the detection path: its loss and mAP are what this test watches
+    cfg.data.n_images = 8; // of the scene's 10 views, in training and in evaluation
+    cfg.test_n_images = 10;
     cfg.train.lr = 2e-3;
     cfg.backbone.frozen_stages = 0;
     cfg.backbone.norm_eval = false;

@@ -160,3 +160,42 @@ pub fn to_json(r: &MapResult, class_names: &[String]) -> serde_json::Value {
         "skipped": r.skipped.iter().map(|&l| name(l)).collect::<Vec<_>>(),
     })
 }
+
+/// One rendered novel view per scene (NeRF models): the test pipeline with one target view, chosen with the
+/// scene's fixed seed. Empty when the model has no NeRF branch.
+pub fn render_scenes<T: Float>(
+    det: &Detector,
+    store: &ParamStore<T>,
+    scenes: &[std::sync::Arc<Scene>],
+) -> Result<Vec<(String, usize, crate::model::nerf::RenderedView)>> {
+    if det.nerf.is_none() {
+        return Ok(Vec::new());
+    }
+    let pc = PipelineConfig {
+        n_images: det.cfg.test_n_images + 1,
+        nerf_target_views: 1,
+        ..det.cfg.data.clone()
+    };
+    let mut out = Vec::new();
+    for (i, s) in scenes.iter().enumerate() {
+        let batch = crate::data::pipeline::prepare(s, &pc, test_seed(i), false)?;
+        if let Some(v) = det.render_target(store, &batch, 0) {
+            out.push((s.name.clone(), batch.targets[0].frame, v));
+        }
+    }
+    Ok(out)
+}
+
+/// Mean PSNR (dB) and mean depth RMSE (m) of rendered views.
+pub fn render_scores(
+    views: &[(String, usize, crate::model::nerf::RenderedView)],
+) -> Option<(f64, f64)> {
+    if views.is_empty() {
+        return None;
+    }
+    let n = views.len() as f64;
+    Some((
+        views.iter().map(|v| v.2.psnr).sum::<f64>() / n,
+        views.iter().map(|v| v.2.depth_rmse).sum::<f64>() / n,
+    ))
+}

@@ -54,6 +54,9 @@ pub fn gemm<T: Float>(
         MatRef::from_row_major_slice(b, k, n)
     };
     let cm = MatMut::from_row_major_slice_mut(c, m, n);
+    // matrix-vector shapes run sequentially: faer splits the reduction of a vector product across threads,
+    // which would make the bits depend on the thread count (and threading such small products does not pay)
+    let par = if m == 1 || n == 1 { Par::Seq } else { par };
     matmul(
         cm,
         if acc { Accum::Add } else { Accum::Replace },

@@ -113,6 +113,32 @@ impl Detector {
         crate::nn::weights::load_prefixed(store, path, "backbone.", &["fc."])
     }
 
+    /// Renders NeRF target view `t` of `batch` (prepared with target views) without gradient: `None` when the
+    /// model has no NeRF branch or the batch no such target.
+    pub fn render_target<T: Float>(
+        &self,
+        store: &ParamStore<T>,
+        batch: &ViewBatch,
+        t: usize,
+    ) -> Option<crate::model::nerf::RenderedView> {
+        let nb = self.nerf.as_ref()?;
+        if t >= batch.targets.len() {
+            return None;
+        }
+        crate::autograd::no_grad(|| {
+            let ctx = Ctx::new(store, false);
+            let feat = self.features(&ctx, batch);
+            let vol = self.volume(&ctx, &feat, batch);
+            let maps = nb.source_maps(&ctx, &feat, batch);
+            let pos = vol.positions.to_f64_vec();
+            let seen: Vec<[f64; 3]> = (0..vol.count.len())
+                .filter(|&j| vol.count[j] > 0)
+                .map(|j| [pos[3 * j], pos[3 * j + 1], pos[3 * j + 2]])
+                .collect();
+            Some(nb.render_view(&ctx, &maps, batch, &seen, t, 1024))
+        })
+    }
+
     /// P2 features cropped to (floor(h/4), floor(w/4)) of the unpadded image (reference §5.2).
     pub fn features<T: Float>(&self, ctx: &Ctx<T>, batch: &ViewBatch) -> Tensor<T> {
         self.features_with_levels(ctx, batch).0

@@ -107,12 +107,12 @@ impl<T: Float> AdamW<T> {
             for i in 0..data.len() {
                 let gi = g[i];
                 // param.mul_(1 - lr * wd); exp_avg.lerp_(grad, 1 - b1); exp_avg_sq.mul_(b2).addcmul_(g, g, 1 - b2)
-                data[i] = data[i] * decay;
+                data[i] *= decay;
                 mo.m[i] = mo.m[i] + w1 * (gi - mo.m[i]);
                 mo.v[i] = mo.v[i] * b2t + w2 * gi * gi;
                 // denom = exp_avg_sq.sqrt() / sqrt(bc2) + eps; param.addcdiv_(exp_avg, denom, -step_size)
                 let denom = mo.v[i].sqrt() / bc2s + eps;
-                data[i] = data[i] - step_size * (mo.m[i] / denom);
+                data[i] -= step_size * (mo.m[i] / denom);
             }
             store
                 .set(&mo.name, Tensor::from_vec(data, p.shape()))

@@ -149,11 +149,14 @@ fn append_line(path: &Path, v: &serde_json::Value) -> Result<()> {
     writeln!(f, "{v}").map_err(|e| Error::at(path, format!("cannot write log: {e}")))
 }
 
+/// Named (x, y) series, as drawn by [`crate::viz::plot::line_plot`].
+pub type Series = Vec<(String, Vec<(f64, f64)>)>;
+
 /// Reads the loss series of a JSONL log: (term name, [(step, value)]), terms in first-seen order.
-pub fn read_log_series(path: &Path) -> Result<Vec<(String, Vec<(f64, f64)>)>> {
+pub fn read_log_series(path: &Path) -> Result<Series> {
     let text = std::fs::read_to_string(path)
         .map_err(|e| Error::at(path, format!("cannot read log: {e}")))?;
-    let mut series: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
+    let mut series: Series = Vec::new();
     for line in text.lines() {
         let Ok(v) = serde_json::from_str::<serde_json::Value>(line) else {
             continue;

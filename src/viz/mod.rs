@@ -119,3 +119,77 @@ impl Canvas {
         crate::data::io::write_atomic(path, &crate::data::io::encode_png(&self.img))
     }
 }
+
+/// A false-colour ramp for depth in [0, max] (near dark blue, far yellow), black for unknown (≤ 0).
+pub fn depth_color(d: f32, max: f32) -> [u8; 3] {
+    if d <= 0.0 || !d.is_finite() {
+        return [0, 0, 0];
+    }
+    let t = (d / max.max(1e-3)).clamp(0.0, 1.0);
+    let stops = [
+        [20.0, 20.0, 90.0],
+        [30.0, 140.0, 170.0],
+        [120.0, 200.0, 80.0],
+        [250.0, 230.0, 60.0],
+    ];
+    let x = t * 3.0;
+    let i = (x.floor() as usize).min(2);
+    let f = x - i as f32;
+    let c = |k: usize| (stops[i][k] * (1.0 - f) + stops[i + 1][k] * f) as u8;
+    [c(0), c(1), c(2)]
+}
+
+/// Ground truth and rendering of a target view side by side: RGB, rendered RGB, depth, rendered depth, with
+/// PSNR and depth RMSE (`go-n3rdet render`, the demo report).
+pub fn render_sheet(v: &crate::model::nerf::RenderedView, title: &str) -> Canvas {
+    let (rows, cols) = v.grid;
+    let scale = (320 / cols.max(1)).max(1) as i64;
+    let (pw, ph) = (cols as i64 * scale, rows as i64 * scale);
+    let pad = 8;
+    let mut cv = Canvas::new(
+        (4 * (pw + pad) + pad) as u32,
+        (ph + 2 * pad + 40) as u32,
+        [24, 24, 28],
+    );
+    cv.text(pad, 6, title, [230, 230, 230], 2);
+    let max_d = v
+        .gt_depth
+        .iter()
+        .chain(&v.depth)
+        .fold(0.0f32, |a, &b| a.max(b));
+    let to8 = |c: [f32; 3]| c.map(|x| (x.clamp(0.0, 1.0) * 255.0).round() as u8);
+    type Pixel<'a> = Box<dyn Fn(usize) -> [u8; 3] + 'a>;
+    let panels: [(&str, Pixel); 4] = [
+        ("ground truth", Box::new(|i| to8(v.gt_rgb[i]))),
+        ("rendered", Box::new(|i| to8(v.rgb[i]))),
+        ("GT depth", Box::new(|i| depth_color(v.gt_depth[i], max_d))),
+        (
+            "rendered depth",
+            Box::new(|i| depth_color(v.depth[i], max_d)),
+        ),
+    ];
+    for (p, (name, f)) in panels.iter().enumerate() {
+        let x0 = pad + p as i64 * (pw + pad);
+        let y0 = 28;
+        for r in 0..rows {
+            for c in 0..cols {
+                cv.fill_rect(
+                    x0 + c as i64 * scale,
+                    y0 + r as i64 * scale,
+                    scale,
+                    scale,
+                    f(r * cols + c),
+                );
+            }
+        }
+        cv.text(x0, y0 + ph + 4, name, [200, 200, 200], 1);
+    }
+    cv.text(
+        pad + 2 * (pw + pad),
+        6,
+        &format!("PSNR {:.2} dB  depth RMSE {:.3} m", v.psnr, v.depth_rmse),
+        [230, 230, 230],
+        1,
+    );
+    cv
+}

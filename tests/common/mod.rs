@@ -68,3 +68,19 @@ pub fn tiny_scene_batch(
     let b = go_n3rdet::data::pipeline::prepare(&s, &cfg.data, seed, true).unwrap();
     (dir, b)
 }
+
+/// The closed-form fill shared with the PyTorch fixture scripts (`fixtures/torch_golden/make_fixtures.py`):
+/// v_i = offset + scale · sin(0.7 i + 0.001 key(name)), key a polynomial hash of the name.
+pub fn formula(name: &str, n: usize, scale: f64, offset: f64) -> Vec<f64> {
+    let key = name
+        .chars()
+        .fold(0u64, |k, c| (k * 31 + c as u64) % 1_000_003);
+    (0..n)
+        .map(|i| offset + scale * (0.7 * i as f64 + 0.001 * key as f64).sin())
+        .collect()
+}
+
+/// An input tensor filled by [`formula`] with scale 1 (the scripts' `inp`).
+pub fn input<T: go_n3rdet::Float>(name: &str, shape: &[usize]) -> Tensor<T> {
+    Tensor::from_f64s(&formula(name, shape.iter().product(), 1.0, 0.0), shape)
+}

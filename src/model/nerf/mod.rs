@@ -67,6 +67,25 @@ pub struct RayOutput<T: Float> {
     pub mask: Vec<bool>,
 }
 
+/// A whole target view rendered without gradient, beside its ground truth.
+#[derive(Clone, Debug)]
+pub struct RenderedView {
+    /// Ray grid (rows, cols).
+    pub grid: (usize, usize),
+    /// Rendered colours in [0, 1], row-major.
+    pub rgb: Vec<[f32; 3]>,
+    /// Rendered depths (m).
+    pub depth: Vec<f32>,
+    /// Ground-truth colours.
+    pub gt_rgb: Vec<[f32; 3]>,
+    /// Ground-truth depths (0 = unknown).
+    pub gt_depth: Vec<f32>,
+    /// PSNR (dB) of the colours over all pixels.
+    pub psnr: f64,
+    /// Depth RMSE (m) over pixels with ground-truth depth.
+    pub depth_rmse: f64,
+}
+
 /// [mean, exp(−var)] from a (P, 2C) mean/var block, zero var-slot where `count` is 0 (var = 1e6 there).
 fn mean_and_expvar<T: Float>(mv: &Tensor<T>, count: &[u32]) -> (Tensor<T>, Tensor<T>) {
     let c = mv.dim(1) / 2;
@@ -376,6 +395,68 @@ impl NerfBranch {
         ))
     }
 
+    /// Renders every ray of target view `t` of `batch` in chunks of `chunk` rays, without gradient and with
+    /// deterministic samples (test-time linspace), and scores it (reference §6.8 `render_testing`).
+    pub fn render_view<T: Float>(
+        &self,
+        ctx: &Ctx<T>,
+        maps: &SourceMaps<T>,
+        batch: &ViewBatch,
+        voxel_pts: &[[f64; 3]],
+        t: usize,
+        chunk: usize,
+    ) -> RenderedView {
+        let tr = &batch.targets[t];
+        let mut rgb = Vec::with_capacity(tr.dirs.len());
+        let mut depth = Vec::with_capacity(tr.dirs.len());
+        let mut rng = SeededRng::new(0);
+        crate::autograd::no_grad(|| {
+            for start in (0..tr.dirs.len()).step_by(chunk.max(1)) {
+                let end = (start + chunk.max(1)).min(tr.dirs.len());
+                let rays: Vec<([f64; 3], [f64; 3])> = (start..end)
+                    .map(|i| (tr.origin.map(|x| x as f64), tr.dirs[i].map(|x| x as f64)))
+                    .collect();
+                let gt_rgb: Vec<f64> = (start..end)
+                    .flat_map(|i| tr.rgb[i].map(|x| x as f64))
+                    .collect();
+                let gt_d: Vec<f64> = (start..end).map(|i| tr.depth[i] as f64).collect();
+                let o = self.render_given(
+                    ctx, maps, batch, voxel_pts, &rays, &gt_rgb, &gt_d, &mut rng, false,
+                );
+                let c = o.rgb.to_f64_vec();
+                rgb.extend(c.chunks(3).map(|p| [p[0] as f32, p[1] as f32, p[2] as f32]));
+                depth.extend(o.depth.to_f64_vec().iter().map(|&d| d as f32));
+            }
+        });
+        let mse = rgb
+            .iter()
+            .zip(&tr.rgb)
+            .map(|(a, b)| (0..3).map(|k| ((a[k] - b[k]) as f64).powi(2)).sum::<f64>() / 3.0)
+            .sum::<f64>()
+            / rgb.len().max(1) as f64;
+        let known: Vec<(f32, f32)> = depth
+            .iter()
+            .zip(&tr.depth)
+            .filter(|(_, g)| **g > 0.0)
+            .map(|(a, b)| (*a, *b))
+            .collect();
+        let rmse = (known
+            .iter()
+            .map(|(a, b)| ((a - b) as f64).powi(2))
+            .sum::<f64>()
+            / known.len().max(1) as f64)
+            .sqrt();
+        RenderedView {
+            grid: tr.grid,
+            rgb,
+            depth,
+            gt_rgb: tr.rgb.clone(),
+            gt_depth: tr.depth.clone(),
+            psnr: -10.0 * mse.max(1e-12).log10(),
+            depth_rmse: rmse,
+        }
+    }
+
     /// Renders the given rays (see [`NerfBranch::render_rays`]); `rng` jitters samples when `training`.
     pub fn render_given<T: Float>(
         &self,
@@ -410,7 +491,7 @@ impl NerfBranch {
         let r = rays.len();
         let nu = cfg.n_uniform;
         let z_u = stratified_depths(r, nu, cfg.near, cfg.far, training.then_some(&mut *rng));
-        let z = match cfg.sampler {
+        match cfg.sampler {
             Sampler::Uniform => z_u,
             Sampler::Dis => {
                 // coarse density ρ^m (no gradient) and voxel proximity ρ^v at the uniform samples
@@ -454,8 +535,7 @@ impl NerfBranch {
                     }
                 }
             }
-        };
-        z
+        }
     }
 
     /// Shades and renders rays at given sample depths `z` (R·S) and computes the masked losses.
