@@ -100,8 +100,17 @@ fn traces_are_complete_and_reproducible() {
         assert!(!get(n).data.is_empty());
     }
     let total = get("loss.total").data[0];
-    let terms = ["cls_loss", "bbox_loss", "nvs_loss", "depth_loss", "opacity_loss"];
-    let sum: f64 = terms.iter().map(|t| get(&format!("loss.{t}")).data[0]).sum();
+    let terms = [
+        "cls_loss",
+        "bbox_loss",
+        "nvs_loss",
+        "depth_loss",
+        "opacity_loss",
+    ];
+    let sum: f64 = terms
+        .iter()
+        .map(|t| get(&format!("loss.{t}")).data[0])
+        .sum();
     assert!((total - sum).abs() < 1e-12 && total > 0.0);
     // every module has gradients, with the parameters' shapes
     for prefix in [
