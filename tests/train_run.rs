@@ -260,3 +260,30 @@ fn overfitting_one_scene_lowers_its_loss_and_raises_its_map() {
         after.map[0]
     );
 }
+
+#[test]
+fn a_non_finite_loss_stops_the_run_and_names_the_last_good_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    make_data(&data, 1, 6);
+    let mut cfg = Config::load("tiny").unwrap();
+    cfg.train.lr = 1e30; // the first update sends every weight to ±1e30: the next forward overflows
+    cfg.train.grad_clip = 0.0;
+    let mut opts = options(&data, &dir.path().join("run"), cfg, 6);
+    opts.checkpoint_every = 1;
+    let err = train::<f32>(&opts, &mut |_| {}).unwrap_err().to_string();
+    assert!(err.contains("training stopped"), "{err}");
+    assert!(err.contains("step 2:") || err.contains("step 3:"), "{err}");
+    let kept = checkpoint::list(&dir.path().join("run/checkpoints"));
+    let (step, last) = kept.last().expect("the first step was checkpointed");
+    assert!(err.contains(&last.display().to_string()), "{err}");
+    // the last good checkpoint loads and holds finite values
+    let ck = checkpoint::load::<f32>(last).unwrap();
+    assert_eq!(ck.state.step, *step);
+    assert!(
+        ck.store
+            .entries()
+            .iter()
+            .all(|e| e.value.data().iter().all(|v| v.is_finite()))
+    );
+}
