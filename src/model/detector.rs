@@ -130,11 +130,7 @@ impl Detector {
             let feat = self.features(&ctx, batch);
             let vol = self.volume(&ctx, &feat, batch);
             let maps = nb.source_maps(&ctx, &feat, batch);
-            let pos = vol.positions.to_f64_vec();
-            let seen: Vec<[f64; 3]> = (0..vol.count.len())
-                .filter(|&j| vol.count[j] > 0)
-                .map(|j| [pos[3 * j], pos[3 * j + 1], pos[3 * j + 2]])
-                .collect();
+            let seen = vol.seen_positions();
             Some(nb.render_view(&ctx, &maps, batch, &seen, t, 1024))
         })
     }
@@ -197,11 +193,7 @@ impl Detector {
                     nerf_losses.push(("opacity_loss".into(), c.mul_scalar(nb.cfg.oom_loss_weight)));
                 }
                 if ctx.training {
-                    let pos = vol.positions.to_f64_vec();
-                    let seen: Vec<[f64; 3]> = (0..vol.count.len())
-                        .filter(|&j| vol.count[j] > 0)
-                        .map(|j| [pos[3 * j], pos[3 * j + 1], pos[3 * j + 2]])
-                        .collect();
+                    let seen = vol.seen_positions();
                     let mut rng = SeededRng::new(batch.seed ^ 0x4e45_5246);
                     if let Some(ro) = nb.render_rays(ctx, &maps, batch, &seen, &mut rng, true) {
                         nerf_acts.push(("nerf.ray_rgb".into(), ro.rgb.clone()));

@@ -210,6 +210,17 @@ pub struct Volume {
     pub peom: Option<Peom>,
 }
 
+impl<T: Float> VolumeOut<T> {
+    /// The positions of the voxels that some view sees (DIS's voxel-proximity term).
+    pub fn seen_positions(&self) -> Vec<[f64; 3]> {
+        let pos = self.positions.to_f64_vec();
+        (0..self.count.len())
+            .filter(|&j| self.count[j] > 0)
+            .map(|j| [pos[3 * j], pos[3 * j + 1], pos[3 * j + 2]])
+            .collect()
+    }
+}
+
 /// Feature stride of P2.
 pub const FEATURE_STRIDE: f64 = 4.0;
 
@@ -246,6 +257,15 @@ impl Volume {
         let grid =
             Tensor::<T>::from_f64s(&pts.iter().flatten().copied().collect::<Vec<_>>(), &[n, 3]);
         let hwc = feat.permute(&[0, 2, 3, 1]); // (V, H, W, C)
+        // projected feature pixels (V, N, 2), clamped so points behind or beside a camera stay finite
+        let uv = Tensor::<T>::from_f64s(
+            &proj
+                .uv
+                .iter()
+                .flat_map(|p| [p[0].clamp(-1e6, 1e6), p[1].clamp(-1e6, 1e6)])
+                .collect::<Vec<_>>(),
+            &[v, n, 2],
+        );
         let [nx, ny, nz] = self.cfg.n_voxels;
         match &self.peom {
             None => {
@@ -266,33 +286,17 @@ impl Volume {
                     .map(|j| (0..v).filter(|&i| pix[i * n + j].is_some()).count() as u32)
                     .collect();
                 let vol = gather_mean(&hwc, &pix, n); // (N, C)
-                let pixels = Tensor::<T>::from_f64s(
-                    &proj
-                        .uv
-                        .iter()
-                        .flat_map(|p| [p[0].clamp(-1e6, 1e6), p[1].clamp(-1e6, 1e6)])
-                        .collect::<Vec<_>>(),
-                    &[v, n, 2],
-                );
                 VolumeOut {
                     features: vol.transpose(0, 1).reshape(&[c, nx, ny, nz]),
                     count,
                     positions: grid,
                     offsets: None,
-                    pixels,
+                    pixels: uv,
                     valid: pix.iter().map(Option::is_some).collect(),
                 }
             }
             Some(peom) => {
                 let peom_pe = positional_encoding(&grid, PEOM_PE_FREQS);
-                let uv = Tensor::<T>::from_f64s(
-                    &proj
-                        .uv
-                        .iter()
-                        .flat_map(|p| [p[0].clamp(-1e6, 1e6), p[1].clamp(-1e6, 1e6)])
-                        .collect::<Vec<_>>(),
-                    &[v, n, 2],
-                );
                 let off = peom.offsets(ctx, feat, &uv, &peom_pe); // (V, N, 2)
                 let adj = uv.add(&off);
                 let ad = adj.data();
