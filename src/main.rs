@@ -276,8 +276,22 @@ fn note(bar: &indicatif::ProgressBar, line: String) {
     }
 }
 
-fn detect_layout(root: &std::path::Path) -> Layout {
-    data::detect_layout(root)
+/// The layout asked for, or the one detected from the data root's contents.
+fn layout_of(arg: Option<LayoutArg>, root: &std::path::Path) -> Layout {
+    arg.map(Layout::from)
+        .unwrap_or_else(|| data::detect_layout(root))
+}
+
+/// A checkpoint and the model its config describes.
+fn load_model(
+    path: &std::path::Path,
+) -> Result<(
+    go_n3rdet::train::checkpoint::Checkpoint<f32>,
+    go_n3rdet::model::detector::Detector,
+)> {
+    let ck = go_n3rdet::train::checkpoint::load::<f32>(path)?;
+    let (det, _) = go_n3rdet::model::detector::Detector::new::<f32>(&ck.config, 0);
+    Ok((ck, det))
 }
 
 fn run_train<T: go_n3rdet::Float>(opts: &go_n3rdet::train::trainer::TrainOptions) -> Result<()> {
@@ -434,9 +448,7 @@ fn run(cli: Cli) -> Result<()> {
             layout,
         } => {
             use go_n3rdet::train::trainer::{Length, TrainOptions};
-            let layout = layout
-                .map(Layout::from)
-                .unwrap_or_else(|| detect_layout(&root));
+            let layout = layout_of(layout, &root);
             let opts = TrainOptions {
                 config: go_n3rdet::config::Config::load(&config)?,
                 data: root,
@@ -468,11 +480,8 @@ fn run(cli: Cli) -> Result<()> {
             layout,
         } => {
             use go_n3rdet::eval::detect::{format_table, predict_scenes, score, to_json};
-            let layout = layout
-                .map(Layout::from)
-                .unwrap_or_else(|| detect_layout(&root));
-            let ck = go_n3rdet::train::checkpoint::load::<f32>(&checkpoint)?;
-            let (det, _) = go_n3rdet::model::detector::Detector::new::<f32>(&ck.config, 0);
+            let layout = layout_of(layout, &root);
+            let (ck, det) = load_model(&checkpoint)?;
             let scenes = go_n3rdet::train::trainer::load_split(&root, &split, layout)?;
             let bar = indicatif::ProgressBar::new(scenes.len() as u64);
             bar.set_style(
@@ -515,11 +524,8 @@ fn run(cli: Cli) -> Result<()> {
             min_score,
             layout,
         } => {
-            let layout = layout
-                .map(Layout::from)
-                .unwrap_or_else(|| detect_layout(&root));
-            let ck = go_n3rdet::train::checkpoint::load::<f32>(&checkpoint)?;
-            let (det, _) = go_n3rdet::model::detector::Detector::new::<f32>(&ck.config, 0);
+            let layout = layout_of(layout, &root);
+            let (ck, det) = load_model(&checkpoint)?;
             let s = std::sync::Arc::new(data::read_scene(&root, &scene, layout)?);
             for w in &s.warnings {
                 eprintln!("warning: {w}");
@@ -573,11 +579,8 @@ fn run(cli: Cli) -> Result<()> {
             seed,
             layout,
         } => {
-            let layout = layout
-                .map(Layout::from)
-                .unwrap_or_else(|| detect_layout(&root));
-            let ck = go_n3rdet::train::checkpoint::load::<f32>(&checkpoint)?;
-            let (det, _) = go_n3rdet::model::detector::Detector::new::<f32>(&ck.config, 0);
+            let layout = layout_of(layout, &root);
+            let (ck, det) = load_model(&checkpoint)?;
             if det.nerf.is_none() {
                 return Err(Error::at(
                     &checkpoint,
@@ -588,11 +591,7 @@ fn run(cli: Cli) -> Result<()> {
                 ));
             }
             let s = data::read_scene(&root, &scene, layout)?;
-            let pc = data::pipeline::PipelineConfig {
-                n_images: ck.config.test_n_images + 1,
-                nerf_target_views: 1,
-                ..ck.config.data.clone()
-            };
+            let pc = go_n3rdet::eval::detect::render_pipeline(&ck.config);
             let batch = data::pipeline::prepare(&s, &pc, seed, false)?;
             let v = det
                 .render_target(&ck.store, &batch, 0)
@@ -729,9 +728,7 @@ fn run(cli: Cli) -> Result<()> {
             views,
             layout,
         } => {
-            let layout = layout
-                .map(Layout::from)
-                .unwrap_or_else(|| detect_layout(&root));
+            let layout = layout_of(layout, &root);
             let s = data::read_scene(&root, &scene, layout)?;
             for w in &s.warnings {
                 eprintln!("warning: {w}");

@@ -24,6 +24,15 @@ pub fn test_pipeline(cfg: &Config) -> PipelineConfig {
     }
 }
 
+/// The test-time pipeline with one NeRF target view among the frames (novel-view rendering).
+pub fn render_pipeline(cfg: &Config) -> PipelineConfig {
+    PipelineConfig {
+        n_images: cfg.test_n_images + 1,
+        nerf_target_views: 1,
+        ..test_pipeline(cfg)
+    }
+}
+
 /// The view-selection seed of scene `i` at test time (fixed, so evaluation is reproducible).
 pub fn test_seed(i: usize) -> u64 {
     0x7e57_0000 + i as u64
@@ -171,11 +180,7 @@ pub fn render_scenes<T: Float>(
     if det.nerf.is_none() {
         return Ok(Vec::new());
     }
-    let pc = PipelineConfig {
-        n_images: det.cfg.test_n_images + 1,
-        nerf_target_views: 1,
-        ..det.cfg.data.clone()
-    };
+    let pc = render_pipeline(&det.cfg);
     let mut out = Vec::new();
     for (i, s) in scenes.iter().enumerate() {
         let batch = crate::data::pipeline::prepare(s, &pc, test_seed(i), false)?;
