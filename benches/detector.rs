@@ -63,6 +63,7 @@ fn bench_steps(c: &mut Criterion) {
             width: 1.0,
             frozen_stages: 1,
             norm_eval: true,
+            recompute: false,
         },
     );
     let neck = Neck3d::new(&mut store, &mut rng, "neck_3d", 64, 64);

@@ -36,6 +36,11 @@ pub struct BackboneConfig {
     /// trains the BN of unfrozen stages with batch statistics over the views (training from scratch).
     #[serde(default = "default_true")]
     pub norm_eval: bool,
+    /// Per-view recomputation in training (design §7): the backbone and FPN run without keeping activations
+    /// to build the volume, and each view is recomputed on its own in backward, so the graph holds one view's
+    /// activations instead of all of them (about a third more backbone compute). Needs `norm_eval = true`.
+    #[serde(default)]
+    pub recompute: bool,
 }
 
 fn default_true() -> bool {
@@ -289,6 +294,11 @@ impl Config {
                 "backbone.frozen_stages = {} must be at most 4",
                 b.frozen_stages
             ));
+        }
+        if b.recompute && !b.norm_eval {
+            return Err("backbone.recompute = true needs backbone.norm_eval = true (batch statistics over all \
+                        views cannot be recomputed one view at a time)"
+                .into());
         }
         if self.fpn.out_channels == 0 {
             return Err("fpn.out_channels must be positive".into());

@@ -16,7 +16,19 @@ fn tiny_batch(cfg: &Config) -> (tempfile::TempDir, ViewBatch) {
 type StepResult = (Vec<(String, f32)>, Vec<(String, Vec<u32>)>);
 
 fn step(cfg: &Config, batch: &ViewBatch) -> StepResult {
-    let (det, store) = Detector::new::<f32>(cfg, 0);
+    let (losses, grads) = step_as::<f32>(cfg, batch);
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect();
+    (
+        losses,
+        grads.iter().map(|(n, g)| (n.clone(), bits(g))).collect(),
+    )
+}
+
+/// Named loss values and named gradients of one training step in `T`.
+type Step<T> = (Vec<(String, T)>, Vec<(String, Vec<T>)>);
+
+fn step_as<T: go_n3rdet::Float>(cfg: &Config, batch: &ViewBatch) -> Step<T> {
+    let (det, store) = Detector::new::<T>(cfg, 0);
     let ctx = Ctx::new(&store, true);
     let out = det.forward(&ctx, batch);
     out.total_loss().backward();
@@ -28,14 +40,7 @@ fn step(cfg: &Config, batch: &ViewBatch) -> StepResult {
     let grads = store
         .entries()
         .iter()
-        .filter_map(|e| {
-            e.value.grad().map(|g| {
-                (
-                    e.name.clone(),
-                    g.data().iter().map(|v| v.to_bits()).collect(),
-                )
-            })
-        })
+        .filter_map(|e| e.value.grad().map(|g| (e.name.clone(), g.to_vec())))
         .collect();
     (losses, grads)
 }
@@ -123,6 +128,57 @@ fn tiny_step_is_bit_identical_with_1_and_2_threads() {
         assert_eq!(na, nb);
         assert!(ga == gb, "gradient of {na} differs between 1 and 2 threads");
     }
+}
+
+#[test]
+fn per_view_recomputation_gives_the_same_losses_and_gradients() {
+    // design §7: `backbone.recompute` checkpoints each view's backbone + FPN; the step must not change (f64,
+    // everything on, three views so that contributions from several recomputed views are summed)
+    let mut cfg = Config::load("tiny").unwrap();
+    cfg.data.n_images = 3;
+    let (_d, batch) = tiny_batch(&cfg);
+    let plain = step_as::<f64>(&cfg, &batch);
+    cfg.backbone.recompute = true;
+    let recomputed = step_as::<f64>(&cfg, &batch);
+    for ((na, a), (nb, b)) in plain.0.iter().zip(&recomputed.0) {
+        assert_eq!(na, nb);
+        assert!((a - b).abs() <= 1e-12 * a.abs(), "{na}: {a} vs {b}");
+    }
+    let names = |s: &Step<f64>| s.1.iter().map(|g| g.0.clone()).collect::<Vec<_>>();
+    assert_eq!(names(&plain), names(&recomputed));
+    assert!(
+        names(&plain)
+            .iter()
+            .any(|n| n.starts_with("backbone.layer4."))
+    );
+    for ((n, a), (_, b)) in plain.1.iter().zip(&recomputed.1) {
+        let scale = a.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let diff = a
+            .iter()
+            .zip(b)
+            .fold(0.0f64, |m, (x, y)| m.max((x - y).abs()));
+        assert!(
+            diff <= 1e-10 * scale.max(1e-30),
+            "{n}: max diff {diff:e}, scale {scale:e}"
+        );
+    }
+    // and still bit-identical with 1 and 2 threads
+    let a = in_pool(1, || step(&cfg, &batch));
+    let b = in_pool(2, || step(&cfg, &batch));
+    assert_eq!(a, b, "recomputed step differs between 1 and 2 threads");
+}
+
+#[test]
+fn recomputation_needs_eval_mode_batch_norm() {
+    let mut cfg = Config::load("small").unwrap();
+    cfg.backbone.recompute = true;
+    let e = cfg.validate().unwrap_err();
+    assert!(
+        e.contains("backbone.recompute") && e.contains("norm_eval"),
+        "{e}"
+    );
+    cfg.backbone.norm_eval = true;
+    assert!(cfg.validate().is_ok());
 }
 
 #[test]

@@ -2,6 +2,7 @@
 
 mod common;
 use common::*;
+use go_n3rdet::autograd::checkpoint;
 use go_n3rdet::{SeededRng, Tensor};
 use proptest::prelude::*;
 
@@ -79,6 +80,22 @@ proptest! {
         let ax = (axis_pick % shape.len()) as isize;
         check(|t| t[0].cumsum(ax, excl), vec![x.clone()]);
         check(|t| t[0].cumprod(ax, excl), vec![x.clone()]);
+    }
+
+    #[test]
+    fn checkpointed_function(m in 1usize..4, k in 1usize..5, n in 1usize..4, seed in any::<u64>()) {
+        // recomputation in backward: x, w -> tanh(x w) * x[:, :1] summed over a row, through `checkpoint`
+        let x = rt(&[m, k], -1.0, 1.0, seed);
+        let w = rt(&[k, n], -1.0, 1.0, seed ^ 1);
+        let f = |t: &[Tensor<f64>]| t[0].matmul(&t[1]).tanh().mul(&t[0].narrow(1, 0, 1)).sum_axis(1, false);
+        check(|t| checkpoint(t, f), vec![x.clone(), w.clone()]);
+        // the same gradients as without checkpointing, and no gradient asked of an input that needs none
+        let (xl, wl) = (x.with_grad(), w.clone());
+        f(&[xl.clone(), wl.clone()]).sum_all().backward();
+        let (xc, wc) = (x.with_grad(), w.clone());
+        checkpoint(&[xc.clone(), wc.clone()], f).sum_all().backward();
+        prop_assert!(xl.grad().unwrap().max_abs_diff(&xc.grad().unwrap()) <= 1e-14);
+        prop_assert!(wc.grad().is_none());
     }
 
     #[test]

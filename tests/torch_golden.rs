@@ -117,6 +117,7 @@ fn resnet_case<T: Float>(g: &Golden, tag: &str, width: f64, shape: &[usize], wit
             width,
             frozen_stages: 1,
             norm_eval: true,
+            recompute: false,
         },
     );
     let fpn = with_fpn.then(|| Fpn::new(&mut store, &mut rng, "neck", net.out_channels, 16));

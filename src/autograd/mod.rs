@@ -1,39 +1,71 @@
 //! Reverse-mode automatic differentiation over a dynamic graph.
 //!
-//! Every op that has an input requiring grad records a [`GradFn`]: its inputs and a backward closure that maps
-//! the output gradient to input gradients. [`Tensor::backward`] walks the graph in reverse topological order,
+//! Every op that has an input requiring grad records a [`GradFn`]: edges to its inputs' graph nodes and a
+//! backward closure that maps the output gradient to input gradients. An edge holds an input's node, id and
+//! shape but not its data, so a forward value stays in memory only while a closure that needs it (or the
+//! caller) holds it. [`Tensor::backward`] walks the graph in reverse topological order,
 //! accumulates gradients where a value is used more than once, stores them on leaves, and releases each node's
 //! closure (and the buffers it saved) as soon as it has run. Tensors built from inputs that need no gradient
 //! (frozen parameters, data) carry no node and cost no backward work.
 
+pub mod checkpoint;
 pub mod gradcheck;
+
+pub use checkpoint::checkpoint;
 
 use std::cell::Cell;
 use std::collections::{HashMap, HashSet};
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 
 use crate::tensor::{Float, Tensor};
 
 /// The backward closure of one op: `(grad_output, needs_grad_per_input) -> grad per input`.
 pub type BackwardFn<T> = Box<dyn FnOnce(&Tensor<T>, &[bool]) -> Vec<Option<Tensor<T>>> + Send>;
 
+/// One input of a recorded op as the graph sees it: identity, shape and node (none when it needs no grad).
+pub(crate) struct Edge<T: Float> {
+    id: u64,
+    shape: Vec<usize>,
+    node: Option<Arc<Node<T>>>,
+}
+
+impl<T: Float> Edge<T> {
+    fn of(t: &Tensor<T>) -> Self {
+        Self {
+            id: t.inner.id,
+            shape: t.inner.shape.clone(),
+            node: t.inner.node.clone(),
+        }
+    }
+}
+
+impl<T: Float> Clone for Edge<T> {
+    fn clone(&self) -> Self {
+        Self {
+            id: self.id,
+            shape: self.shape.clone(),
+            node: self.node.clone(),
+        }
+    }
+}
+
 /// The recorded history of one op result.
 pub struct GradFn<T: Float> {
     /// The op's name (for error messages and traces).
     pub name: &'static str,
-    inputs: Vec<Tensor<T>>,
+    inputs: Vec<Edge<T>>,
     backward: BackwardFn<T>,
 }
 
 impl<T: Float> GradFn<T> {
     pub(crate) fn new(
         name: &'static str,
-        inputs: Vec<Tensor<T>>,
+        inputs: &[Tensor<T>],
         backward: impl FnOnce(&Tensor<T>, &[bool]) -> Vec<Option<Tensor<T>>> + Send + 'static,
     ) -> Self {
         Self {
             name,
-            inputs,
+            inputs: inputs.iter().map(Edge::of).collect(),
             backward: Box::new(backward),
         }
     }
@@ -101,6 +133,19 @@ pub fn no_grad<R>(f: impl FnOnce() -> R) -> R {
     f()
 }
 
+/// Runs `f` with gradient recording enabled on this thread even inside a [`no_grad`] scope (backward of a
+/// [`checkpoint`] recomputes its function this way, like `torch.enable_grad()`).
+pub fn enable_grad<R>(f: impl FnOnce() -> R) -> R {
+    struct Restore(usize);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            NO_GRAD_DEPTH.with(|d| d.set(self.0));
+        }
+    }
+    let _restore = Restore(NO_GRAD_DEPTH.with(|d| d.replace(0)));
+    f()
+}
+
 /// Adds two gradients of the same shape (no graph).
 pub(crate) fn add_grads<T: Float>(a: &Tensor<T>, b: &Tensor<T>) -> Tensor<T> {
     assert_eq!(
@@ -133,15 +178,15 @@ impl<T: Float> Tensor<T> {
             return;
         }
         let _guard = NoGradGuard::new();
-        let mut order = topo_order(self);
+        let mut order = topo_order(Edge::of(self));
         let mut grads: HashMap<u64, Tensor<T>> = HashMap::new();
         grads.insert(self.id(), seed);
-        // pop from the back: each tensor handle is dropped as soon as it has been processed
-        while let Some(t) = order.pop() {
-            let Some(g) = grads.remove(&t.id()) else {
+        // pop from the back: each node is dropped as soon as it has been processed
+        while let Some(e) = order.pop() {
+            let Some(g) = grads.remove(&e.id) else {
                 continue;
             };
-            let node = t.inner.node.as_ref().expect("graph tensor without node");
+            let node = e.node.as_ref().expect("graph edge without node");
             if node.is_leaf {
                 let mut slot = node.grad.lock().unwrap();
                 *slot = Some(match slot.take() {
@@ -153,10 +198,11 @@ impl<T: Float> Tensor<T> {
             let f = node.grad_fn.lock().unwrap().take().unwrap_or_else(|| {
                 panic!("backward through a released graph (was backward() already called on it?)")
             });
-            let needs: Vec<bool> = f.inputs.iter().map(|i| i.requires_grad()).collect();
+            let needs: Vec<bool> = f.inputs.iter().map(|i| i.node.is_some()).collect();
             let inputs = f.inputs;
             let name = f.name;
             let in_grads = (f.backward)(&g, &needs);
+            drop(g);
             assert_eq!(
                 in_grads.len(),
                 inputs.len(),
@@ -168,12 +214,12 @@ impl<T: Float> Tensor<T> {
                 };
                 assert_eq!(
                     ig.shape(),
-                    inp.shape(),
+                    &inp.shape[..],
                     "op {name} returned a gradient of the wrong shape"
                 );
-                let e = grads.remove(&inp.id());
+                let e = grads.remove(&inp.id);
                 grads.insert(
-                    inp.id(),
+                    inp.id,
                     match e {
                         Some(old) => add_grads(&old, &ig),
                         None => ig,
@@ -184,21 +230,21 @@ impl<T: Float> Tensor<T> {
     }
 }
 
-/// Tensors reachable from `root` through recorded ops, in topological order (inputs before outputs).
-fn topo_order<T: Float>(root: &Tensor<T>) -> Vec<Tensor<T>> {
+/// Graph nodes reachable from `root` through recorded ops, in topological order (inputs before outputs).
+fn topo_order<T: Float>(root: Edge<T>) -> Vec<Edge<T>> {
     let mut order = Vec::new();
     let mut visited = HashSet::new();
-    // iterative DFS: (tensor, children_pushed)
-    let mut stack: Vec<(Tensor<T>, bool)> = vec![(root.clone(), false)];
-    while let Some((t, expanded)) = stack.pop() {
+    // iterative DFS: (edge, children_pushed)
+    let mut stack: Vec<(Edge<T>, bool)> = vec![(root, false)];
+    while let Some((e, expanded)) = stack.pop() {
         if expanded {
-            order.push(t);
+            order.push(e);
             continue;
         }
-        if !visited.insert(t.id()) {
+        if !visited.insert(e.id) {
             continue;
         }
-        let inputs: Vec<Tensor<T>> = match &t.inner.node {
+        let inputs: Vec<Edge<T>> = match &e.node {
             Some(n) => n
                 .grad_fn
                 .lock()
@@ -208,9 +254,9 @@ fn topo_order<T: Float>(root: &Tensor<T>) -> Vec<Tensor<T>> {
                 .unwrap_or_default(),
             None => vec![],
         };
-        stack.push((t, true));
+        stack.push((e, true));
         for i in inputs {
-            if i.requires_grad() && !visited.contains(&i.id()) {
+            if i.node.is_some() && !visited.contains(&i.id) {
                 stack.push((i, false));
             }
         }

@@ -1,6 +1,8 @@
 //! The detector: images → ResNet → FPN (P2) → voxel volume (mean or PEOM fusion) → 3D neck → head. Training
 //! mode returns the named losses, eval mode the boxes. Runs in f32 or f64.
 
+use std::sync::Arc;
+
 use crate::config::Config;
 use crate::data::pipeline::ViewBatch;
 use crate::model::backbone::ResNet;
@@ -11,6 +13,22 @@ use crate::model::nerf::NerfBranch;
 use crate::model::volume::{Volume, VolumeOut};
 use crate::nn::{Ctx, ParamStore};
 use crate::tensor::{Float, SeededRng, Tensor};
+
+/// P2 from C2..C5, cropped to (floor(h/4), floor(w/4)) of the unpadded image `hw` (reference §5.2).
+fn cropped_p2<T: Float>(fpn: &Fpn, ctx: &Ctx<T>, c: &[Tensor<T>], hw: (usize, usize)) -> Tensor<T> {
+    let p2 = fpn.forward_p2(ctx, c);
+    let (hf, wf) = (hw.0 / 4, hw.1 / 4);
+    let p2 = if p2.dim(2) > hf {
+        p2.narrow(2, 0, hf)
+    } else {
+        p2
+    };
+    if p2.dim(3) > wf {
+        p2.narrow(3, 0, wf)
+    } else {
+        p2
+    }
+}
 
 /// The model's modules (parameters live in a [`ParamStore`]).
 #[derive(Clone, Debug)]
@@ -140,28 +158,67 @@ impl Detector {
         self.features_with_levels(ctx, batch).0
     }
 
-    /// P2 (cropped) and the backbone's C2..C5.
+    /// P2 (cropped) and the backbone's C2..C5. With `backbone.recompute` and gradients enabled, the views run
+    /// one at a time through [`crate::autograd::checkpoint`] (design §7) and C2..C5 are not returned (they are
+    /// not kept).
     pub fn features_with_levels<T: Float>(
         &self,
         ctx: &Ctx<T>,
         batch: &ViewBatch,
     ) -> (Tensor<T>, Vec<Tensor<T>>) {
         let imgs = batch.images.cast::<T>();
+        if self.cfg.backbone.recompute && crate::autograd::is_grad_enabled() {
+            return (
+                self.features_recomputed(ctx, &imgs, batch.image_hw),
+                Vec::new(),
+            );
+        }
         let c = self.backbone.forward(ctx, &imgs);
-        let p2 = self.fpn.forward_p2(ctx, &c);
-        let (h, w) = batch.image_hw;
-        let (hf, wf) = (h / 4, w / 4);
-        let p2 = if p2.dim(2) > hf {
-            p2.narrow(2, 0, hf)
-        } else {
-            p2
-        };
-        let p2 = if p2.dim(3) > wf {
-            p2.narrow(3, 0, wf)
-        } else {
-            p2
-        };
+        let p2 = cropped_p2(&self.fpn, ctx, &c, batch.image_hw);
         (p2, c)
+    }
+
+    /// P2 of every view, each view's backbone + FPN checkpointed: only P2 is kept, and backward recomputes
+    /// one view's activations at a time. The backbone and FPN tensors are the checkpoint's inputs, so their
+    /// gradients flow as usual.
+    fn features_recomputed<T: Float>(
+        &self,
+        ctx: &Ctx<T>,
+        imgs: &Tensor<T>,
+        hw: (usize, usize),
+    ) -> Tensor<T> {
+        let names: Vec<String> = ctx
+            .store
+            .entries()
+            .iter()
+            .filter(|e| e.name.starts_with("backbone.") || e.name.starts_with("neck."))
+            .map(|e| e.name.clone())
+            .collect();
+        let params: Vec<Tensor<T>> = names.iter().map(|n| ctx.p(n)).collect();
+        let shared = Arc::new((
+            self.backbone.clone(),
+            self.fpn.clone(),
+            ctx.store.clone(),
+            names,
+        ));
+        let training = ctx.training;
+        let views: Vec<Tensor<T>> = (0..imgs.dim(0))
+            .map(|v| {
+                let mut inputs = vec![imgs.narrow(0, v, 1)];
+                inputs.extend(params.iter().cloned());
+                let shared = shared.clone();
+                crate::autograd::checkpoint(&inputs, move |x| {
+                    let (backbone, fpn, store, names) = &*shared;
+                    let mut store = store.clone();
+                    for (n, t) in names.iter().zip(&x[1..]) {
+                        store.set_tracked(n, t.clone());
+                    }
+                    let ctx = Ctx::new(&store, training);
+                    cropped_p2(fpn, &ctx, &backbone.forward(&ctx, &x[0]), hw)
+                })
+            })
+            .collect();
+        Tensor::concat(&views, 0)
     }
 
     /// The fused volume.

@@ -26,7 +26,7 @@ pub(crate) struct Inner<T: Float> {
     pub(crate) id: u64,
     pub(crate) data: Arc<Vec<T>>,
     pub(crate) shape: Vec<usize>,
-    pub(crate) node: Option<Node<T>>,
+    pub(crate) node: Option<Arc<Node<T>>>,
 }
 
 impl<T: Float> Clone for Tensor<T> {
@@ -58,6 +58,7 @@ impl<T: Float> std::fmt::Debug for Tensor<T> {
 
 impl<T: Float> Tensor<T> {
     fn build(data: Arc<Vec<T>>, shape: Vec<usize>, node: Option<Node<T>>) -> Self {
+        let node = node.map(Arc::new);
         assert_eq!(
             data.len(),
             numel(&shape),
@@ -149,7 +150,7 @@ impl<T: Float> Tensor<T> {
     ) -> Self {
         let track = autograd::is_grad_enabled() && inputs.iter().any(|t| t.requires_grad());
         let node = if track {
-            Some(Node::op(GradFn::new(name, inputs, backward)))
+            Some(Node::op(GradFn::new(name, &inputs, backward)))
         } else {
             None
         };
@@ -166,7 +167,7 @@ impl<T: Float> Tensor<T> {
     ) -> Self {
         let track = autograd::is_grad_enabled() && inputs.iter().any(|t| t.requires_grad());
         let node = if track {
-            Some(Node::op(GradFn::new(name, inputs, backward)))
+            Some(Node::op(GradFn::new(name, &inputs, backward)))
         } else {
             None
         };
