@@ -59,11 +59,14 @@ fn frozen_inputs_get_no_gradient_and_no_node() {
 #[test]
 fn graph_buffers_are_released_after_backward() {
     let x = t(&[1.0; 1000], &[1000]).with_grad();
-    let big = x.mul_scalar(2.0); // its backward saves nothing big, but exp saves input and output
-    let e = big.exp();
-    let y = e.sum_all();
-    // while the graph is alive, `big` is also held by e's backward closure
+    let big = x.mul_scalar(2.0); // its backward saves nothing big, but sin saves its input
+    let e = big.sin();
+    // exp's backward reads only its output: its input is not kept by the graph (edges hold no data)
+    let only_edge = e.mul_scalar(3.0);
+    let y = only_edge.exp().sum_all();
+    // while the graph is alive, `big` is also held by sin's backward closure, `only_edge` by nothing
     assert!(big.handle_count() >= 2);
+    assert_eq!(only_edge.handle_count(), 1);
     y.backward();
     // after backward the closures are gone: only our own handle keeps `big` alive
     assert_eq!(big.handle_count(), 1);

@@ -134,7 +134,12 @@ mod tests {
         // right rule passes
         assert!(
             gradcheck(
-                |t| t[0].unary_op("sq", |v| v * v, |v, _| 2.0 * v),
+                |t| t[0].unary_op(
+                    "sq",
+                    |v| v * v,
+                    |v, _| 2.0 * v,
+                    crate::ops::elementwise::Reads::INPUT
+                ),
                 std::slice::from_ref(&x),
                 GradcheckOpts::default()
             )
@@ -142,7 +147,14 @@ mod tests {
         );
         // a rule off by a factor is reported with the element
         let e = gradcheck(
-            |t| t[0].unary_op("sq_bad", |v| v * v, |v, _| 2.1 * v),
+            |t| {
+                t[0].unary_op(
+                    "sq_bad",
+                    |v| v * v,
+                    |v, _| 2.1 * v,
+                    crate::ops::elementwise::Reads::INPUT,
+                )
+            },
             &[x],
             GradcheckOpts::default(),
         );

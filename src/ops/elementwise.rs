@@ -18,26 +18,106 @@ pub(crate) fn expand_raw<T: Float>(data: &[T], src: &[usize], dst: &[usize]) -> 
     out
 }
 
+/// Which values an elementwise op's backward rule reads, so that only those are kept for backward (the
+/// others are passed to the rule as zero).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct Reads {
+    /// The (first) input.
+    pub a: bool,
+    /// The second input (binary ops).
+    pub b: bool,
+    /// The output.
+    pub y: bool,
+}
+
+impl Reads {
+    pub(crate) const NOTHING: Reads = Reads {
+        a: false,
+        b: false,
+        y: false,
+    };
+    pub(crate) const INPUT: Reads = Reads {
+        a: true,
+        b: false,
+        y: false,
+    };
+    pub(crate) const OUTPUT: Reads = Reads {
+        a: false,
+        b: false,
+        y: true,
+    };
+    pub(crate) const BOTH_INPUTS: Reads = Reads {
+        a: true,
+        b: true,
+        y: false,
+    };
+    pub(crate) const SECOND_AND_OUTPUT: Reads = Reads {
+        a: false,
+        b: true,
+        y: true,
+    };
+    pub(crate) const ALL: Reads = Reads {
+        a: true,
+        b: true,
+        y: true,
+    };
+}
+
+/// `data` (shape `src`) broadcast to `dst`, borrowed when the shapes already agree.
+fn expanded<'a, T: Float>(
+    data: &'a [T],
+    src: &[usize],
+    dst: &[usize],
+) -> std::borrow::Cow<'a, [T]> {
+    if src == dst {
+        std::borrow::Cow::Borrowed(data)
+    } else {
+        std::borrow::Cow::Owned(expand_raw(data, src, dst))
+    }
+}
+
 impl<T: Float> Tensor<T> {
-    /// Applies `f` elementwise; the backward rule is `g * df(x, y)`.
+    /// Applies `f` elementwise; the backward rule is `g * df(x, y)`, where `df` reads only what `reads` says
+    /// (unread arguments are zero and are not kept).
     pub(crate) fn unary_op(
         &self,
         name: &'static str,
         f: impl Fn(T) -> T + Sync,
         df: impl Fn(T, T) -> T + Sync + Send + 'static,
+        reads: Reads,
     ) -> Tensor<T> {
-        let y = par_map(self.data(), f);
-        let x = self.clone();
+        let ydata = std::sync::Arc::new(par_map(self.data(), f));
+        let x = reads.a.then(|| self.clone());
+        let yd = reads.y.then(|| ydata.clone());
         let shape = self.shape().to_vec();
-        let ydata = std::sync::Arc::new(y);
-        let yd = ydata.clone();
-        Tensor::from_op_shared(ydata, shape, name, vec![self.clone()], move |g, _| {
-            let gx = par_zip3_map(g.data(), x.data(), &yd, |g, x, y| g * df(x, y));
-            vec![Some(Tensor::from_vec(gx, x.shape()))]
-        })
+        Tensor::from_op_shared(
+            ydata,
+            shape.clone(),
+            name,
+            vec![self.clone()],
+            move |g, _| {
+                let gx = match (&x, &yd) {
+                    (None, None) => {
+                        let c = df(T::zero(), T::zero());
+                        if c == T::one() {
+                            return vec![Some(g.clone())];
+                        }
+                        par_map(g.data(), |g| g * c)
+                    }
+                    (Some(x), None) => par_zip_map(g.data(), x.data(), |g, x| g * df(x, T::zero())),
+                    (None, Some(y)) => par_zip_map(g.data(), y, |g, y| g * df(T::zero(), y)),
+                    (Some(x), Some(y)) => {
+                        par_zip3_map(g.data(), x.data(), y, |g, x, y| g * df(x, y))
+                    }
+                };
+                vec![Some(Tensor::from_vec(gx, &shape))]
+            },
+        )
     }
 
-    /// Broadcasting binary op `f(a, b)` with partial derivatives `da(a, b, y)` and `db(a, b, y)`.
+    /// Broadcasting binary op `f(a, b)` with partial derivatives `da(a, b, y)` and `db(a, b, y)`, which read
+    /// only what `reads` says (unread arguments are zero and are not kept; broadcast operands are expanded
+    /// again in backward rather than kept expanded).
     pub(crate) fn binary_op(
         &self,
         other: &Tensor<T>,
@@ -45,6 +125,7 @@ impl<T: Float> Tensor<T> {
         f: impl Fn(T, T) -> T + Sync,
         da: impl Fn(T, T, T) -> T + Sync + Send + 'static,
         db: impl Fn(T, T, T) -> T + Sync + Send + 'static,
+        reads: Reads,
     ) -> Tensor<T> {
         let out_shape = broadcast_shapes(self.shape(), other.shape()).unwrap_or_else(|| {
             panic!(
@@ -53,49 +134,58 @@ impl<T: Float> Tensor<T> {
                 other.shape()
             )
         });
-        let same = self.shape() == other.shape();
-        let (ae, be) = if same {
-            (None, None)
-        } else {
-            (
-                Some(expand_raw(self.data(), self.shape(), &out_shape)),
-                Some(expand_raw(other.data(), other.shape(), &out_shape)),
-            )
+        let y = {
+            let av = expanded(self.data(), self.shape(), &out_shape);
+            let bv = expanded(other.data(), other.shape(), &out_shape);
+            std::sync::Arc::new(par_zip_map(&av, &bv, f))
         };
-        let av = ae.as_deref().unwrap_or(self.data());
-        let bv = be.as_deref().unwrap_or(other.data());
-        let y = std::sync::Arc::new(par_zip_map(av, bv, f));
-        let (a, b, yd, os) = (self.clone(), other.clone(), y.clone(), out_shape.clone());
+        let a = reads.a.then(|| self.clone());
+        let b = reads.b.then(|| other.clone());
+        let yd = reads.y.then(|| y.clone());
+        let (sa, sb, os) = (
+            self.shape().to_vec(),
+            other.shape().to_vec(),
+            out_shape.clone(),
+        );
         Tensor::from_op_shared(
             y,
             out_shape,
             name,
             vec![self.clone(), other.clone()],
             move |g, needs| {
-                let av = ae.unwrap_or_else(|| a.to_vec());
-                let bv = be.unwrap_or_else(|| b.to_vec());
+                let av = a.as_ref().map(|t| expanded(t.data(), t.shape(), &os));
+                let bv = b.as_ref().map(|t| expanded(t.data(), t.shape(), &os));
+                let at = |v: &Option<std::borrow::Cow<[T]>>, i: usize| {
+                    v.as_ref().map_or(T::zero(), |v| v[i])
+                };
                 let grad_of = |d: &(dyn Fn(T, T, T) -> T + Sync), target: &[usize]| {
-                    let mut full = vec![T::zero(); av.len()];
-                    let gd = g.data();
-                    full.par_chunks_mut(CHUNK).enumerate().for_each(|(ci, o)| {
-                        for (k, o) in o.iter_mut().enumerate() {
-                            let i = ci * CHUNK + k;
-                            *o = gd[i] * d(av[i], bv[i], yd[i]);
+                    let full = if reads == Reads::NOTHING {
+                        let c = d(T::zero(), T::zero(), T::zero());
+                        if c == T::one() && target == &os[..] {
+                            return g.clone();
                         }
-                    });
-                    Tensor::from_vec(sum_to_shape(&full, &os, target), target)
+                        par_map(g.data(), |g| g * c)
+                    } else {
+                        let mut full = vec![T::zero(); g.numel()];
+                        let gd = g.data();
+                        full.par_chunks_mut(CHUNK).enumerate().for_each(|(ci, o)| {
+                            for (k, o) in o.iter_mut().enumerate() {
+                                let i = ci * CHUNK + k;
+                                let yv = yd.as_ref().map_or(T::zero(), |y| y[i]);
+                                *o = gd[i] * d(at(&av, i), at(&bv, i), yv);
+                            }
+                        });
+                        full
+                    };
+                    if target == &os[..] {
+                        Tensor::from_vec(full, target)
+                    } else {
+                        Tensor::from_vec(sum_to_shape(&full, &os, target), target)
+                    }
                 };
                 vec![
-                    if needs[0] {
-                        Some(grad_of(&da, a.shape()))
-                    } else {
-                        None
-                    },
-                    if needs[1] {
-                        Some(grad_of(&db, b.shape()))
-                    } else {
-                        None
-                    },
+                    needs[0].then(|| grad_of(&da, &sa)),
+                    needs[1].then(|| grad_of(&db, &sb)),
                 ]
             },
         )
@@ -109,6 +199,7 @@ impl<T: Float> Tensor<T> {
             |a, b| a + b,
             |_, _, _| T::one(),
             |_, _, _| T::one(),
+            Reads::NOTHING,
         )
     }
     /// Elementwise difference with broadcasting.
@@ -119,11 +210,19 @@ impl<T: Float> Tensor<T> {
             |a, b| a - b,
             |_, _, _| T::one(),
             |_, _, _| -T::one(),
+            Reads::NOTHING,
         )
     }
     /// Elementwise product with broadcasting.
     pub fn mul(&self, o: &Tensor<T>) -> Tensor<T> {
-        self.binary_op(o, "mul", |a, b| a * b, |_, b, _| b, |a, _, _| a)
+        self.binary_op(
+            o,
+            "mul",
+            |a, b| a * b,
+            |_, b, _| b,
+            |a, _, _| a,
+            Reads::BOTH_INPUTS,
+        )
     }
     /// Elementwise quotient with broadcasting.
     pub fn div(&self, o: &Tensor<T>) -> Tensor<T> {
@@ -133,6 +232,7 @@ impl<T: Float> Tensor<T> {
             |a, b| a / b,
             |_, b, _| T::one() / b,
             |_, b, y| -y / b,
+            Reads::SECOND_AND_OUTPUT,
         )
     }
     /// Elementwise power `self^o` with broadcasting (d/do uses ln(self), so self should be positive there).
@@ -143,6 +243,7 @@ impl<T: Float> Tensor<T> {
             |a, b| a.powf(b),
             |a, b, _| b * a.powf(b - T::one()),
             |a, _, y| y * a.ln(),
+            Reads::ALL,
         )
     }
     /// Elementwise maximum; at ties the gradient is split evenly (as PyTorch `maximum`).
@@ -170,6 +271,7 @@ impl<T: Float> Tensor<T> {
                     T::zero()
                 }
             },
+            Reads::BOTH_INPUTS,
         )
     }
     /// Elementwise minimum; at ties the gradient is split evenly (as PyTorch `minimum`).
@@ -197,18 +299,24 @@ impl<T: Float> Tensor<T> {
                     T::zero()
                 }
             },
+            Reads::BOTH_INPUTS,
         )
     }
 
     /// Adds a constant.
     pub fn add_scalar(&self, c: f64) -> Tensor<T> {
         let c = T::from_f64(c);
-        self.unary_op("add_scalar", move |x| x + c, |_, _| T::one())
+        self.unary_op(
+            "add_scalar",
+            move |x| x + c,
+            |_, _| T::one(),
+            Reads::NOTHING,
+        )
     }
     /// Multiplies by a constant.
     pub fn mul_scalar(&self, c: f64) -> Tensor<T> {
         let c = T::from_f64(c);
-        self.unary_op("mul_scalar", move |x| x * c, move |_, _| c)
+        self.unary_op("mul_scalar", move |x| x * c, move |_, _| c, Reads::NOTHING)
     }
     /// Raises to a constant power.
     pub fn powf(&self, p: f64) -> Tensor<T> {
@@ -217,23 +325,29 @@ impl<T: Float> Tensor<T> {
             "powf",
             move |x| x.powf(pt),
             move |x, _| pt * x.powf(pt - T::one()),
+            Reads::INPUT,
         )
     }
     /// Negation.
     pub fn neg(&self) -> Tensor<T> {
-        self.unary_op("neg", |x| -x, |_, _| -T::one())
+        self.unary_op("neg", |x| -x, |_, _| -T::one(), Reads::NOTHING)
     }
     /// e^x.
     pub fn exp(&self) -> Tensor<T> {
-        self.unary_op("exp", |x| x.exp(), |_, y| y)
+        self.unary_op("exp", |x| x.exp(), |_, y| y, Reads::OUTPUT)
     }
     /// Natural logarithm.
     pub fn log(&self) -> Tensor<T> {
-        self.unary_op("log", |x| x.ln(), |x, _| T::one() / x)
+        self.unary_op("log", |x| x.ln(), |x, _| T::one() / x, Reads::INPUT)
     }
     /// Square root.
     pub fn sqrt(&self) -> Tensor<T> {
-        self.unary_op("sqrt", |x| x.sqrt(), |_, y| T::from_f64(0.5) / y)
+        self.unary_op(
+            "sqrt",
+            |x| x.sqrt(),
+            |_, y| T::from_f64(0.5) / y,
+            Reads::OUTPUT,
+        )
     }
     /// Absolute value (gradient sign(x), 0 at 0).
     pub fn abs(&self) -> Tensor<T> {
@@ -249,6 +363,7 @@ impl<T: Float> Tensor<T> {
                     T::zero()
                 }
             },
+            Reads::INPUT,
         )
     }
     /// max(x, 0) (gradient 0 at 0, as PyTorch).
@@ -256,24 +371,26 @@ impl<T: Float> Tensor<T> {
         self.unary_op(
             "relu",
             |x| if x > T::zero() { x } else { T::zero() },
-            |x, _| if x > T::zero() { T::one() } else { T::zero() },
+            // y > 0 exactly where x > 0, so the output (kept anyway by the next op) decides
+            |_, y| if y > T::zero() { T::one() } else { T::zero() },
+            Reads::OUTPUT,
         )
     }
     /// 1 / (1 + e^-x), computed stably.
     pub fn sigmoid(&self) -> Tensor<T> {
-        self.unary_op("sigmoid", sigmoid, |_, y| y * (T::one() - y))
+        self.unary_op("sigmoid", sigmoid, |_, y| y * (T::one() - y), Reads::OUTPUT)
     }
     /// Hyperbolic tangent.
     pub fn tanh(&self) -> Tensor<T> {
-        self.unary_op("tanh", |x| x.tanh(), |_, y| T::one() - y * y)
+        self.unary_op("tanh", |x| x.tanh(), |_, y| T::one() - y * y, Reads::OUTPUT)
     }
     /// Sine.
     pub fn sin(&self) -> Tensor<T> {
-        self.unary_op("sin", |x| x.sin(), |x, _| x.cos())
+        self.unary_op("sin", |x| x.sin(), |x, _| x.cos(), Reads::INPUT)
     }
     /// Cosine.
     pub fn cos(&self) -> Tensor<T> {
-        self.unary_op("cos", |x| x.cos(), |x, _| -x.sin())
+        self.unary_op("cos", |x| x.cos(), |x, _| -x.sin(), Reads::INPUT)
     }
     /// ln(1 + e^x), with PyTorch's threshold (x > 20 gives x).
     pub fn softplus(&self) -> Tensor<T> {
@@ -288,6 +405,7 @@ impl<T: Float> Tensor<T> {
                 }
             },
             move |x, _| if x > th { T::one() } else { sigmoid(x) },
+            Reads::INPUT,
         )
     }
     /// Clamps to [lo, hi]; the gradient passes where lo <= x <= hi (as PyTorch).
@@ -311,6 +429,7 @@ impl<T: Float> Tensor<T> {
                     T::zero()
                 }
             },
+            Reads::INPUT,
         )
     }
 
