@@ -134,11 +134,11 @@ pub fn bilinear_max<T: Float>(
     let plane = h * w * c;
     let pd = pts.data();
     let fd = feat.data();
-    let stencils: Vec<Corners<T>> = (0..v * n)
-        .into_par_iter()
-        .with_min_len(1024)
-        .map(|i| corners(pd[2 * i], pd[2 * i + 1], h, w))
-        .collect();
+    // the stencil of pair (view i, voxel j), recomputed in backward rather than stored
+    let stencil = move |pd: &[T], i: usize, j: usize| {
+        let q = 2 * (i * n + j);
+        corners(pd[q], pd[q + 1], h, w)
+    };
     let mut pooled = vec![T::zero(); n * c];
     let mut winner = vec![u16::MAX; n * c];
     let mut best_view = vec![u32::MAX; n];
@@ -156,7 +156,7 @@ pub fn bilinear_max<T: Float>(
                     continue;
                 }
                 *cnt += 1;
-                let s = &stencils[i * n + j];
+                let s = &stencil(pd, i, j);
                 val.iter_mut().for_each(|x| *x = T::zero());
                 for k in 0..4 {
                     if s.valid >> k & 1 == 1 {
@@ -181,15 +181,14 @@ pub fn bilinear_max<T: Float>(
         });
     let fshape = feat.shape().to_vec();
     let pshape = pts.shape().to_vec();
-    let f2 = feat.clone();
+    let (f2, p2) = (feat.clone(), pts.clone());
     let out = Tensor::from_op(
         pooled,
         vec![n, c],
         "bilinear_max",
         vec![feat.clone(), pts.clone()],
         move |g, needs| {
-            let gd = g.data();
-            let fd = f2.data();
+            let (gd, fd, pd) = (g.data(), f2.data(), p2.data());
             let mut gf = if needs[0] {
                 vec![T::zero(); v * plane]
             } else {
@@ -199,7 +198,7 @@ pub fn bilinear_max<T: Float>(
             let work = |i: usize, gfp: Option<&mut [T]>, gpv: &mut [T]| {
                 let mut gfp = gfp;
                 for j in 0..n {
-                    let s = &stencils[i * n + j];
+                    let s = &stencil(pd, i, j);
                     let (mut dx, mut dy) = (T::zero(), T::zero());
                     for ch in 0..c {
                         if winner[j * c + ch] as usize != i {
@@ -279,43 +278,45 @@ pub fn bilinear_mean_var<T: Float>(
     let n = pts.dim(1);
     assert_eq!(valid.len(), v * n);
     let plane = h * w * c;
-    let pd = pts.data();
-    let stencils: Vec<Corners<T>> = (0..v * n)
-        .into_par_iter()
-        .with_min_len(1024)
-        .map(|i| corners(pd[2 * i], pd[2 * i + 1], h, w))
-        .collect();
+    // the stencil of pair (view i, point j), recomputed where needed rather than stored (V·P of them)
+    let stencil = move |pd: &[T], i: usize, j: usize| {
+        let q = 2 * (i * n + j);
+        corners(pd[q], pd[q + 1], h, w)
+    };
     let count: Vec<u32> = (0..n)
         .map(|j| (0..v).filter(|&i| valid[i * n + j]).count() as u32)
         .collect();
     let eps = T::from_f64(1e-8);
-    let fd = maps.data();
+    let (fd, pd) = (maps.data(), pts.data());
     let mut out = vec![T::zero(); n * 2 * c];
     out.par_chunks_mut(2 * c)
         .enumerate()
         .with_min_len(64)
-        .for_each(|(j, o)| {
+        .for_each_init(Vec::new, |f: &mut Vec<T>, (j, o)| {
             if count[j] == 0 {
                 return;
             }
+            // each valid view's sample once, then the mean and the variance around it
+            f.clear();
+            f.resize(count[j] as usize * c, T::zero());
+            for (fv, i) in f.chunks_mut(c).zip((0..v).filter(|&i| valid[i * n + j])) {
+                sample_into(&fd[i * plane..], &stencil(pd, i, j), fv);
+            }
             let inv = T::one() / (T::from_f64(count[j] as f64) + eps);
-            let mut f = vec![T::zero(); c];
             let (mean, var) = o.split_at_mut(c);
-            for i in (0..v).filter(|&i| valid[i * n + j]) {
-                sample_into(&fd[i * plane..], &stencils[i * n + j], &mut f);
-                mean.iter_mut().zip(&f).for_each(|(a, &b)| *a += b);
+            for fv in f.chunks(c) {
+                mean.iter_mut().zip(fv).for_each(|(a, &b)| *a += b);
             }
             mean.iter_mut().for_each(|a| *a *= inv);
-            for i in (0..v).filter(|&i| valid[i * n + j]) {
-                sample_into(&fd[i * plane..], &stencils[i * n + j], &mut f);
+            for fv in f.chunks(c) {
                 var.iter_mut()
-                    .zip(f.iter().zip(mean.iter()))
+                    .zip(fv.iter().zip(mean.iter()))
                     .for_each(|(a, (&b, &m))| *a += (b - m) * (b - m));
             }
             var.iter_mut().for_each(|a| *a *= inv);
         });
     let (mshape, pshape) = (maps.shape().to_vec(), pts.shape().to_vec());
-    let (m2, valid) = (maps.clone(), valid.to_vec());
+    let (m2, p2, valid) = (maps.clone(), pts.clone(), valid.to_vec());
     let mean_of: Vec<T> = out.chunks(2 * c).flat_map(|o| o[..c].to_vec()).collect();
     let cnt = count.clone();
     let res = Tensor::from_op(
@@ -324,23 +325,16 @@ pub fn bilinear_mean_var<T: Float>(
         "bilinear_mean_var",
         vec![maps.clone(), pts.clone()],
         move |g, needs| {
-            let gd = g.data();
-            let fd = m2.data();
-            let mut gm = if needs[0] {
-                vec![T::zero(); v * plane]
-            } else {
-                Vec::new()
-            };
-            let mut gp = vec![T::zero(); v * n * 2];
+            let (gd, fd, pd) = (g.data(), m2.data(), p2.data());
             let two = T::from_f64(2.0);
-            let work = |i: usize, gmp: Option<&mut [T]>, gpv: &mut [T]| {
-                let mut gmp = gmp;
+            // view i's contribution: its map gradient plane and / or its points' gradients
+            let work = |i: usize, mut gmp: Option<&mut [T]>, mut gpv: Option<&mut [T]>| {
                 let mut f = vec![T::zero(); c];
                 let mut gf = vec![T::zero(); c];
                 for j in (0..n).filter(|&j| valid[i * n + j]) {
-                    let d = T::from_f64(cnt[j] as f64) + eps;
-                    let inv = T::one() / d;
-                    sample_into(&fd[i * plane..], &stencils[i * n + j], &mut f);
+                    let inv = T::one() / (T::from_f64(cnt[j] as f64) + eps);
+                    let s = stencil(pd, i, j);
+                    sample_into(&fd[i * plane..], &s, &mut f);
                     let m = &mean_of[j * c..(j + 1) * c];
                     let (g_mean, g_var) = gd[j * 2 * c..(j + 1) * 2 * c].split_at(c);
                     // d/df_v: g_mean/D + g_var·(2/D)·(f_v − m − Σ_u(f_u − m)/D), Σ_u(f_u − m) = ε·m
@@ -348,37 +342,46 @@ pub fn bilinear_mean_var<T: Float>(
                         gf[ch] = g_mean[ch] * inv
                             + g_var[ch] * two * inv * (f[ch] - m[ch] - eps * m[ch] * inv);
                     }
-                    let s = &stencils[i * n + j];
                     let (mut dx, mut dy) = (T::zero(), T::zero());
-                    for k in 0..4 {
-                        if s.valid >> k & 1 == 1 {
-                            let base = s.off[k] * c;
-                            if let Some(gmp) = gmp.as_deref_mut() {
-                                let wk = s.w[k];
-                                gmp[base..base + c]
-                                    .iter_mut()
-                                    .zip(&gf)
-                                    .for_each(|(a, &b)| *a += wk * b);
-                            }
+                    for k in (0..4).filter(|k| s.valid >> k & 1 == 1) {
+                        let base = s.off[k] * c;
+                        if let Some(gmp) = gmp.as_deref_mut() {
+                            let wk = s.w[k];
+                            gmp[base..base + c]
+                                .iter_mut()
+                                .zip(&gf)
+                                .for_each(|(a, &b)| *a += wk * b);
+                        }
+                        if gpv.is_some() {
                             let src = &fd[i * plane + base..i * plane + base + c];
                             let dot = src.iter().zip(&gf).fold(T::zero(), |a, (&x, &y)| a + x * y);
                             dx += s.dwx[k] * dot;
                             dy += s.dwy[k] * dot;
                         }
                     }
-                    gpv[2 * j] = dx;
-                    gpv[2 * j + 1] = dy;
+                    if let Some(gpv) = gpv.as_deref_mut() {
+                        gpv[2 * j] = dx;
+                        gpv[2 * j + 1] = dy;
+                    }
                 }
             };
-            if needs[0] {
-                gm.par_chunks_mut(plane)
+            let mut gm = vec![T::zero(); if needs[0] { v * plane } else { 0 }];
+            let mut gp = vec![T::zero(); if needs[1] { v * n * 2 } else { 0 }];
+            match (needs[0], needs[1]) {
+                (true, true) => gm
+                    .par_chunks_mut(plane)
                     .zip(gp.par_chunks_mut(2 * n))
                     .enumerate()
-                    .for_each(|(i, (gmp, gpv))| work(i, Some(gmp), gpv));
-            } else {
-                gp.par_chunks_mut(2 * n)
+                    .for_each(|(i, (gmp, gpv))| work(i, Some(gmp), Some(gpv))),
+                (true, false) => gm
+                    .par_chunks_mut(plane)
                     .enumerate()
-                    .for_each(|(i, gpv)| work(i, None, gpv));
+                    .for_each(|(i, gmp)| work(i, Some(gmp), None)),
+                (false, true) => gp
+                    .par_chunks_mut(2 * n)
+                    .enumerate()
+                    .for_each(|(i, gpv)| work(i, None, Some(gpv))),
+                (false, false) => {}
             }
             vec![
                 needs[0].then(|| Tensor::from_vec(gm, &mshape)),
