@@ -38,4 +38,8 @@ pub mod train;
 pub mod viz;
 
 pub use autograd::{NoGradGuard, no_grad};
+
+/// Large freed buffers are reused instead of being returned to the system (see [`kernels::alloc`]).
+#[global_allocator]
+static GLOBAL: kernels::alloc::RecyclingAllocator = kernels::alloc::RecyclingAllocator;
 pub use tensor::{Float, SeededRng, Tensor};

@@ -2,6 +2,7 @@
 //! convolutions, pooling and resizing, batch norm, and bilinear / trilinear sampling. All are rayon-parallel
 //! over fixed partitions, so results do not depend on the thread count.
 
+pub mod alloc;
 pub mod conv;
 pub mod fusion;
 pub mod gemm;

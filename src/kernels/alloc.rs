@@ -1,0 +1,148 @@
+//! The process's global allocator: the system allocator plus a small cache of large freed blocks.
+//!
+//! A training step or a render allocates and frees the same large activation and gradient buffers every
+//! iteration. glibc serves blocks above its mmap threshold (at most 32 MB) with fresh `mmap`s, so each one
+//! costs a page fault per 4 KiB page on first touch and a `munmap` on free — a fifth of the NeRF render bench
+//! was page faults. Here blocks of at least [`MIN_CACHED`] bytes are rounded up to a size class (a multiple of
+//! 1/16 of their power of two, so at most 1/8 larger), and freed ones are kept (up to [`MAX_CACHED_BYTES`] in all, [`SLOTS`] blocks) for the next request
+//! of the same class, already mapped. Nothing here changes any computed value.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::Mutex;
+
+/// Smallest block size that is cached (smaller ones go straight to the system allocator).
+pub const MIN_CACHED: usize = 1 << 20;
+/// Most bytes kept in the cache at once.
+pub const MAX_CACHED_BYTES: usize = 1 << 30;
+/// Most blocks kept in the cache at once.
+pub const SLOTS: usize = 64;
+
+/// The size class of a large request: rounded up to a multiple of 1/16 of its power of two.
+fn size_class(size: usize) -> usize {
+    let step = (size.next_power_of_two() / 16).max(4096);
+    size.div_ceil(step) * step
+}
+
+/// Freed blocks: (class size, alignment, address), address 0 = empty slot.
+struct Cache {
+    slots: [(usize, usize, usize); SLOTS],
+    bytes: usize,
+}
+
+static CACHE: Mutex<Cache> = Mutex::new(Cache {
+    slots: [(0, 0, 0); SLOTS],
+    bytes: 0,
+});
+
+/// The system allocator with a cache of large freed blocks (see the module docs).
+pub struct RecyclingAllocator;
+
+impl RecyclingAllocator {
+    /// A cached block of exactly this class and alignment, if any.
+    fn take(class: usize, align: usize) -> Option<*mut u8> {
+        let mut c = CACHE.lock().ok()?;
+        let i = c
+            .slots
+            .iter()
+            .position(|&(s, a, p)| p != 0 && s == class && a == align)?;
+        let p = c.slots[i].2;
+        c.slots[i] = (0, 0, 0);
+        c.bytes -= class;
+        Some(p as *mut u8)
+    }
+
+    /// Keeps a freed block if there is room; false when the caller must free it.
+    fn keep(ptr: *mut u8, class: usize, align: usize) -> bool {
+        let Ok(mut c) = CACHE.lock() else {
+            return false;
+        };
+        if c.bytes + class > MAX_CACHED_BYTES {
+            return false;
+        }
+        let Some(i) = c.slots.iter().position(|s| s.2 == 0) else {
+            return false;
+        };
+        c.slots[i] = (class, align, ptr as usize);
+        c.bytes += class;
+        true
+    }
+}
+
+// SAFETY: every block handed out is either fresh from `System` with the layout (class size, align) or a block
+// that `System` allocated with exactly that layout and that was freed to us (so nobody else holds it); blocks
+// are freed to `System` with the same (class, align) layout they were allocated with, because `size_class` is a
+// pure function of the size that `dealloc` receives. The cache stores addresses under a mutex, so a block is
+// handed to at most one caller. Small blocks go to `System` unchanged.
+unsafe impl GlobalAlloc for RecyclingAllocator {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        if layout.size() < MIN_CACHED {
+            // SAFETY: forwarded with the caller's (valid, non-zero-size) layout.
+            return unsafe { System.alloc(layout) };
+        }
+        let class = size_class(layout.size());
+        if let Some(p) = Self::take(class, layout.align()) {
+            return p;
+        }
+        match Layout::from_size_align(class, layout.align()) {
+            // SAFETY: a valid layout no smaller than the request.
+            Ok(l) => unsafe { System.alloc(l) },
+            Err(_) => std::ptr::null_mut(),
+        }
+    }
+
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        if layout.size() < MIN_CACHED {
+            // SAFETY: as in `alloc`.
+            return unsafe { System.alloc_zeroed(layout) };
+        }
+        let class = size_class(layout.size());
+        if let Some(p) = Self::take(class, layout.align()) {
+            // SAFETY: the block is ours and at least `layout.size()` bytes long.
+            unsafe { std::ptr::write_bytes(p, 0, layout.size()) };
+            return p;
+        }
+        match Layout::from_size_align(class, layout.align()) {
+            // SAFETY: as in `alloc`.
+            Ok(l) => unsafe { System.alloc_zeroed(l) },
+            Err(_) => std::ptr::null_mut(),
+        }
+    }
+
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        if layout.size() < MIN_CACHED {
+            // SAFETY: allocated by `System` with this layout (small blocks are never rounded).
+            return unsafe { System.dealloc(ptr, layout) };
+        }
+        let class = size_class(layout.size());
+        if Self::keep(ptr, class, layout.align()) {
+            return;
+        }
+        // SAFETY: allocated by `System` with layout (class, align), see `alloc`.
+        unsafe {
+            System.dealloc(
+                ptr,
+                Layout::from_size_align_unchecked(class, layout.align()),
+            )
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn size_classes_round_up_by_at_most_an_eighth() {
+        for size in [
+            MIN_CACHED,
+            MIN_CACHED + 1,
+            33_554_432,
+            33_554_433,
+            100_000_007,
+        ] {
+            let c = size_class(size);
+            assert!(c >= size && (c - size) * 8 <= size, "{size} -> {c}");
+            assert_eq!(size_class(c), c, "a class is its own class");
+        }
+    }
+}
