@@ -332,9 +332,9 @@ impl<T: Float> Tensor<T> {
     pub fn neg(&self) -> Tensor<T> {
         self.unary_op("neg", |x| -x, |_, _| -T::one(), Reads::NOTHING)
     }
-    /// e^x.
+    /// e^x (results below the smallest normal number are zero, see [`exp_ftz`]).
     pub fn exp(&self) -> Tensor<T> {
-        self.unary_op("exp", |x| x.exp(), |_, y| y, Reads::OUTPUT)
+        self.unary_op("exp", exp_ftz, |_, y| y, Reads::OUTPUT)
     }
     /// Natural logarithm.
     pub fn log(&self) -> Tensor<T> {
@@ -490,13 +490,20 @@ impl<T: Float> Tensor<T> {
     }
 }
 
+/// e^x with results below the smallest normal number flushed to zero ([`Float::exp_ftz`]: an inline
+/// polynomial in f32, libm in f64).
+#[inline(always)]
+pub fn exp_ftz<T: Float>(x: T) -> T {
+    x.exp_ftz()
+}
+
 /// Numerically stable logistic function.
 #[inline]
 pub fn sigmoid<T: Float>(x: T) -> T {
     if x >= T::zero() {
-        T::one() / (T::one() + (-x).exp())
+        T::one() / (T::one() + exp_ftz(-x))
     } else {
-        let e = x.exp();
+        let e = exp_ftz(x);
         e / (T::one() + e)
     }
 }
