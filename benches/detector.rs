@@ -9,8 +9,7 @@ use std::time::Duration;
 use criterion::{Criterion, criterion_group, criterion_main};
 use go_n3rdet::config::{BackboneConfig, Config};
 use go_n3rdet::data::pipeline::{ViewBatch, prepare};
-use go_n3rdet::data::synth::{SynthOptions, generate};
-use go_n3rdet::data::{Layout, scannet};
+use go_n3rdet::data::synth::one_scene;
 use go_n3rdet::model::Detector;
 use go_n3rdet::model::backbone::ResNet;
 use go_n3rdet::model::neck3d::Neck3d;
@@ -19,17 +18,7 @@ use go_n3rdet::{SeededRng, Tensor};
 
 fn batch_for(cfg: &Config, w: usize, h: usize, views: usize) -> (tempfile::TempDir, ViewBatch) {
     let dir = tempfile::tempdir().unwrap();
-    let o = SynthOptions {
-        scenes: 1,
-        views,
-        seed: 0,
-        width: w,
-        height: h,
-        layout: Layout::Scannet,
-        splits: vec!["train".into()],
-    };
-    generate(dir.path(), &o, &|_, _| {}).unwrap();
-    let s = scannet::read_scene(dir.path(), "scene0000_00").unwrap();
+    let s = one_scene(dir.path(), views, w, h, 0).unwrap();
     let b = prepare(&s, &cfg.data, 0, true).unwrap();
     (dir, b)
 }

@@ -10,8 +10,7 @@ use std::time::Duration;
 use criterion::{Criterion, criterion_group, criterion_main};
 use go_n3rdet::config::{Config, Sampler};
 use go_n3rdet::data::pipeline::prepare;
-use go_n3rdet::data::synth::{SynthOptions, generate};
-use go_n3rdet::data::{Layout, scannet};
+use go_n3rdet::data::synth::one_scene;
 use go_n3rdet::model::Detector;
 use go_n3rdet::nn::Ctx;
 
@@ -23,17 +22,7 @@ fn bench_render(c: &mut Criterion) {
         (nf.sampler, nf.n_uniform, nf.n_rays) = (Sampler::Uniform, 64, 512);
     }
     let dir = tempfile::tempdir().unwrap();
-    let o = SynthOptions {
-        scenes: 1,
-        views: 30,
-        seed: 0,
-        width: 160,
-        height: 120,
-        layout: Layout::Scannet,
-        splits: vec!["train".into()],
-    };
-    generate(dir.path(), &o, &|_, _| {}).unwrap();
-    let s = scannet::read_scene(dir.path(), "scene0000_00").unwrap();
+    let s = one_scene(dir.path(), 30, 160, 120, 0).unwrap();
     let batch = prepare(&s, &cfg.data, 0, true).unwrap();
     assert_eq!(batch.cameras.len(), 20);
     let (det, store) = Detector::new::<f32>(&cfg, 0);

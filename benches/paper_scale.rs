@@ -15,8 +15,7 @@ use std::time::Instant;
 
 use go_n3rdet::config::Config;
 use go_n3rdet::data::pipeline::prepare;
-use go_n3rdet::data::synth::{SynthOptions, generate};
-use go_n3rdet::data::{Layout, scannet};
+use go_n3rdet::data::synth::one_scene;
 use go_n3rdet::model::Detector;
 use go_n3rdet::nn::Ctx;
 use go_n3rdet::sysinfo::{peak_rss_bytes, reset_peak_rss, rss_bytes};
@@ -48,17 +47,7 @@ fn phase<R>(name: &str, f: impl FnOnce() -> R) -> R {
 /// A synthetic ScanNet-layout scene with `views` views at 640x480 (resized to the preset's 480x360).
 fn scene(views: usize) -> (tempfile::TempDir, go_n3rdet::data::scene::Scene) {
     let dir = tempfile::tempdir().unwrap();
-    let o = SynthOptions {
-        scenes: 1,
-        views,
-        seed: 0,
-        width: 640,
-        height: 480,
-        layout: Layout::Scannet,
-        splits: vec!["train".into()],
-    };
-    generate(dir.path(), &o, &|_, _| {}).unwrap();
-    let s = scannet::read_scene(dir.path(), "scene0000_00").unwrap();
+    let s = one_scene(dir.path(), views, 640, 480, 0).unwrap();
     (dir, s)
 }
 

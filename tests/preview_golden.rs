@@ -2,23 +2,12 @@
 //! `fixtures/`. After an intended change to the generator or the preview, re-bless it with
 //! `GO_N3RDET_BLESS=1 cargo test --release --test preview_golden`.
 
-use go_n3rdet::data::synth::{SynthOptions, generate};
-use go_n3rdet::data::{Layout, scannet};
+use go_n3rdet::data::synth::one_scene;
 
 #[test]
 fn preview_matches_the_golden_png() {
     let dir = tempfile::tempdir().unwrap();
-    let o = SynthOptions {
-        scenes: 1,
-        views: 12,
-        seed: 0,
-        width: 160,
-        height: 120,
-        layout: Layout::Scannet,
-        splits: vec!["train".into()],
-    };
-    generate(dir.path(), &o, &|_, _| {}).unwrap();
-    let s = scannet::read_scene(dir.path(), "scene0000_00").unwrap();
+    let s = one_scene(dir.path(), 12, 160, 120, 0).unwrap();
     let png = go_n3rdet::data::io::encode_png(
         &go_n3rdet::viz::preview::scene_preview(&s, 6).unwrap().img,
     );

@@ -51,20 +51,8 @@ pub fn tiny_scene_batch(
     cfg: &go_n3rdet::config::Config,
     seed: u64,
 ) -> (tempfile::TempDir, go_n3rdet::data::pipeline::ViewBatch) {
-    use go_n3rdet::data::synth::{SynthOptions, generate};
-    use go_n3rdet::data::{Layout, scannet};
     let dir = tempfile::tempdir().unwrap();
-    let o = SynthOptions {
-        scenes: 1,
-        views: 6,
-        seed: 2,
-        width: 64,
-        height: 48,
-        layout: Layout::Scannet,
-        splits: vec!["train".into()],
-    };
-    generate(dir.path(), &o, &|_, _| {}).unwrap();
-    let s = scannet::read_scene(dir.path(), "scene0000_00").unwrap();
+    let s = go_n3rdet::data::synth::one_scene(dir.path(), 6, 64, 48, 2).unwrap();
     let b = go_n3rdet::data::pipeline::prepare(&s, &cfg.data, seed, true).unwrap();
     (dir, b)
 }

@@ -156,6 +156,28 @@ pub fn render_scene(s: &SynthScene, width: usize, height: usize) -> Vec<Rendered
         .collect()
 }
 
+/// Generates one training scene (`scene0000_00`, ScanNet layout) of `views` views at `width` x `height` under
+/// `out` and reads it back: the fixture of benches and tests.
+pub fn one_scene(
+    out: &Path,
+    views: usize,
+    width: usize,
+    height: usize,
+    seed: u64,
+) -> Result<crate::data::scene::Scene> {
+    let opts = SynthOptions {
+        scenes: 1,
+        views,
+        seed,
+        width,
+        height,
+        layout: Layout::Scannet,
+        splits: vec!["train".into()],
+    };
+    generate(out, &opts, &|_, _| {})?;
+    crate::data::scannet::read_scene(out, "scene0000_00")
+}
+
 /// Generates and writes all scenes under `out`, calling `progress(done, total)` after each scene.
 pub fn generate(
     out: &Path,
