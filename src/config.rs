@@ -79,6 +79,42 @@ pub struct VolumeConfig {
     pub max_offset: f64,
     /// PEOM offset-MLP hidden width (32).
     pub offset_hidden: usize,
+    /// PEOM pooling over the valid views: `max` (Eq. 7, the paper) or `mean` (an ablation).
+    #[serde(default)]
+    pub peom_pool: PeomPool,
+    /// In which frame PEOM encodes positions (Eq. 4's PE(p) and Eq. 9's Enc(PE(p_s))); see
+    /// `docs/decisions.md`, "PEOM position frame".
+    #[serde(default)]
+    pub peom_encoding: PeomEncoding,
+    /// Learn the PEOM offsets (Eq. 4); `false` keeps them at zero (an ablation: bilinear max fusion with the
+    /// position encoding of the plain projection).
+    #[serde(default = "default_true")]
+    pub peom_offsets: bool,
+}
+
+/// PEOM's pooling over views (Eq. 7).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PeomPool {
+    /// Channel-wise max over the valid views (the paper).
+    #[default]
+    Max,
+    /// Mean over the valid views of the bilinear samples at the adjusted pixels.
+    Mean,
+}
+
+/// The frame of PEOM's position encodings.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PeomEncoding {
+    /// Absolute scene coordinates in metres for both PE(p) and PE(p_s) (our first reading of the paper).
+    #[default]
+    World,
+    /// Translation-invariant: the offset MLP gets PE of p relative to the grid origin and the encoder gets PE of
+    /// the displacement p_s − p, both in voxel units.
+    Relative,
+    /// No position encoder (Eq. 9 dropped: V_encoded = V_pooled); the offset MLP gets PE(p) as in `relative`.
+    Off,
 }
 
 /// 3D neck.
@@ -175,6 +211,10 @@ pub struct NerfConfig {
     pub oom_views: usize,
     /// Weight of L_opacity (1).
     pub oom_loss_weight: f64,
+    /// Stop the NeRF branch's gradient into the backbone and FPN (an ablation: the branch then shapes the
+    /// volume only through the opacity and its own parameters).
+    #[serde(default)]
+    pub detach_features: bool,
 }
 
 /// Optimiser and schedule (reference §5.3-5.4).

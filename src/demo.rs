@@ -78,7 +78,7 @@ pub struct DemoSummary {
 /// Seconds per training step of `cfg` on this machine: a throwaway model on one prepared scene (in training the
 /// next scene is prepared on a background thread meanwhile), the fastest of three steps after a warm-up step
 /// (a fresh process's first steps also pay for page faults; a deadline covers optimism).
-fn step_seconds(cfg: &Config, data: &Path) -> Result<f64> {
+pub fn step_seconds(cfg: &Config, data: &Path) -> Result<f64> {
     let scenes = load_split(data, "train", Layout::Scannet)?;
     let (det, store) = Detector::new::<f32>(cfg, 1);
     let batch = crate::data::pipeline::prepare(&scenes[0], &cfg.data, 1, true)?;

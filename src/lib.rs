@@ -20,6 +20,7 @@
     clippy::manual_is_multiple_of
 )]
 
+pub mod ablate;
 pub mod autograd;
 pub mod config;
 pub mod data;

@@ -238,6 +238,37 @@ enum Cmd {
         #[arg(long)]
         steps: Option<u64>,
     },
+    /// The paper's ablations (Tables 3-5) on generated rooms: rows x seeds trained for equal steps, evaluated on
+    /// a held-out split; writes OUT/table.md, table.json and ablation.png. Resumes when run again.
+    Ablate {
+        /// Output folder (data, one run folder per row and seed, the table).
+        #[arg(long)]
+        out: PathBuf,
+        /// Comma-separated rows; the first is the reference for the deltas. Rows: naive, peom, nerf-det, dis, oom,
+        /// peom-nerf, peom-dis, full, full-no-opacity, full-no-depth, full-detach, nerf-det-detach, peom-mean-pool,
+        /// peom-no-encoder, peom-relative, peom-zero-offsets, full-relative, t5-uniform, t5-uniform-2x,
+        /// t5-importance, t5-importance-2x, t5-union.
+        #[arg(long, default_value = "naive,nerf-det,peom-dis,full")]
+        rows: String,
+        /// Seeds per row (0..N): initialisation, scene order, views, origin shifts.
+        #[arg(long, default_value_t = 3)]
+        seeds: usize,
+        /// Training steps of every run.
+        #[arg(long, default_value_t = 700)]
+        steps: u64,
+        /// Rooms to generate (20% held out).
+        #[arg(long, default_value_t = 60)]
+        scenes: usize,
+        /// Views per room.
+        #[arg(long, default_value_t = 40)]
+        views: usize,
+        /// Preset or TOML file every row starts from.
+        #[arg(long, default_value = "small")]
+        base: String,
+        /// Seed of the generated rooms.
+        #[arg(long, default_value_t = 0)]
+        data_seed: u64,
+    },
     /// Draw a contact sheet of a scene's views with its GT boxes and a bird's-eye plot.
     ShowScene {
         /// Data root (ScanNet or ARKitScenes layout; detected from its contents).
@@ -366,6 +397,76 @@ fn run_train<T: go_n3rdet::Float>(opts: &go_n3rdet::train::trainer::TrainOptions
         opts.out.join("log.jsonl").display(),
         opts.out.join("loss.png").display()
     );
+    Ok(())
+}
+
+/// `ablate`: one progress bar per run, a line per finished run, the table at the end.
+fn cmd_ablate(opts: go_n3rdet::ablate::AblateOptions) -> Result<()> {
+    use go_n3rdet::ablate::{AblateEvent, run};
+    use go_n3rdet::train::trainer::Event;
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{prefix} {bar:30} {pos}/{len} steps  {elapsed} (eta {eta})",
+        )
+        .expect("template"),
+    );
+    let t = std::time::Instant::now();
+    run(&opts, &mut |e| match e {
+        AblateEvent::Phase(p) => note(&bar, format!("[{:>5.0} s] {p}", t.elapsed().as_secs_f64())),
+        AblateEvent::Plan {
+            todo,
+            total,
+            seconds,
+        } => note(
+            &bar,
+            format!(
+                "{todo} of {total} runs to do, estimated {:.0} min on this machine",
+                seconds / 60.0
+            ),
+        ),
+        AblateEvent::Run {
+            row,
+            seed,
+            index,
+            total,
+        } => {
+            bar.reset();
+            bar.set_prefix(format!("run {}/{total} {row} seed {seed}", index + 1));
+            note(
+                &bar,
+                format!(
+                    "[{:>5.0} s] run {}/{total}: {row}, seed {seed}",
+                    t.elapsed().as_secs_f64(),
+                    index + 1
+                ),
+            );
+        }
+        AblateEvent::Train(Event::Start(done, total)) => {
+            bar.set_length(total);
+            bar.set_position(done);
+        }
+        AblateEvent::Train(Event::Step(r)) => {
+            bar.set_position(r.step);
+            if bar.is_hidden() && r.step % 100 == 0 {
+                eprintln!("  step {}/{}", r.step, r.total);
+            }
+        }
+        AblateEvent::Train(_) => {}
+        AblateEvent::Done(r) => note(
+            &bar,
+            format!(
+                "  {} seed {}: mAP@0.25 {:.4}, mAP@0.5 {:.4}, {:.2} s/step",
+                r.row, r.seed, r.map[0], r.map[1], r.seconds_per_step
+            ),
+        ),
+    })?;
+    bar.finish_and_clear();
+    print!(
+        "{}",
+        std::fs::read_to_string(opts.out.join("table.md")).unwrap_or_default()
+    );
+    println!("wrote {}", opts.out.join("table.md").display());
     Ok(())
 }
 
@@ -721,6 +822,25 @@ fn run(cli: Cli) -> Result<()> {
                 s.report.display()
             );
         }
+        Cmd::Ablate {
+            out,
+            rows,
+            seeds,
+            steps,
+            scenes,
+            views,
+            base,
+            data_seed,
+        } => cmd_ablate(go_n3rdet::ablate::AblateOptions {
+            out,
+            rows: rows.split(',').map(|r| r.trim().to_string()).collect(),
+            seeds,
+            steps,
+            scenes,
+            views,
+            base,
+            data_seed,
+        })?,
         Cmd::ShowScene {
             data: root,
             scene,

@@ -177,14 +177,15 @@ fn density_mixture_normalises_each_ray() {
 fn oom_with_one_view_and_with_two_views_by_hand() {
     // voxel 0: one view; voxel 1: two views at distances 1 and 3; voxel 2: none
     let a = Tensor::<f64>::from_f64s(&[0.7, 0.2, 0.6], &[3, 1]);
-    let (weighted, loss) = oom_combine(&a, &[0, 1, 1], &[2.0, 1.0, 3.0], 3);
+    let d = Tensor::<f64>::from_f64s(&[2.0, 1.0, 3.0], &[3, 1]);
+    let (weighted, loss) = oom_combine(&a, &[0, 1, 1], &d, 3);
     assert!((weighted.at(&[0, 0]) - 0.7).abs() < 1e-15);
     let (w1, w2) = (1.0 / (1.0 + 1e-5), 1.0 / (3.0 + 1e-5));
     assert!((weighted.at(&[1, 0]) - (w1 * 0.2 + w2 * 0.6) / (w1 + w2)).abs() < 1e-15);
     assert_eq!(weighted.at(&[2, 0]), 0.0);
     // Eq. 19: voxel 0 contributes 0, voxel 1 (0.2−0.4)² + (0.6−0.4)², averaged over the 2 voxels with views
     assert!((loss.item() - 0.08 / 2.0).abs() < 1e-15);
-    let (_, single) = oom_combine(&a.narrow(0, 0, 1), &[0], &[2.0], 1);
+    let (_, single) = oom_combine(&a.narrow(0, 0, 1), &[0], &d.narrow(0, 0, 1), 1);
     assert_eq!(single.item(), 0.0);
 }
 
@@ -290,18 +291,27 @@ fn the_tiny_detector_has_every_nerf_loss_and_oom_with_one_view_is_consistent() {
 
 #[test]
 fn whole_tiny_loss_with_the_nerf_branch_matches_finite_differences() {
-    use go_n3rdet::autograd::gradcheck::{GradcheckOpts, gradcheck};
     // uniform samples: DIS's sample depths are a stop-gradient function of the parameters (as in the reference),
     // so the loss is only piecewise smooth in them; the DIS render is checked with its depths fixed below. PEOM's
     // view selection, the validity masks and the ReLU density make the loss piecewise smooth: elements within
-    // eps of a kink or jump (where steps eps and eps/2 disagree) are skipped, at most 4 of the 42
+    // eps of a kink or jump (where steps eps and eps/2 disagree, or only a step of eps/10 agrees) are skipped.
+    // Four initialisations, at most 12 of each one's 42 elements: how many lie that close to a kink varies a lot
+    // with the weights (2 to 12 here). With OOM on, this check found that the inverse-distance weights used
+    // to ignore the distances' dependence on the PEOM offsets.
+    for seed in 0..4 {
+        whole_tiny_nerf_gradcheck(seed);
+    }
+}
+
+fn whole_tiny_nerf_gradcheck(seed: u64) {
+    use go_n3rdet::autograd::gradcheck::{GradcheckOpts, gradcheck};
     let (cfg, _d, batch) = tiny_nerf(|c| {
         c.data.n_images = 3;
         c.nerf.as_mut().unwrap().sampler = go_n3rdet::config::Sampler::Uniform;
         c.nerf.as_mut().unwrap().n_rays = 12;
         c.nerf.as_mut().unwrap().n_uniform = 8;
     });
-    let (det, mut store) = Detector::new::<f64>(&cfg, 0);
+    let (det, mut store) = Detector::new::<f64>(&cfg, seed);
     let w2 = Tensor::<f64>::randn(
         &[2, cfg.volume.offset_hidden],
         0.0,
@@ -340,12 +350,12 @@ fn whole_tiny_loss_with_the_nerf_branch_matches_finite_differences() {
         rtol: 1e-4,
         seed: 1,
         max_elems: 3,
-        max_discontinuities: 4,
+        max_discontinuities: 12,
     };
     match gradcheck(f, &inputs, opts) {
-        Err(e) => panic!("{} ({}): {e}", names[e.input], e.input),
+        Err(e) => panic!("seed {seed}: {} ({}): {e}", names[e.input], e.input),
         Ok(skipped) => eprintln!(
-            "skipped {skipped} of {} elements at discontinuities",
+            "seed {seed}: skipped {skipped} of {} elements at discontinuities",
             3 * names.len()
         ),
     }
@@ -416,4 +426,112 @@ fn dis_render_with_fixed_depths_matches_finite_differences() {
         max_discontinuities: 0,
     };
     gradcheck(f, &inputs, opts).unwrap();
+}
+
+/// The sample depths of one sampler setting for fixed rays, voxels and rng seed.
+fn depths_with(edit: impl Fn(&mut go_n3rdet::config::NerfConfig)) -> (Vec<f64>, usize) {
+    let (cfg, _d, batch) = tiny_nerf(|c| edit(c.nerf.as_mut().unwrap()));
+    let (det, store) = Detector::new::<f64>(&cfg, 0);
+    let nb = det.nerf.as_ref().unwrap();
+    let ctx = Ctx::new(&store, true);
+    let p2 = det.features(&ctx, &batch).detach();
+    let maps = nb.source_maps(&ctx, &p2, &batch);
+    let tr = &batch.targets[0];
+    let rays: Vec<([f64; 3], [f64; 3])> = (0..tr.depth.len())
+        .filter(|&i| tr.depth[i] > 0.0)
+        .step_by(5)
+        .take(8)
+        .map(|i| (tr.origin.map(|x| x as f64), tr.dirs[i].map(|x| x as f64)))
+        .collect();
+    let voxels: Vec<[f64; 3]> = (0..60)
+        .map(|i| [0.1 * i as f64 - 3.0, 0.05 * i as f64 - 1.0, 1.0])
+        .collect();
+    let z = nb.sample_depths(
+        &ctx,
+        &maps,
+        &batch,
+        &voxels,
+        &rays,
+        &mut SeededRng::new(9),
+        true,
+    );
+    (z, rays.len())
+}
+
+#[test]
+fn dis_importance_renders_exactly_the_importance_half_of_the_union() {
+    use go_n3rdet::config::{RenderFrom, Sampler};
+    // the paper presets' "DIS 128" renders the DIS samples alone
+    let paper = Config::load("go-n3rdet-r50").unwrap();
+    assert_eq!(paper.nerf.unwrap().render_from, RenderFrom::Importance);
+    let (uniform, r) = depths_with(|n| n.sampler = Sampler::Uniform);
+    let (importance, _) = depths_with(|n| n.render_from = RenderFrom::Importance);
+    let (union, _) = depths_with(|n| n.render_from = RenderFrom::Union);
+    let (nu, ni) = (16, 16); // tiny's counts
+    assert_eq!(uniform.len(), r * nu);
+    assert_eq!(
+        importance.len(),
+        r * ni,
+        "importance-only renders n_importance per ray"
+    );
+    let tiny = Config::load("tiny").unwrap().nerf.unwrap();
+    for ray in 0..r {
+        let zi = &importance[ray * ni..(ray + 1) * ni];
+        assert!(zi.windows(2).all(|w| w[0] <= w[1]), "sorted");
+        assert!(zi.iter().all(|&z| z >= tiny.near && z <= tiny.far));
+        // the same stream draws the same uniform and importance depths in both modes: the union is their merge
+        let mut merged: Vec<f64> = uniform[ray * nu..(ray + 1) * nu]
+            .iter()
+            .chain(zi)
+            .copied()
+            .collect();
+        merged.sort_by(f64::total_cmp);
+        assert_eq!(merged, union[ray * (nu + ni)..(ray + 1) * (nu + ni)]);
+    }
+    // DIS moves samples: the importance depths are not the uniform ones
+    assert!(importance.iter().zip(&uniform).any(|(a, b)| a != b));
+    // and the whole training step renders from them with finite, positive losses
+    let (cfg, _d, batch) =
+        tiny_nerf(|c| c.nerf.as_mut().unwrap().render_from = RenderFrom::Importance);
+    let (det, store) = Detector::new::<f64>(&cfg, 0);
+    let out = det.forward(&Ctx::new(&store, true), &batch);
+    let nvs = out.loss("nvs_loss").unwrap().item();
+    assert!(nvs.is_finite() && nvs > 0.0);
+    let rays = out
+        .intermediates
+        .iter()
+        .find(|x| x.0 == "nerf.ray_rgb")
+        .unwrap();
+    assert_eq!(rays.1.dim(0), cfg.nerf.as_ref().unwrap().n_rays);
+}
+
+#[test]
+fn without_opacity_scaling_detection_sees_exactly_the_volume_without_the_nerf_branch() {
+    // the NeRF branch is registered last and PEOM draws from its own stream, so both models share every
+    // detection parameter; without opacity scaling the detection losses must then be bit-identical, and
+    // with it they must differ (the opacity reaches the neck)
+    let (plain_cfg, _d0, batch) = tiny_nerf(|c| c.nerf = None);
+    let (det0, store0) = Detector::new::<f64>(&plain_cfg, 3);
+    let o0 = det0.forward(&Ctx::new(&store0, true), &batch);
+    for scaling in [false, true] {
+        let (cfg, _d, b) = tiny_nerf(|c| c.nerf.as_mut().unwrap().opacity_scaling = scaling);
+        let (det, store) = Detector::new::<f64>(&cfg, 3);
+        for e in store0.entries() {
+            assert_eq!(store.get(&e.name).to_vec(), e.value.to_vec(), "{}", e.name);
+        }
+        let o = det.forward(&Ctx::new(&store, true), &b);
+        for name in ["cls_loss", "bbox_loss"] {
+            let (a, c) = (o.loss(name).unwrap().item(), o0.loss(name).unwrap().item());
+            if scaling {
+                assert_ne!(
+                    a, c,
+                    "{name}: opacity scaling must change the detection loss"
+                );
+            } else {
+                assert_eq!(a, c, "{name}");
+            }
+        }
+        // the NeRF losses are there either way
+        assert!(o.loss("nvs_loss").unwrap().item() > 0.0);
+    }
 }

@@ -28,6 +28,9 @@ fn setup(
         fusion: Fusion::Peom,
         max_offset: 5.0,
         offset_hidden: 8,
+        peom_pool: Default::default(),
+        peom_encoding: Default::default(),
+        peom_offsets: true,
     };
     let (c, h, w) = (4, 6, 8);
     let mut store = ParamStore::new();

@@ -18,7 +18,9 @@ pub struct GradcheckOpts {
     pub max_elems: usize,
     /// For piecewise-smooth functions (discrete view selection, validity masks): each element is also
     /// differenced with step eps/2, and where the two estimates disagree the function has a jump or kink within
-    /// eps of the point, so the element is skipped; at most this many may be skipped in total (0: plain check).
+    /// eps of the point, so the element is skipped; so is an element whose estimate with step eps/10 agrees with
+    /// the analytic value (a kink within eps/2 spoils the eps and eps/2 estimates alike); at most this many may
+    /// be skipped in total (0: plain check).
     pub max_discontinuities: usize,
 }
 
@@ -107,6 +109,15 @@ pub fn gradcheck(
             if opts.max_discontinuities > 0 && (a - numeric).abs() > tol {
                 let half = central(ii, e, opts.eps / 2.0);
                 if (half - numeric).abs() > tol && skipped < opts.max_discontinuities {
+                    skipped += 1;
+                    continue;
+                }
+                // a kink closer than eps/2 spoils both steps alike; a step of eps/10 that steps past it no
+                // longer does: if that estimate agrees, the mismatch came from the kink (a smooth function with
+                // a wrong gradient disagrees at every step)
+                let fine = central(ii, e, opts.eps / 10.0);
+                let fine_tol = opts.atol + opts.rtol * a.abs().max(fine.abs());
+                if (a - fine).abs() <= fine_tol && skipped < opts.max_discontinuities {
                     skipped += 1;
                     continue;
                 }

@@ -82,9 +82,11 @@ impl Detector {
             backbone.out_channels,
             cfg.fpn.out_channels,
         );
+        // PEOM draws from a stream of its own, so that rows with and without it (`go-n3rdet ablate`) start
+        // with the same backbone, FPN, neck and head
         let volume = Volume::new(
             &mut store,
-            &mut rng,
+            &mut SeededRng::new(seed ^ 0x5045_4f4d),
             "volume",
             cfg.fpn.out_channels,
             &cfg.volume,
@@ -242,7 +244,13 @@ impl Detector {
         let features = match &self.nerf {
             None => vol.features.clone(),
             Some(nb) => {
-                let maps = nb.source_maps(ctx, &feat, batch);
+                // `detach_features`: the branch's losses do not reach the backbone and FPN
+                let nerf_feat = if nb.cfg.detach_features {
+                    feat.detach()
+                } else {
+                    feat.clone()
+                };
+                let maps = nb.source_maps(ctx, &nerf_feat, batch);
                 let op = nb.voxel_opacity(ctx, &maps, &vol, batch);
                 let [nx, ny, nz] = self.cfg.volume.n_voxels;
                 nerf_acts.push(("nerf.voxel_opacity".into(), op.opacity.clone()));

@@ -4,9 +4,9 @@
 
 use nalgebra::{Matrix4, Vector4};
 
-use crate::config::{Fusion, VolumeConfig};
+use crate::config::{Fusion, PeomEncoding, PeomPool, VolumeConfig};
 use crate::geometry::Camera;
-use crate::kernels::fusion::{bilinear_max, gather_mean};
+use crate::kernels::fusion::{bilinear_max, bilinear_mean_var, gather_mean};
 use crate::nn::layers::{Init, Linear};
 use crate::nn::{Ctx, ParamStore};
 use crate::tensor::{Float, SeededRng, Tensor};
@@ -88,6 +88,9 @@ pub struct VolumeOut<T: Float> {
     pub offsets: Option<Tensor<T>>,
     /// Per view and voxel, the feature pixel the view contributes from (PEOM-adjusted or projected), (V, N, 2).
     pub pixels: Tensor<T>,
+    /// Per view and voxel, the image pixel its colour is sampled at (V, N, 2): the nearest image pixel of the
+    /// projection for `mean` fusion (NeRF-Det), 4 × the adjusted feature pixel for PEOM.
+    pub color_pixels: Tensor<T>,
     /// Whether view v contributes to voxel n, `valid[v * N + n]`.
     pub valid: Vec<bool>,
 }
@@ -286,18 +289,52 @@ impl Volume {
                     .map(|j| (0..v).filter(|&i| pix[i * n + j].is_some()).count() as u32)
                     .collect();
                 let vol = gather_mean(&hwc, &pix, n); // (N, C)
+                // the NeRF branch samples its features at the same nearest pixel (NeRF-Det does)
+                let rounded = |scale: f64| {
+                    Tensor::<T>::from_f64s(
+                        &proj
+                            .uv
+                            .iter()
+                            .flat_map(|p| {
+                                [0, 1].map(|a| (p[a] * scale).clamp(-1e6, 1e6).round_ties_even())
+                            })
+                            .collect::<Vec<_>>(),
+                        &[v, n, 2],
+                    )
+                };
                 VolumeOut {
                     features: vol.transpose(0, 1).reshape(&[c, nx, ny, nz]),
                     count,
                     positions: grid,
                     offsets: None,
-                    pixels: uv,
+                    pixels: rounded(1.0),
+                    color_pixels: rounded(FEATURE_STRIDE),
                     valid: pix.iter().map(Option::is_some).collect(),
                 }
             }
             Some(peom) => {
-                let peom_pe = positional_encoding(&grid, PEOM_PE_FREQS);
-                let off = peom.offsets(ctx, feat, &uv, &peom_pe); // (V, N, 2)
+                let vs = self.cfg.voxel_size;
+                // Eq. 4's position input: absolute metres (`world`), or the position in the grid's own frame,
+                // scaled to [-1, 1] (`relative`, `off`), which the random origin shift leaves unchanged
+                let offset_pos = match self.cfg.peom_encoding {
+                    PeomEncoding::World => grid.clone(),
+                    PeomEncoding::Relative | PeomEncoding::Off => {
+                        let half: Vec<f64> = (0..3)
+                            .map(|a| self.cfg.n_voxels[a] as f64 * vs[a] / 2.0)
+                            .collect();
+                        let rel: Vec<f64> = pts
+                            .iter()
+                            .flat_map(|p| [0, 1, 2].map(|a| (p[a] - origin[a]) / half[a]))
+                            .collect();
+                        Tensor::<T>::from_f64s(&rel, &[n, 3])
+                    }
+                };
+                let off = if self.cfg.peom_offsets {
+                    let pe = positional_encoding(&offset_pos, PEOM_PE_FREQS);
+                    peom.offsets(ctx, feat, &uv, &pe) // (V, N, 2)
+                } else {
+                    Tensor::<T>::zeros(&[v, n, 2])
+                };
                 let adj = uv.add(&off);
                 let ad = adj.data();
                 let valid: Vec<bool> = (0..v * n)
@@ -310,9 +347,29 @@ impl Volume {
                             && y <= (hf - 1) as f64
                     })
                     .collect();
-                let (pooled, info) = bilinear_max(&hwc, &adj, &valid); // (N, C), Eqs. 5-7
+                let (pooled, info) = match self.cfg.peom_pool {
+                    PeomPool::Max => bilinear_max(&hwc, &adj, &valid), // (N, C), Eqs. 5-7
+                    PeomPool::Mean => {
+                        // the selection (Eq. 8) still takes the view with the largest feature norm
+                        let (_, info) =
+                            crate::autograd::no_grad(|| bilinear_max(&hwc, &adj, &valid));
+                        let (mv, _) = bilinear_mean_var(&hwc, &adj, &valid);
+                        (mv.narrow(1, 0, c), info)
+                    }
+                };
                 let ps = self.selected_positions(&adj, &info.best_view, &proj, cams, &pts);
-                let enc = peom.encode(ctx, &positional_encoding(&ps, PEOM_PE_FREQS)); // (N, C), Eq. 9
+                // Eq. 9: Enc(PE(p_s)) in the configured frame
+                let enc = match self.cfg.peom_encoding {
+                    PeomEncoding::World => Some(positional_encoding(&ps, PEOM_PE_FREQS)),
+                    PeomEncoding::Relative => {
+                        let inv: Vec<f64> = vs.iter().map(|s| 1.0 / s).collect();
+                        let inv = Tensor::<T>::from_f64s(&inv, &[1, 3]);
+                        let disp = ps.sub(&grid).mul(&inv);
+                        Some(positional_encoding(&disp, PEOM_PE_FREQS))
+                    }
+                    PeomEncoding::Off => None,
+                }
+                .map(|pe| peom.encode(ctx, &pe)); // (N, C)
                 let mask = Tensor::<T>::from_vec(
                     info.count
                         .iter()
@@ -320,12 +377,16 @@ impl Volume {
                         .collect(),
                     &[n, 1],
                 );
-                let vol = pooled.add(&enc).mul(&mask);
+                let vol = match enc {
+                    Some(e) => pooled.add(&e).mul(&mask),
+                    None => pooled.mul(&mask),
+                };
                 VolumeOut {
                     features: vol.transpose(0, 1).reshape(&[c, nx, ny, nz]),
                     count: info.count,
                     positions: ps,
                     offsets: Some(off),
+                    color_pixels: adj.mul_scalar(FEATURE_STRIDE),
                     pixels: adj,
                     valid,
                 }

@@ -18,7 +18,7 @@ use nalgebra::Vector4;
 use crate::config::{NerfConfig, RenderFrom, Sampler};
 use crate::data::pipeline::ViewBatch;
 use crate::kernels::fusion::bilinear_mean_var;
-use crate::model::volume::{FEATURE_STRIDE, VolumeOut};
+use crate::model::volume::VolumeOut;
 use crate::nn::layers::{Init, Linear};
 use crate::nn::{Ctx, ParamStore};
 use crate::tensor::{Float, SeededRng, Tensor};
@@ -95,21 +95,19 @@ fn mean_and_expvar<T: Float>(mv: &Tensor<T>, count: &[u32]) -> (Tensor<T>, Tenso
 }
 
 /// OOM's per-voxel combination of per-view opacities `alpha` (P, 1) of pairs (view, `voxel[p]`) at camera
-/// distances `dist[p]`: the distance-weighted opacity ᾱ^w_j = Σ_i w_ij α_ij / Σ_i w_ij with w_ij = 1/(d_ij + 1e−5)
-/// (Eqs. 20-21), (N, 1), 0 for voxels without pairs; and the consistency loss (Eq. 19)
-/// (1/M) Σ_j Σ_i (α_ij − ᾱ_j)², ᾱ_j the plain mean, M the voxels with pairs.
+/// distances `dist` (P, 1): the distance-weighted opacity ᾱ^w_j = Σ_i w_ij α_ij / Σ_i w_ij with
+/// w_ij = 1/(d_ij + 1e−5) (Eqs. 20-21), (N, 1), 0 for voxels without pairs; and the consistency loss (Eq. 19)
+/// (1/M) Σ_j Σ_i (α_ij − ᾱ_j)², ᾱ_j the plain mean, M the voxels with pairs. Differentiable in both the
+/// opacities and the distances (the distances follow the PEOM positions p_s).
 pub fn oom_combine<T: Float>(
     alpha: &Tensor<T>,
     voxel: &[usize],
-    dist: &[f64],
+    dist: &Tensor<T>,
     n: usize,
 ) -> (Tensor<T>, Tensor<T>) {
-    let np = voxel.len();
-    let w: Vec<f64> = dist.iter().map(|d| 1.0 / (d + 1e-5)).collect();
-    let (mut k, mut wsum) = (vec![0.0; n], vec![0.0; n]);
-    for (p, &j) in voxel.iter().enumerate() {
+    let mut k = vec![0.0; n];
+    for &j in voxel {
         k[j] += 1.0;
-        wsum[j] += w[p];
     }
     let zeros = Tensor::<T>::zeros(&[n, 1]);
     let inv_k: Vec<f64> = k
@@ -122,8 +120,16 @@ pub fn oom_combine<T: Float>(
     let dev = alpha.sub(&mean.index_select(0, voxel));
     let m = k.iter().filter(|&&c| c > 0.0).count().max(1) as f64;
     let consistency = dev.mul(&dev).sum_all().mul_scalar(1.0 / m);
-    let wn: Vec<f64> = (0..np).map(|p| w[p] / wsum[voxel[p]]).collect();
-    let weighted = zeros.scatter_add(0, voxel, &alpha.mul(&Tensor::from_f64s(&wn, &[np, 1])));
+    let w = dist.add_scalar(1e-5).powf(-1.0);
+    let wsum = zeros.scatter_add(0, voxel, &w);
+    let weighted = zeros.scatter_add(0, voxel, &alpha.mul(&w)).div(
+        &wsum.add(&Tensor::from_f64s(
+            &k.iter()
+                .map(|&c| (c == 0.0) as u8 as f64)
+                .collect::<Vec<_>>(),
+            &[n, 1],
+        )),
+    );
     (weighted, consistency)
 }
 
@@ -202,8 +208,8 @@ impl NerfBranch {
         vol: &VolumeOut<T>,
         batch: &ViewBatch,
     ) -> VoxelOpacity<T> {
-        let rgb_px = vol.pixels.mul_scalar(FEATURE_STRIDE);
-        let (g, count) = self.aggregate(maps, &rgb_px, &vol.pixels, &vol.valid);
+        let rgb_px = &vol.color_pixels;
+        let (g, count) = self.aggregate(maps, rgb_px, &vol.pixels, &vol.valid);
         let n = count.len();
         let has: Vec<f64> = count.iter().map(|&k| (k > 0) as u8 as f64).collect();
         let has_t = Tensor::<T>::from_f64s(&has, &[n, 1]);
@@ -227,7 +233,7 @@ impl NerfBranch {
                 [o.x, o.y, o.z]
             })
             .collect();
-        let (mut pair_view, mut pair_voxel, mut pair_dist) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut pair_view, mut pair_voxel) = (Vec::new(), Vec::new());
         for j in 0..n {
             let p = [
                 pos[3 * j].as_f64(),
@@ -242,10 +248,9 @@ impl NerfBranch {
                 })
                 .collect();
             views.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
-            for &(d, i) in views.iter().take(self.cfg.oom_views) {
+            for &(_, i) in views.iter().take(self.cfg.oom_views) {
                 pair_view.push(i);
                 pair_voxel.push(j);
-                pair_dist.push(d);
             }
         }
         let rows: Vec<usize> = pair_view
@@ -255,7 +260,7 @@ impl NerfBranch {
             .collect();
         // per-view samples of colours and mapped features, (V·N, 3 + M) then the chosen pairs
         let chw = |t: &Tensor<T>| t.permute(&[0, 3, 1, 2]);
-        let s_rgb = chw(&maps.rgb).bilinear_sample(&rgb_px); // (V, 3, N)
+        let s_rgb = chw(&maps.rgb).bilinear_sample(rgb_px); // (V, 3, N)
         let s_feat = chw(&maps.feat).bilinear_sample(&vol.pixels); // (V, M, N)
         let x = Tensor::concat(&[s_rgb, s_feat], 1).permute(&[0, 2, 1]);
         let xw = x.dim(2);
@@ -265,7 +270,12 @@ impl NerfBranch {
         let pij = vol.positions.index_select(0, &pair_voxel);
         let sigma = self.mlp.query_density(ctx, &pij, &gij); // (P, 1)
         let a = sigma.neg().exp().neg().add_scalar(1.0); // α_ij
-        let (weighted, consistency) = oom_combine(&a, &pair_voxel, &pair_dist, n);
+        // d_ij = |c_i − p_s,j| as a function of the positions, so the weights pass gradients to the offsets
+        let cij: Vec<f64> = pair_view.iter().flat_map(|&i| centers[i]).collect();
+        let cij = Tensor::<T>::from_f64s(&cij, &[pair_view.len(), 3]);
+        let diff = pij.sub(&cij);
+        let dist = diff.mul(&diff).sum_axis(1, true).sqrt();
+        let (weighted, consistency) = oom_combine(&a, &pair_voxel, &dist, n);
         VoxelOpacity {
             opacity: weighted.mul(&has_t),
             consistency: Some(consistency),
