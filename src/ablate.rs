@@ -369,6 +369,10 @@ pub struct RunResult {
     /// PEOM offsets after training on the first held-out room: mean |Δ| and its 50th / 95th percentiles in
     /// feature pixels, over the voxels' valid views.
     pub offsets: Option<[f64; 3]>,
+    /// NeRF voxel opacity after training on the first held-out room: mean α and the share of α < 0.05 over
+    /// the voxels some view sees.
+    #[serde(default)]
+    pub opacity: Option<[f64; 2]>,
 }
 
 /// Aggregated row of the table.
@@ -394,6 +398,8 @@ pub struct RowSummary {
     pub delta: [f64; 2],
     /// Mean PEOM offset statistics over seeds (mean |Δ|, median, 95th percentile), feature pixels.
     pub offsets: Option<[f64; 3]>,
+    /// Mean voxel-opacity statistics over seeds (mean α, share below 0.05).
+    pub opacity: Option<[f64; 2]>,
 }
 
 /// Progress reported to the caller.
@@ -469,16 +475,16 @@ fn median_step_seconds(run: &Path) -> Result<f64> {
     Ok(s[s.len() / 2])
 }
 
-/// Statistics of the PEOM offsets of a trained model on one scene: mean |Δ|, median and 95th percentile, over
-/// the (view, voxel) pairs whose projection is in front of the camera and inside the feature map.
-fn offset_stats(
+/// What a trained model's volume looks like on one scene: the PEOM offsets (mean |Δ|, median and 95th
+/// percentile in feature pixels over the (view, voxel) pairs that contribute) and the NeRF voxel opacity
+/// (mean α and the share of α below 0.05 over the voxels some view sees).
+type VolumeStats = (Option<[f64; 3]>, Option<[f64; 2]>);
+
+fn volume_stats(
     det: &Detector,
     store: &crate::nn::ParamStore<f32>,
     scene: &Arc<Scene>,
-) -> Result<Option<[f64; 3]>> {
-    if det.cfg.volume.fusion != Fusion::Peom || !det.cfg.volume.peom_offsets {
-        return Ok(None);
-    }
+) -> Result<VolumeStats> {
     let batch = crate::data::pipeline::prepare(
         scene,
         &crate::eval::detect::test_pipeline(&det.cfg),
@@ -486,28 +492,44 @@ fn offset_stats(
         false,
     )?;
     let ctx = crate::nn::Ctx::new(store, false);
-    let vol = crate::autograd::no_grad(|| {
+    crate::autograd::no_grad(|| {
         let feat = det.features(&ctx, &batch);
-        det.volume(&ctx, &feat, &batch)
-    });
-    let Some(off) = vol.offsets else {
-        return Ok(None);
-    };
-    let d = off.to_f64_vec();
-    let mut mags: Vec<f64> = (0..vol.valid.len())
-        .filter(|&i| vol.valid[i])
-        .map(|i| d[2 * i].hypot(d[2 * i + 1]))
-        .collect();
-    if mags.is_empty() {
-        return Ok(Some([0.0; 3]));
-    }
-    mags.sort_by(f64::total_cmp);
-    let q = |p: f64| mags[((mags.len() - 1) as f64 * p).round() as usize];
-    Ok(Some([
-        mags.iter().sum::<f64>() / mags.len() as f64,
-        q(0.5),
-        q(0.95),
-    ]))
+        let vol = det.volume(&ctx, &feat, &batch);
+        let offsets = vol.offsets.as_ref().map(|off| {
+            let d = off.to_f64_vec();
+            let mut mags: Vec<f64> = (0..vol.valid.len())
+                .filter(|&i| vol.valid[i])
+                .map(|i| d[2 * i].hypot(d[2 * i + 1]))
+                .collect();
+            if mags.is_empty() {
+                return [0.0; 3];
+            }
+            mags.sort_by(f64::total_cmp);
+            let q = |p: f64| mags[((mags.len() - 1) as f64 * p).round() as usize];
+            [
+                mags.iter().sum::<f64>() / mags.len() as f64,
+                q(0.5),
+                q(0.95),
+            ]
+        });
+        let opacity = det.nerf.as_ref().map(|nb| {
+            let maps = nb.source_maps(&ctx, &feat, &batch);
+            let a = nb
+                .voxel_opacity(&ctx, &maps, &vol, &batch)
+                .opacity
+                .to_f64_vec();
+            let seen: Vec<f64> = (0..a.len())
+                .filter(|&j| vol.count[j] > 0)
+                .map(|j| a[j])
+                .collect();
+            let n = seen.len().max(1) as f64;
+            [
+                seen.iter().sum::<f64>() / n,
+                seen.iter().filter(|&&x| x < 0.05).count() as f64 / n,
+            ]
+        });
+        Ok((offsets, opacity))
+    })
 }
 
 /// Evaluates a trained run on the held-out rooms.
@@ -521,6 +543,7 @@ fn evaluate_run(
 ) -> Result<RunResult> {
     let ck = crate::train::checkpoint::load::<f32>(ckpt)?;
     let (det, _) = Detector::new::<f32>(&ck.config, 0);
+    let (offsets, opacity) = volume_stats(&det, &ck.store, &val[0])?;
     let preds = predict_scenes(&det, &ck.store, val, &mut |_, _| {})?;
     let r = score(&preds, val);
     let psnr = if det.nerf.is_some() {
@@ -537,7 +560,8 @@ fn evaluate_run(
         mar: [r.mar[0], r.mar[1]],
         psnr,
         seconds_per_step: median_step_seconds(run)?,
-        offsets: offset_stats(&det, &ck.store, &val[0])?,
+        offsets,
+        opacity,
     })
 }
 
@@ -710,6 +734,12 @@ pub fn run(opts: &AblateOptions, on_event: &mut dyn FnMut(AblateEvent)) -> Resul
     Ok(summaries)
 }
 
+/// The element-wise mean of fixed-size statistics, `None` for none.
+fn mean_of<const K: usize>(v: &[[f64; K]]) -> Option<[f64; K]> {
+    (!v.is_empty())
+        .then(|| std::array::from_fn(|k| v.iter().map(|o| o[k]).sum::<f64>() / v.len() as f64))
+}
+
 /// Aggregates the runs per row (in the rows' order).
 pub fn summarise(rows: &[String], results: &[RunResult]) -> Vec<RowSummary> {
     let mut out: Vec<RowSummary> = Vec::new();
@@ -719,6 +749,7 @@ pub fn summarise(rows: &[String], results: &[RunResult]) -> Vec<RowSummary> {
         let m50: Vec<f64> = rs.iter().map(|r| r.map[1]).collect();
         let psnrs: Vec<f64> = rs.iter().filter_map(|r| r.psnr).collect();
         let offs: Vec<[f64; 3]> = rs.iter().filter_map(|r| r.offsets).collect();
+        let ops: Vec<[f64; 2]> = rs.iter().filter_map(|r| r.opacity).collect();
         let about = ROWS.iter().find(|r| r.name == name).map_or("", |r| r.about);
         let map25 = mean_std(&m25);
         let map50 = mean_std(&m50);
@@ -736,9 +767,8 @@ pub fn summarise(rows: &[String], results: &[RunResult]) -> Vec<RowSummary> {
             seconds_per_step: mean_std(&rs.iter().map(|r| r.seconds_per_step).collect::<Vec<_>>())
                 [0],
             delta,
-            offsets: (!offs.is_empty()).then(|| {
-                [0, 1, 2].map(|k| offs.iter().map(|o| o[k]).sum::<f64>() / offs.len() as f64)
-            }),
+            offsets: mean_of(&offs),
+            opacity: mean_of(&ops),
         });
     }
     out
@@ -749,8 +779,8 @@ fn table_markdown(opts: &AblateOptions, rows: &[RowSummary], n_val: usize, gt: u
         "# Ablation on held-out synthetic rooms\n\nBase `{}`, {} steps per run, seeds 0..{}, {} rooms ({} views each, \
          data seed {}), {} held out with {} GT boxes. Deltas are to the first row's means.\n\n\
          Command: `go-n3rdet ablate --out {} --rows {} --seeds {} --steps {} --scenes {} --views {} --base {} --data-seed {}`\n\n\
-         | row | mAP@0.25 | mAP@0.5 | Δ@0.25 | Δ@0.5 | per-seed @0.25 | per-seed @0.5 | PSNR | s/step | PEOM |Δ| mean / p50 / p95 (px) |\n\
-         |---|---|---|---|---|---|---|---|---|---|\n",
+         | row | mAP@0.25 | mAP@0.5 | Δ@0.25 | Δ@0.5 | per-seed @0.25 | per-seed @0.5 | PSNR | s/step | PEOM |Δ| mean / p50 / p95 (px) | α mean / share < 0.05 |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|\n",
         opts.base,
         opts.steps,
         opts.seeds - 1,
@@ -776,7 +806,7 @@ fn table_markdown(opts: &AblateOptions, rows: &[RowSummary], n_val: usize, gt: u
     };
     for r in rows {
         md.push_str(&format!(
-            "| {} | {:.3} ± {:.3} | {:.3} ± {:.3} | {:+.3} | {:+.3} | {} | {} | {} | {:.2} | {} |\n",
+            "| {} | {:.3} ± {:.3} | {:.3} ± {:.3} | {:+.3} | {:+.3} | {} | {} | {} | {:.2} | {} | {} |\n",
             r.row,
             r.map25[0],
             r.map25[1],
@@ -790,6 +820,8 @@ fn table_markdown(opts: &AblateOptions, rows: &[RowSummary], n_val: usize, gt: u
             r.seconds_per_step,
             r.offsets
                 .map_or("–".into(), |o| format!("{:.2} / {:.2} / {:.2}", o[0], o[1], o[2])),
+            r.opacity
+                .map_or("–".into(), |o| format!("{:.3} / {:.2}", o[0], o[1])),
         ));
     }
     md.push_str("\nRows:\n\n");

@@ -14,8 +14,8 @@ use go_n3rdet::error::{Error, Result};
     about = "GO-N3RDet multi-view indoor 3D object detection, pure Rust on the CPU"
 )]
 struct Cli {
-    /// Worker threads (default: all cores).
-    #[arg(long, global = true)]
+    /// Worker threads, at least 1 (default: all cores).
+    #[arg(long, global = true, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     threads: Option<usize>,
     #[command(subcommand)]
     cmd: Cmd,

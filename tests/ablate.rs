@@ -166,7 +166,11 @@ fn a_test_sized_ablation_writes_its_table_and_resumes_without_retraining() {
     let d = f(&rows[1]["map50"][0]) - f(&rows[0]["map50"][0]);
     assert!((f(&rows[1]["delta"][1]) - d).abs() < 1e-12);
     // PSNR and the offset statistics only where the row has a NeRF branch / PEOM
-    assert!(rows[0]["psnr"].is_null() && rows[0]["offsets"].is_null());
+    assert!(
+        rows[0]["psnr"].is_null() && rows[0]["offsets"].is_null() && rows[0]["opacity"].is_null()
+    );
+    let op = rows[1]["opacity"].as_array().unwrap();
+    assert!(f(&op[0]) > 0.0 && f(&op[0]) < 1.0 && (0.0..=1.0).contains(&f(&op[1])));
     assert!(f(&rows[1]["psnr"]) > 0.0);
     let off = rows[1]["offsets"].as_array().unwrap();
     assert!(f(&off[0]) >= 0.0 && f(&off[1]) <= f(&off[2]) && f(&off[2]) <= 5.0);

@@ -288,3 +288,13 @@ fn the_command_line_from_synth_to_trace() {
         "{e}"
     );
 }
+
+#[test]
+fn zero_threads_is_refused() {
+    let out = bin().args(["--threads", "0", "info"]).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--threads") && err.contains("0"), "{err}");
+    // and 1 works
+    assert!(run_ok(bin().args(["--threads", "1", "info"])).contains("thread"));
+}

@@ -3,7 +3,7 @@
 //! offset pixel lifted back to 3D at the view's depth.
 #![allow(clippy::needless_range_loop)]
 
-use go_n3rdet::config::{Fusion, VolumeConfig};
+use go_n3rdet::config::{Fusion, PeomEncoding, VolumeConfig};
 use go_n3rdet::geometry::Camera;
 use go_n3rdet::geometry::camera::look_at;
 use go_n3rdet::model::volume::{
@@ -22,6 +22,19 @@ fn setup(
     Tensor<f64>,
     VolumeConfig,
 ) {
+    setup_with(views, PeomEncoding::World)
+}
+
+fn setup_with(
+    views: usize,
+    encoding: PeomEncoding,
+) -> (
+    Volume,
+    ParamStore<f64>,
+    Vec<Camera>,
+    Tensor<f64>,
+    VolumeConfig,
+) {
     let cfg = VolumeConfig {
         n_voxels: [4, 4, 4],
         voxel_size: [0.5, 0.5, 0.4],
@@ -29,7 +42,7 @@ fn setup(
         max_offset: 5.0,
         offset_hidden: 8,
         peom_pool: Default::default(),
-        peom_encoding: Default::default(),
+        peom_encoding: encoding,
         peom_offsets: true,
     };
     let (c, h, w) = (4, 6, 8);
@@ -152,4 +165,61 @@ fn a_known_offset_lifts_to_the_expected_point() {
         checked += 1;
     }
     assert!(checked > 5);
+}
+
+#[test]
+fn relative_encoding_is_translation_invariant_and_world_encoding_is_not() {
+    // move the whole scene (cameras and grid origin) by t: with positions encoded relative to the grid and the
+    // voxel, PEOM's volume is the same up to rounding; with world metres it is not
+    let t = Vector3::new(0.37, -0.21, 0.05);
+    for (encoding, invariant) in [
+        (PeomEncoding::Relative, true),
+        (PeomEncoding::Off, true),
+        (PeomEncoding::World, false),
+    ] {
+        let (vol, mut store, cams, feat, cfg) = setup_with(3, encoding);
+        let w2 = Tensor::<f64>::randn(&[2, cfg.offset_hidden], 0.0, 0.3, &mut SeededRng::new(4));
+        store.set("volume.peom.offset_mlp.2.weight", w2).unwrap();
+        let ctx = Ctx::new(&store, true);
+        let origin = [0.0, 0.0, 0.5];
+        let a = vol.forward(&ctx, &feat, &cams, origin);
+        let moved: Vec<Camera> = cams
+            .iter()
+            .map(|c| {
+                let mut m = c.cam_to_world;
+                for k in 0..3 {
+                    m[(k, 3)] += t[k];
+                }
+                Camera {
+                    intrinsic: c.intrinsic,
+                    cam_to_world: m,
+                }
+            })
+            .collect();
+        let b = vol.forward(
+            &ctx,
+            &feat,
+            &moved,
+            [origin[0] + t.x, origin[1] + t.y, origin[2] + t.z],
+        );
+        assert!(a.count.iter().any(|&k| k > 0));
+        let off = a.offsets.as_ref().unwrap().to_vec();
+        assert!(
+            off.iter().any(|v| v.abs() > 1e-3),
+            "the offsets are not zero"
+        );
+        let diff = a
+            .features
+            .to_vec()
+            .iter()
+            .zip(b.features.to_vec())
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f64::max);
+        if invariant {
+            assert_eq!(a.count, b.count, "{encoding:?}");
+            assert!(diff < 1e-9, "{encoding:?}: {diff}");
+        } else {
+            assert!(diff > 1e-3, "{encoding:?}: {diff}");
+        }
+    }
 }

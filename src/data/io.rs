@@ -210,7 +210,8 @@ pub fn encode_npy_f64(shape: &[usize], vals: &[f64]) -> Vec<u8> {
 }
 
 /// Writes a file atomically: to a temporary sibling, then renamed over the target, so a reader never sees a
-/// half-written file.
+/// half-written file. When any step fails (a full disk, a target that cannot be replaced), the temporary file
+/// is removed and the target is left as it was.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir)
@@ -220,14 +221,19 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         "{}.tmp",
         path.extension().and_then(|e| e.to_str()).unwrap_or("")
     ));
-    {
+    let written = (|| {
         let mut f = std::fs::File::create(&tmp)
             .map_err(|e| Error::at(&tmp, format!("cannot create: {e}")))?;
         f.write_all(bytes)
             .map_err(|e| Error::at(&tmp, format!("cannot write: {e}")))?;
         f.sync_all()
             .map_err(|e| Error::at(&tmp, format!("cannot sync: {e}")))?;
+        drop(f);
+        std::fs::rename(&tmp, path)
+            .map_err(|e| Error::at(path, format!("cannot rename into place: {e}")))
+    })();
+    if written.is_err() {
+        let _ = std::fs::remove_file(&tmp);
     }
-    std::fs::rename(&tmp, path)
-        .map_err(|e| Error::at(path, format!("cannot rename into place: {e}")))
+    written
 }

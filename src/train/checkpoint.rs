@@ -234,6 +234,7 @@ pub fn list(dir: &Path) -> Vec<(u64, PathBuf)> {
     };
     let mut v: Vec<(u64, PathBuf)> = rd
         .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_file())
         .filter_map(|p| {
             let n = p.file_name()?.to_str()?;
             let step = n

@@ -241,6 +241,12 @@ pub fn train<T: Float>(
                 "run directory already has checkpoints: pass --resume to continue, or choose a new --out",
             ));
         }
+        None if opts.resume => {
+            return Err(Error::at(
+                &ckpt_dir,
+                "--resume: there is no checkpoint here to continue from (leave out --resume to start a new run)",
+            ));
+        }
         _ => {
             let cfg = opts.config.clone();
             let (_, mut store) = Detector::new::<T>(&cfg, opts.seed);
