@@ -298,6 +298,13 @@ fn parse_size(s: &str) -> Result<(usize, usize)> {
     ))
 }
 
+/// A hidden-when-no-terminal progress bar with `template` (indicatif syntax).
+fn progress_bar(template: &str) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(0);
+    bar.set_style(indicatif::ProgressStyle::with_template(template).expect("template"));
+    bar
+}
+
 /// A line above the progress bar, or on stderr when there is no terminal (the bar is hidden then).
 fn note(bar: &indicatif::ProgressBar, line: String) {
     if bar.is_hidden() {
@@ -327,13 +334,7 @@ fn load_model(
 
 fn run_train<T: go_n3rdet::Float>(opts: &go_n3rdet::train::trainer::TrainOptions) -> Result<()> {
     use go_n3rdet::train::trainer::{Event, train};
-    let bar = indicatif::ProgressBar::new(0);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{bar:30} {pos}/{len} steps  {elapsed} (eta {eta})  {msg}",
-        )
-        .expect("template"),
-    );
+    let bar = progress_bar("{bar:30} {pos}/{len} steps  {elapsed} (eta {eta})  {msg}");
     let mut rate = 0.0f64;
     let summary = train::<T>(opts, &mut |ev| match ev {
         Event::Start(done, total) => {
@@ -404,13 +405,7 @@ fn run_train<T: go_n3rdet::Float>(opts: &go_n3rdet::train::trainer::TrainOptions
 fn cmd_ablate(opts: go_n3rdet::ablate::AblateOptions) -> Result<()> {
     use go_n3rdet::ablate::{AblateEvent, run};
     use go_n3rdet::train::trainer::Event;
-    let bar = indicatif::ProgressBar::new(0);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{prefix} {bar:30} {pos}/{len} steps  {elapsed} (eta {eta})",
-        )
-        .expect("template"),
-    );
+    let bar = progress_bar("{prefix} {bar:30} {pos}/{len} steps  {elapsed} (eta {eta})");
     let t = std::time::Instant::now();
     run(&opts, &mut |e| match e {
         AblateEvent::Phase(p) => note(&bar, format!("[{:>5.0} s] {p}", t.elapsed().as_secs_f64())),
@@ -506,13 +501,8 @@ fn run(cli: Cli) -> Result<()> {
                 layout: layout.into(),
                 splits,
             };
-            let bar = indicatif::ProgressBar::new(scenes as u64);
-            bar.set_style(
-                indicatif::ProgressStyle::with_template(
-                    "synth {bar:30} {pos}/{len} scenes  {elapsed} (eta {eta})",
-                )
-                .expect("template"),
-            );
+            let bar = progress_bar("synth {bar:30} {pos}/{len} scenes  {elapsed} (eta {eta})");
+            bar.set_length(scenes as u64);
             let t = std::time::Instant::now();
             let made =
                 data::synth::generate(&out, &opts, &|done, _| bar.set_position(done as u64))?;
@@ -584,13 +574,8 @@ fn run(cli: Cli) -> Result<()> {
             let layout = layout_of(layout, &root);
             let (ck, det) = load_model(&checkpoint)?;
             let scenes = go_n3rdet::train::trainer::load_split(&root, &split, layout)?;
-            let bar = indicatif::ProgressBar::new(scenes.len() as u64);
-            bar.set_style(
-                indicatif::ProgressStyle::with_template(
-                    "eval {bar:30} {pos}/{len} scenes  {elapsed}",
-                )
-                .expect("template"),
-            );
+            let bar = progress_bar("eval {bar:30} {pos}/{len} scenes  {elapsed}");
+            bar.set_length(scenes.len() as u64);
             let preds = predict_scenes(&det, &ck.store, &scenes, &mut |d, _| {
                 bar.set_position(d as u64)
             })?;
@@ -776,13 +761,8 @@ fn run(cli: Cli) -> Result<()> {
                 seed,
                 steps,
             };
-            let bar = indicatif::ProgressBar::new(0);
-            bar.set_style(
-                indicatif::ProgressStyle::with_template(
-                    "train {bar:30} {pos}/{len} steps  {elapsed} (eta {eta})  {msg}",
-                )
-                .expect("template"),
-            );
+            let bar =
+                progress_bar("train {bar:30} {pos}/{len} steps  {elapsed} (eta {eta})  {msg}");
             let t = std::time::Instant::now();
             let s = run_demo(&opts, &mut |e| match e {
                 DemoEvent::Phase(p) => {

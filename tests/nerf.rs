@@ -385,9 +385,7 @@ fn dis_render_with_fixed_depths_matches_finite_differences() {
         .flat_map(|&i| tr.rgb[i].map(|x| x as f64))
         .collect();
     let gt_d: Vec<f64> = idx.iter().map(|&i| tr.depth[i] as f64).collect();
-    let voxels: Vec<[f64; 3]> = (0..60)
-        .map(|i| [0.1 * i as f64 - 3.0, 0.05 * i as f64 - 1.0, 1.0])
-        .collect();
+    let voxels = line_of_voxels();
     let z = nb.sample_depths(
         &ctx,
         &maps,
@@ -428,6 +426,13 @@ fn dis_render_with_fixed_depths_matches_finite_differences() {
     gradcheck(f, &inputs, opts).unwrap();
 }
 
+/// 60 seen-voxel positions on a line through the tiny scene (DIS's voxel-proximity term).
+fn line_of_voxels() -> Vec<[f64; 3]> {
+    (0..60)
+        .map(|i| [0.1 * i as f64 - 3.0, 0.05 * i as f64 - 1.0, 1.0])
+        .collect()
+}
+
 /// The sample depths of one sampler setting for fixed rays, voxels and rng seed.
 fn depths_with(edit: impl Fn(&mut go_n3rdet::config::NerfConfig)) -> (Vec<f64>, usize) {
     let (cfg, _d, batch) = tiny_nerf(|c| edit(c.nerf.as_mut().unwrap()));
@@ -443,9 +448,7 @@ fn depths_with(edit: impl Fn(&mut go_n3rdet::config::NerfConfig)) -> (Vec<f64>, 
         .take(8)
         .map(|i| (tr.origin.map(|x| x as f64), tr.dirs[i].map(|x| x as f64)))
         .collect();
-    let voxels: Vec<[f64; 3]> = (0..60)
-        .map(|i| [0.1 * i as f64 - 3.0, 0.05 * i as f64 - 1.0, 1.0])
-        .collect();
+    let voxels = line_of_voxels();
     let z = nb.sample_depths(
         &ctx,
         &maps,
