@@ -41,6 +41,21 @@ fn options(data: &Path, out: &Path, cfg: Config, steps: u64) -> TrainOptions {
     }
 }
 
+/// A freshly initialised `tiny` model (seed 1) and its AdamW, for checkpoint writes.
+fn tiny_model_and_optimizer() -> (
+    Config,
+    go_n3rdet::nn::ParamStore<f32>,
+    go_n3rdet::train::optim::AdamW<f32>,
+) {
+    let cfg = Config::load("tiny").unwrap();
+    let (_, store) = go_n3rdet::model::detector::Detector::new::<f32>(&cfg, 1);
+    let opt = go_n3rdet::train::optim::AdamW::new(
+        go_n3rdet::train::optim::AdamWConfig::from_train(&cfg.train),
+        &store,
+    );
+    (cfg, store, opt)
+}
+
 fn log_without_times(run: &Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(run.join("log.jsonl"))
         .unwrap()
@@ -163,12 +178,7 @@ fn checkpoint_writer_child() {
 #[test]
 fn a_checkpoint_write_killed_midway_leaves_the_previous_one_loadable() {
     let dir = tempfile::tempdir().unwrap();
-    let cfg = Config::load("tiny").unwrap();
-    let (_, store) = go_n3rdet::model::detector::Detector::new::<f32>(&cfg, 1);
-    let opt = go_n3rdet::train::optim::AdamW::new(
-        go_n3rdet::train::optim::AdamWConfig::from_train(&cfg.train),
-        &store,
-    );
+    let (cfg, store, opt) = tiny_model_and_optimizer();
     let state = checkpoint::RunState {
         step: 1,
         epoch: 0,
@@ -307,12 +317,7 @@ fn a_non_finite_loss_stops_the_run_and_names_the_last_good_checkpoint() {
 #[test]
 fn a_failed_checkpoint_write_removes_its_temporary_file_and_keeps_the_previous_one() {
     let dir = tempfile::tempdir().unwrap();
-    let cfg = Config::load("tiny").unwrap();
-    let (_, store) = go_n3rdet::model::detector::Detector::new::<f32>(&cfg, 1);
-    let opt = go_n3rdet::train::optim::AdamW::new(
-        go_n3rdet::train::optim::AdamWConfig::from_train(&cfg.train),
-        &store,
-    );
+    let (cfg, store, opt) = tiny_model_and_optimizer();
     let state = |step| checkpoint::RunState {
         step,
         epoch: 0,
