@@ -86,7 +86,8 @@ pub struct VolumeOut<T: Float> {
     pub positions: Tensor<T>,
     /// PEOM offsets in feature pixels (V, N, 2), when PEOM is on.
     pub offsets: Option<Tensor<T>>,
-    /// Per view and voxel, the feature pixel the view contributes from (PEOM-adjusted or projected), (V, N, 2).
+    /// Per view and voxel, the feature pixel the view contributes from (V, N, 2): PEOM-adjusted, or the nearest
+    /// pixel of the projection for `mean` fusion.
     pub pixels: Tensor<T>,
     /// Per view and voxel, the image pixel its colour is sampled at (V, N, 2): the nearest image pixel of the
     /// projection for `mean` fusion (NeRF-Det), 4 × the adjusted feature pixel for PEOM.
