@@ -480,6 +480,7 @@ fn median_step_seconds(run: &Path) -> Result<f64> {
 /// (mean α and the share of α below 0.05 over the voxels some view sees).
 type VolumeStats = (Option<[f64; 3]>, Option<[f64; 2]>);
 
+/// [`VolumeStats`] of a trained model on `scene` (test-time pipeline, no gradient).
 fn volume_stats(
     det: &Detector,
     store: &crate::nn::ParamStore<f32>,
@@ -569,9 +570,7 @@ fn evaluate_run(
 fn prepare_data(opts: &AblateOptions, base: &Config) -> Result<(PathBuf, usize, Vec<Arc<Scene>>)> {
     let data = opts.out.join("data");
     let done = data.join("meta_data").join("scannetv2_val.txt");
-    let n_val = if done.is_file() {
-        load_split(&data, "val", Layout::Scannet)?.len()
-    } else {
+    if !done.is_file() {
         let _ = std::fs::remove_dir_all(&data);
         let [w, h] = base.data.image_size;
         let synth = SynthOptions {
@@ -583,14 +582,10 @@ fn prepare_data(opts: &AblateOptions, base: &Config) -> Result<(PathBuf, usize, 
             layout: Layout::Scannet,
             splits: vec!["train".into(), "val".into()],
         };
-        generate(&data, &synth, &|_, _| {})?
-            .iter()
-            .filter(|s| s.split == "val")
-            .count()
-    };
+        generate(&data, &synth, &|_, _| {})?;
+    }
     let val = load_split(&data, "val", Layout::Scannet)?;
-    debug_assert_eq!(val.len(), n_val);
-    let n_train = opts.scenes - val.len();
+    let n_train = crate::data::split_scene_ids(&data, "train", Layout::Scannet)?.len();
     Ok((data, n_train, val))
 }
 
