@@ -4,7 +4,7 @@
 //! - `forward`: one eval-mode forward of `imvoxelnet-r50` (71 views at 480x360, 40x40x16 grid).
 //! - `train`: one training step of `go-n3rdet-r101` (71 source + 30 target views at 480x360, 2048 rays,
 //!   128 + 128 samples, OOM over 8 views): forward, backward, gradient clipping and AdamW, with the per-view
-//!   backbone recomputation of design §7 (`backbone.recompute = true`).
+//!   backbone recomputation of docs/decisions.md, "Memory and time at paper scale" (`backbone.recompute = true`).
 //!
 //! Run: `cargo bench --bench paper_scale` (both cases), or pass a case and options after `--`:
 //! `cargo bench --bench paper_scale -- train --views 20 --no-recompute` (fewer source views, and the graph keeping

@@ -249,6 +249,35 @@ pub const ROWS: &[Row] = &[
         },
     },
     Row {
+        name: "nerf-det-no-pe",
+        about: "NeRF-Det with the NeRF MLP's position encoding off (pos_freqs = 0: raw position + features)",
+        apply: |c| {
+            mean_fusion(c);
+            nerf_uniform(c)?;
+            nerf(c)?.pos_freqs = 0;
+            Ok(())
+        },
+    },
+    Row {
+        name: "nerf-det-no-opacity",
+        about: "NeRF-Det without opacity scaling of the volume",
+        apply: |c| {
+            mean_fusion(c);
+            nerf_uniform(c)?;
+            nerf(c)?.opacity_scaling = false;
+            Ok(())
+        },
+    },
+    Row {
+        name: "full-no-pe",
+        about: "the full method with the NeRF MLP's position encoding off (pos_freqs = 0)",
+        apply: |c| {
+            full(c)?;
+            nerf(c)?.pos_freqs = 0;
+            Ok(())
+        },
+    },
+    Row {
         name: "peom-mean-pool",
         about: "PEOM part: mean instead of max over views (no NeRF branch)",
         apply: |c| {

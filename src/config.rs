@@ -36,7 +36,8 @@ pub struct BackboneConfig {
     /// trains the BN of unfrozen stages with batch statistics over the views (training from scratch).
     #[serde(default = "default_true")]
     pub norm_eval: bool,
-    /// Per-view recomputation in training (design §7): the backbone and FPN run without keeping activations
+    /// Per-view recomputation in training (docs/decisions.md, "Memory and time at paper scale"): the backbone and
+    /// FPN run without keeping activations
     /// to build the volume, and each view is recomputed on its own in backward, so the graph holds one view's
     /// activations instead of all of them (about a third more backbone compute). Needs `norm_eval = true`.
     #[serde(default)]
@@ -55,7 +56,7 @@ pub struct FpnConfig {
     pub out_channels: usize,
 }
 
-/// How views are fused into the voxel volume (design §4.3).
+/// How views are fused into the voxel volume (docs/decisions.md, "PEOM in the released code").
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Fusion {
@@ -145,7 +146,7 @@ pub struct HeadConfig {
     pub iou_thr: f64,
 }
 
-/// Ray samplers (design §4.5).
+/// Ray samplers (docs/decisions.md, "DIS").
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Sampler {
@@ -165,7 +166,7 @@ pub enum RenderFrom {
     Union,
 }
 
-/// The NeRF branch (design §4.4-4.6): shared MLP, voxel opacity, rendering, DIS, OOM.
+/// The NeRF branch (docs/decisions.md, "NeRF branch", "DIS", "OOM"): shared MLP, voxel opacity, rendering, DIS, OOM.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct NerfConfig {
@@ -217,7 +218,7 @@ pub struct NerfConfig {
     pub detach_features: bool,
 }
 
-/// Optimiser and schedule (reference §5.3-5.4).
+/// Optimiser and schedule (docs/reference.md, "Optimiser", "Schedule").
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrainConfig {

@@ -1,4 +1,4 @@
-//! Moving models and numbers between go-n3rdet and other backends (design §6, §8).
+//! Moving models and numbers between go-n3rdet and other backends (docs/decisions.md, "Interchange and traces").
 //!
 //! - Weights files: every parameter and buffer under its mmdet3d / NeRF-Det `state_dict` name
 //!   (`backbone.layer1.0.conv1.weight`, `neck.lateral_convs.0.conv.weight`, `neck_3d.down_layer_0.0.conv1.conv.weight`,

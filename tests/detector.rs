@@ -132,7 +132,8 @@ fn tiny_step_is_bit_identical_with_1_and_2_threads() {
 
 #[test]
 fn per_view_recomputation_gives_the_same_losses_and_gradients() {
-    // design §7: `backbone.recompute` checkpoints each view's backbone + FPN; the step must not change (f64,
+    // docs/decisions.md, "Memory and time at paper scale": `backbone.recompute` checkpoints each view's backbone +
+    // FPN; the step must not change (f64,
     // everything on, three views so that contributions from several recomputed views are summed)
     let mut cfg = Config::load("tiny").unwrap();
     cfg.data.n_images = 3;

@@ -1,4 +1,4 @@
-//! mAP against hand-computed cases (reference §3).
+//! mAP against hand-computed cases (docs/reference.md, "Evaluation: matching").
 
 use go_n3rdet::eval::map::{EvalDet, EvalGt, average_precision, evaluate};
 use go_n3rdet::geometry::Aabb;

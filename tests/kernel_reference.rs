@@ -250,7 +250,7 @@ fn bilinear_and_grid_sample_semantics() {
 #[test]
 fn trilinear_resize_gives_the_reference_valid_mask_rule() {
     // integer view counts on a 40x40x16 grid; level 1 = mean of indices {2i, 2i+1}, level 2 = mean of
-    // {4i+1, 4i+2} (reference-behaviour §2.5), and round(mean) >= 1 iff the 8 counts sum to >= 5
+    // {4i+1, 4i+2} (docs/reference.md, "Head: valid mask"), and round(mean) >= 1 iff the 8 counts sum to >= 5
     let mut r = go_n3rdet::SeededRng::new(4);
     let counts: Vec<f64> = (0..40 * 40 * 16)
         .map(|_| r.below(3) as f64 * (r.below(2) as f64))

@@ -119,7 +119,7 @@ fn the_trajectory_depends_on_every_ingredient() {
 
 #[test]
 fn multistep_schedule_is_the_reference_table() {
-    // reference §5.4: milestones [8, 11, 13], gamma 0.1 on 2e-4
+    // docs/reference.md, "Schedule": milestones [8, 11, 13], gamma 0.1 on 2e-4
     let lrs: Vec<f64> = (0..15)
         .map(|e| multistep_lr(2e-4, e, &[8, 11, 13], 0.1))
         .collect();

@@ -9,7 +9,8 @@
 //! <root>/.../<scene>/<scene>_axis_align_matrix.npy   (optional, go-n3rdet's addition)
 //! ```
 //!
-//! Conventions (reference §4.8): frame ids are the timestamps in the depth file names, sorted as strings; a
+//! Conventions (docs/reference.md, "ARKitScenes"): frame ids are the timestamps in the depth file names, sorted as
+//! strings; a
 //! frame's intrinsic is the `.pincam` of the same timestamp, else of the timestamp ∓ 0.001; its pose is the
 //! trajectory entry whose timestamp rounds to the same 3 decimals, else any entry within 0.005 s. A trajectory
 //! line holds a world-to-camera rotation (axis-angle) and translation; it is inverted to camera-to-world. Frames

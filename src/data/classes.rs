@@ -1,5 +1,6 @@
-//! Class lists: the 18 ScanNet detection classes with their nyu40 ids (reference §4.7) and the 17 ARKitScenes
-//! classes (reference §4.8).
+//! Class lists: the 18 ScanNet detection classes with their nyu40 ids (docs/reference.md, "ScanNet classes") and
+//! the 17 ARKitScenes
+//! classes (docs/reference.md, "ARKitScenes").
 
 /// The 18 ScanNet classes in label order (the spelling "showercurtrain" is as in the reference code).
 pub const SCANNET_CLASSES: [&str; 18] = [

@@ -1,4 +1,5 @@
-//! The multi-view pipeline (reference §4.4–4.6): seeded selection of source and NeRF target views, resize
+//! The multi-view pipeline (docs/reference.md, "Multi-view pipeline"): seeded selection of source and NeRF target
+//! views, resize
 //! keeping the aspect ratio, ImageNet normalisation, padding to a divisor, intrinsics rescaled to match, NeRF
 //! target rays, and the training-time random shift of the grid origin. [`Prefetcher`] prepares scenes on a
 //! background thread so loading and decoding overlap with compute.

@@ -1,8 +1,10 @@
-//! ScanNet reader for the layout of reference §4.1: `posed_images/<scene>/NNNNN.{jpg,png,txt}` with
+//! ScanNet reader for the layout of docs/reference.md, "ScanNet layout": `posed_images/<scene>/NNNNN.{jpg,png,txt}`
+//! with
 //! `intrinsic.txt`, `scannet_instance_data/<scene>_aligned_bbox.npy` and `<scene>_axis_align_matrix.npy`,
 //! and `meta_data/scannetv2_{train,val}.txt`.
 //!
-//! Conventions (reference §4.2): pose files are camera-to-raw-world; the axis-align matrix A maps raw to
+//! Conventions (docs/reference.md, "ScanNet frames and boxes"): pose files are camera-to-raw-world; the axis-align
+//! matrix A maps raw to
 //! aligned world, so the camera-to-world pose in the scene frame is A·T. Boxes in `_aligned_bbox.npy` are
 //! already in the aligned frame: (cx, cy, cz, dx, dy, dz, nyu40id); ids outside the 18 classes are dropped.
 //! Frames are the sorted `.txt` poses (without `intrinsic.txt`) zipped with the sorted `.jpg` images; a frame

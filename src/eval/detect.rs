@@ -1,5 +1,6 @@
 //! Running a detector over scenes and scoring it: the test-time pipeline (no origin shift, `test_n_images`
-//! frames, no NeRF targets), predictions per scene, and the indoor mAP at IoU 0.25 and 0.5 (reference §3).
+//! frames, no NeRF targets), predictions per scene, and the indoor mAP at IoU 0.25 and 0.5 (docs/reference.md,
+//! "Evaluation: matching").
 
 use crate::config::Config;
 use crate::data::Scene;

@@ -1,4 +1,5 @@
-//! mAP@0.25 / mAP@0.5 with the reference's indoor semantics (reference §3): per class, all scenes pooled,
+//! mAP@0.25 / mAP@0.5 with the reference's indoor semantics (docs/reference.md, "Evaluation: matching"): per class,
+//! all scenes pooled,
 //! detections by descending score, each matched to the same-scene GT of highest IoU (strictly greater wins,
 //! so the first index on ties), a TP when IoU > τ strictly and that GT is not yet matched at τ (duplicates are
 //! FPs, no fallback to the second-best GT), VOC all-points AP, mAP the plain mean over classes, mAR the mean of
@@ -57,7 +58,7 @@ pub struct MapResult {
     pub skipped: Vec<usize>,
 }
 
-/// VOC2010+ all-points AP from cumulative recall and precision (reference §3.4).
+/// VOC2010+ all-points AP from cumulative recall and precision (docs/reference.md, "Evaluation: AP integration").
 pub fn average_precision(recall: &[f64], precision: &[f64]) -> f64 {
     let mut mrec = vec![0.0];
     mrec.extend_from_slice(recall);

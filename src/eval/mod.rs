@@ -1,4 +1,4 @@
-//! Evaluation: indoor mAP with mmdet3d semantics (reference §3).
+//! Evaluation: indoor mAP with mmdet3d semantics (docs/reference.md, "Evaluation: matching").
 
 pub mod detect;
 pub mod map;

@@ -44,7 +44,7 @@ impl Aabb {
             .map(|i| (self.max[i].min(o.max[i]) - self.min[i].max(o.min[i])).max(0.0))
             .product()
     }
-    /// Axis-aligned 3D IoU with mmdet3d's clamp: I / max(V1 + V2 - I, 1e-8) (reference §3.2).
+    /// Axis-aligned 3D IoU with mmdet3d's clamp: I / max(V1 + V2 - I, 1e-8) (docs/reference.md, "Evaluation: IoU").
     pub fn iou(&self, o: &Aabb) -> f64 {
         let i = self.intersection_volume(o);
         i / (self.volume() + o.volume() - i).max(1e-8)

@@ -1,5 +1,5 @@
 //! Multi-view voxel fusion kernels on channel-last feature maps (V, H, W, C), fused so the per-view volume
-//! (V × C × voxels) is never materialised (design §7):
+//! (V × C × voxels) is never materialised (docs/decisions.md, "Memory and time at paper scale"):
 //!
 //! - [`gather_mean`]: nearest-pixel back-projection averaged over the valid views (NeRF-Det / ImVoxelNet);
 //! - [`bilinear_max`]: bilinear sampling at continuous points, channel-wise max over valid views, the winning
@@ -256,7 +256,8 @@ fn sample_into<T: Float>(plane: &[T], s: &Corners<T>, out: &mut [T]) {
 }
 
 /// Bilinear sampling of `maps` (V, H, W, C) at `pts` (V, P, 2) pixel coordinates, then per point the masked
-/// mean and variance over the views with `valid[v * P + p]` (design §4.4; reference §6.3 and §6.5 aggregation):
+/// mean and variance over the views with `valid[v * P + p]` (docs/decisions.md, "NeRF branch"; docs/reference.md,
+/// "Voxel opacity", "NeRF rendering"):
 /// mean = Σ f_v / (n + 1e-8), var = Σ (f_v − mean)² / (n + 1e-8), both over the n valid views only. Returns
 /// (P, 2C) = [mean, var] (zeros where no view is valid) and the valid-view count per point. Differentiable in
 /// the maps and the points; nothing per view is stored: backward recomputes the samples.

@@ -1,6 +1,7 @@
 //! ResNet 18/34/50/101 with torchvision structure and parameter names (`backbone.conv1.weight`,
 //! `backbone.layer1.0.bn1.running_mean`, ...), a channel `width` multiplier for tiny configs, frozen early
-//! stages, and every BN in eval mode with frozen affine (reference §5.1; `norm_eval = false` trains the BN of
+//! stages, and every BN in eval mode with frozen affine (docs/reference.md, "Backbone"; `norm_eval = false` trains
+//! the BN of
 //! unfrozen stages instead, for training from scratch).
 
 use crate::config::BackboneConfig;

@@ -14,7 +14,7 @@ use crate::model::volume::{Volume, VolumeOut};
 use crate::nn::{Ctx, ParamStore};
 use crate::tensor::{Float, SeededRng, Tensor};
 
-/// P2 from C2..C5, cropped to (floor(h/4), floor(w/4)) of the unpadded image `hw` (reference §5.2).
+/// P2 from C2..C5, cropped to (floor(h/4), floor(w/4)) of the unpadded image `hw` (docs/reference.md, "FPN").
 fn cropped_p2<T: Float>(fpn: &Fpn, ctx: &Ctx<T>, c: &[Tensor<T>], hw: (usize, usize)) -> Tensor<T> {
     let p2 = fpn.forward_p2(ctx, c);
     let (hf, wf) = (hw.0 / 4, hw.1 / 4);
@@ -155,13 +155,14 @@ impl Detector {
         })
     }
 
-    /// P2 features cropped to (floor(h/4), floor(w/4)) of the unpadded image (reference §5.2).
+    /// P2 features cropped to (floor(h/4), floor(w/4)) of the unpadded image (docs/reference.md, "FPN").
     pub fn features<T: Float>(&self, ctx: &Ctx<T>, batch: &ViewBatch) -> Tensor<T> {
         self.features_with_levels(ctx, batch).0
     }
 
     /// P2 (cropped) and the backbone's C2..C5. With `backbone.recompute` and gradients enabled, the views run
-    /// one at a time through [`crate::autograd::checkpoint`] (design §7) and C2..C5 are not returned (they are
+    /// one at a time through [`crate::autograd::checkpoint`] (docs/decisions.md, "Memory and time at paper scale")
+    /// and C2..C5 are not returned (they are
     /// not kept).
     pub fn features_with_levels<T: Float>(
         &self,

@@ -1,4 +1,4 @@
-//! FPN with mmdet structure and names (`lateral_convs.i.conv`, `fpn_convs.i.conv`; reference §5.2): 1x1
+//! FPN with mmdet structure and names (`lateral_convs.i.conv`, `fpn_convs.i.conv`; docs/reference.md, "FPN"): 1x1
 //! laterals, nearest upsampling to the exact size of the next finer map, 3x3 output convs, xavier init. Only P2
 //! (stride 4) feeds the volume, so only `fpn_convs.0` is evaluated; the other output convs exist for weight
 //! compatibility and receive no gradient (as in the reference).

@@ -1,4 +1,5 @@
-//! The anchor-free head (reference §2): shared 3x3x3 convs over the three neck levels, exp(scale·reg) face
+//! The anchor-free head (docs/reference.md, "Head: layers"): shared 3x3x3 convs over the three neck levels,
+//! exp(scale·reg) face
 //! distances, the FCAF3D/ImVoxelNet target assignment, sigmoid focal loss, centreness-weighted axis-aligned IoU
 //! loss, the optional centreness branch, the valid mask, and inference with class-aware axis-aligned NMS.
 
@@ -22,7 +23,8 @@ pub struct Detection {
     pub label: usize,
 }
 
-/// Location points of one level: min corners origin − n/2·v + i·v, iz fastest (reference §2.2).
+/// Location points of one level: min corners origin − n/2·v + i·v, iz fastest (docs/reference.md,
+/// "Head: location points").
 pub fn level_points(origin: [f64; 3], n: [usize; 3], v: [f64; 3]) -> Vec<[f64; 3]> {
     crate::model::volume::grid_points(origin, n, v)
 }
@@ -57,7 +59,8 @@ pub fn centerness_of(d: &[f64; 6]) -> f64 {
     .sqrt()
 }
 
-/// The FCAF3D/ImVoxelNet assignment (reference §2.4) over all points with their level index.
+/// The FCAF3D/ImVoxelNet assignment (docs/reference.md, "Head: target assignment") over all points with their level
+/// index.
 /// `gt` holds (centre, size, label).
 pub fn assign(
     points: &[[f64; 3]],
@@ -200,7 +203,7 @@ pub fn focal_loss_sum<T: Float>(
     pos.mul(t1).add(&neg.mul(&t0)).sum_all()
 }
 
-/// Axis-aligned IoU of corner boxes (P, 6) vs (P, 6), overlap / max(union, 1e-6) (reference §2.6).
+/// Axis-aligned IoU of corner boxes (P, 6) vs (P, 6), overlap / max(union, 1e-6) (docs/reference.md, "Head: losses").
 pub fn aligned_iou<T: Float>(a: &Tensor<T>, b: &Tensor<T>) -> Tensor<T> {
     let lo = |t: &Tensor<T>| t.narrow(1, 0, 3);
     let hi = |t: &Tensor<T>| t.narrow(1, 3, 3);
@@ -218,7 +221,8 @@ pub fn aligned_iou<T: Float>(a: &Tensor<T>, b: &Tensor<T>) -> Tensor<T> {
     inter.div(&union.maximum(&Tensor::scalar(T::from_f64(1e-6))))
 }
 
-/// Class-aware greedy axis-aligned NMS (reference §2.7 step 4): repeatedly keep the highest score and drop
+/// Class-aware greedy axis-aligned NMS (docs/reference.md, "Head: inference", step 4): repeatedly keep the highest
+/// score and drop
 /// same-class boxes with IoU > `thr` (IoU without eps). Returns kept indices in selection order.
 pub fn nms(boxes: &[Aabb], scores: &[f64], labels: &[usize], thr: f64) -> Vec<usize> {
     let mut order: Vec<usize> = (0..boxes.len()).collect();
@@ -379,7 +383,7 @@ impl Head {
         (pts, lv)
     }
 
-    /// The head losses (reference §2.6): ("cls_loss", "bbox_loss"[, "center_loss"]).
+    /// The head losses (docs/reference.md, "Head: losses"): ("cls_loss", "bbox_loss"[, "center_loss"]).
     pub fn loss<T: Float>(
         &self,
         outs: &[LevelOut<T>],
@@ -492,7 +496,8 @@ impl Head {
         losses
     }
 
-    /// Inference (reference §2.7): scores, per-level top `nms_pre`, decode, score threshold, class-aware NMS.
+    /// Inference (docs/reference.md, "Head: inference"): scores, per-level top `nms_pre`, decode, score threshold,
+    /// class-aware NMS.
     pub fn predict<T: Float>(
         &self,
         outs: &[LevelOut<T>],

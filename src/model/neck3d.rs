@@ -1,4 +1,5 @@
-//! IndoorImVoxelNeck (reference §1): three ResModule down levels (strides 1, 2, 2, channels C, 2C, 4C),
+//! IndoorImVoxelNeck (docs/reference.md, "3D neck"): three ResModule down levels (strides 1, 2, 2, channels C, 2C,
+//! 4C),
 //! transposed-conv up blocks with skip sums, and a 3x3x3 output block per level; returns [O0, O1, O2], finest
 //! first. Names follow the reference (`down_layer_0.0.conv0.conv.weight`, `up_block_2.0.weight`, ...).
 

@@ -1,4 +1,5 @@
-//! The voxel volume (design §4.2–4.3, reference §2.2 and §6.1): the grid of min-corner points, projection of
+//! The voxel volume (docs/decisions.md, "Voxel grid", "PEOM in the released code"; docs/reference.md,
+//! "Head: location points", "Voxel back-projection"): the grid of min-corner points, projection of
 //! every voxel into every source view at the stride-4 feature resolution, and the two fusions — `mean`
 //! (nearest pixel, masked mean) and `peom` (PEOM, paper §3.2, Eqs. 4–9).
 
@@ -12,7 +13,7 @@ use crate::nn::{Ctx, ParamStore};
 use crate::tensor::{Float, SeededRng, Tensor};
 
 /// Grid points: p(ix, iy, iz) = origin − n/2·v + (ix, iy, iz)·v (min corners), flattened with ix slowest and
-/// iz fastest (reference §2.2). Returns N x 3.
+/// iz fastest (docs/reference.md, "Head: location points"). Returns N x 3.
 pub fn grid_points(origin: [f64; 3], n: [usize; 3], v: [f64; 3]) -> Vec<[f64; 3]> {
     let mut out = Vec::with_capacity(n[0] * n[1] * n[2]);
     for ix in 0..n[0] {
@@ -43,7 +44,8 @@ pub struct Projection {
     pub mats: Vec<Matrix4<f64>>,
 }
 
-/// Projects `points` with each camera's intrinsic divided by `stride` (reference §6.1: K4 = K with rows 0 and 1
+/// Projects `points` with each camera's intrinsic divided by `stride` (docs/reference.md, "Voxel back-projection":
+/// K4 = K with rows 0 and 1
 /// divided by the stride ratio) and world-to-camera pose.
 pub fn project(points: &[[f64; 3]], cams: &[Camera], stride: f64) -> Projection {
     let mats: Vec<Matrix4<f64>> = cams
@@ -96,7 +98,8 @@ pub struct VolumeOut<T: Float> {
     pub valid: Vec<bool>,
 }
 
-/// Sinusoidal position encoding (reference §6.4): [x, sin(2^k x_j), sin(2^k x_j + π/2)] with k-major blocks,
+/// Sinusoidal position encoding (docs/reference.md, "NeRF MLP"): [x, sin(2^k x_j), sin(2^k x_j + π/2)] with k-major
+/// blocks,
 /// k = 0..n_freq-1, no π factor: (N, 3) -> (N, 3 + 6·n_freq).
 pub fn positional_encoding<T: Float>(x: &Tensor<T>, n_freq: usize) -> Tensor<T> {
     x.sinusoidal_encoding(n_freq)

@@ -1,4 +1,4 @@
-//! The sinusoidal position encoding of NeRF and PEOM as one op (reference §6.4):
+//! The sinusoidal position encoding of NeRF and PEOM as one op (docs/reference.md, "NeRF MLP"):
 //! x (N, D) -> [x, sin(2^k x_j), sin(2^k x_j + π/2)] (N, D + 2·D·L), the sine and cosine blocks k-major
 //! (index k·D + j). The frequencies are exact powers of two, so sin/cos(2^k x) come from one f64 sin/cos of x by
 //! the double-angle recurrence (error ~2^k·1e-16, far below f32 resolution), instead of 2·D·L calls of `sinf`

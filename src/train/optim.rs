@@ -1,5 +1,6 @@
 //! AdamW with decoupled weight decay and parameter groups by name, global-norm gradient clipping and the
-//! MultiStepLR schedule (reference §5.3-5.4). The update follows `torch.optim.AdamW` (single-tensor path)
+//! MultiStepLR schedule (docs/reference.md, "Optimiser", "Schedule"). The update follows `torch.optim.AdamW`
+//! (single-tensor path)
 //! operation for operation, so trajectories match PyTorch's.
 
 use crate::config::TrainConfig;

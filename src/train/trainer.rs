@@ -1,4 +1,5 @@
-//! The training loop (reference §5.3-5.4): RepeatDataset-style epochs over the train split in a seeded order,
+//! The training loop (docs/reference.md, "Optimiser", "Schedule"): RepeatDataset-style epochs over the train split
+//! in a seeded order,
 //! seeded view sampling, one scene per step, AdamW + clipping + MultiStepLR by epoch, a JSONL log of every loss
 //! term, a loss-curve PNG, checkpoints, validation mAP at epoch ends, and `resume` that continues bit for bit.
 //!

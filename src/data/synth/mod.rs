@@ -228,7 +228,8 @@ pub fn generate(
     Ok(all)
 }
 
-/// Writes one scene in the ScanNet layout (reference §4.1). Poses are written camera-to-raw-world:
+/// Writes one scene in the ScanNet layout (docs/reference.md, "ScanNet layout"). Poses are written
+/// camera-to-raw-world:
 /// T = A⁻¹ · pose_aligned.
 pub fn write_scannet(out: &Path, s: &SynthScene, views: &[RenderedView]) -> Result<()> {
     let dir = out.join("posed_images").join(&s.name);

@@ -1,4 +1,5 @@
-//! Double Importance Sampling's voxel term (paper Eqs. 12-14, design §4.5 step 3): the voxel-proximity density
+//! Double Importance Sampling's voxel term (paper Eqs. 12-14, docs/decisions.md, "DIS" step 3): the voxel-proximity
+//! density
 //! ρ^v = 1 / (mean distance to the k nearest voxel positions + ε), with an exact k-nearest search over a
 //! uniform bucket grid (equal to brute force, which is kept for tests), and the mixture of the two normalised
 //! densities (step 4).
@@ -137,7 +138,7 @@ pub fn knn_mean_distance_brute(pts: &[[f64; 3]], q: &[f64; 3], k: usize) -> f64 
     d[..k].iter().sum::<f64>() / k as f64
 }
 
-/// Eq. 15-16 with design §4.5 step 4: per ray (rows of `n`), ρ̂ = ρ / (Σ ρ + ε) for both densities and
+/// Eq. 15-16 with docs/decisions.md, "DIS" step 4: per ray (rows of `n`), ρ̂ = ρ / (Σ ρ + ε) for both densities and
 /// w = α ρ̂^m + β ρ̂^v.
 pub fn mix_densities(
     ray_density: &[f64],

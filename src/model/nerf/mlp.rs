@@ -1,4 +1,5 @@
-//! VanillaNeRF (reference §6.4): base MLP over [PE(x), feature] with the input concatenated after the last base
+//! VanillaNeRF (docs/reference.md, "NeRF MLP"): base MLP over [PE(x), feature] with the input concatenated after
+//! the last base
 //! layer, a density head (ReLU), a bottleneck, and a colour head over [bottleneck, PE(view)] (sigmoid).
 //! Parameter names follow NeRF-Det (`nerf_mlp.mlp.base.hidden_layers.i`, ...); every Linear is xavier-uniform
 //! with zero bias.

@@ -1,4 +1,5 @@
-//! The NeRF branch (paper §3.3; design §4.4-4.6; reference §6.3-6.5): the shared `mapping` Linear and
+//! The NeRF branch (paper §3.3; docs/decisions.md, "NeRF branch", "DIS", "OOM"; docs/reference.md, "Voxel opacity",
+//! "NeRF MLP", "NeRF rendering"): the shared `mapping` Linear and
 //! [`mlp::VanillaNerf`], the voxel opacity that scales the volume (NeRF-Det mechanism, or OOM's
 //! distance-weighted per-view opacity with its consistency loss), and the rendering of target rays with
 //! uniform or Double Importance Sampling, supervised by the photometric and depth losses.
@@ -199,7 +200,8 @@ impl NerfBranch {
         (Tensor::concat(&[m0, m1, v0, v1], 1), count)
     }
 
-    /// Voxel opacity (reference §6.3; OOM Eqs. 19-21 when `oom`): density at the volume's positions p_s from the
+    /// Voxel opacity (docs/reference.md, "Voxel opacity"; OOM Eqs. 19-21 when `oom`): density at the volume's
+    /// positions p_s from the
     /// multi-view feature there.
     pub fn voxel_opacity<T: Float>(
         &self,
@@ -283,7 +285,8 @@ impl NerfBranch {
     }
 
     /// Projects world points into every source view: colour pixels and feature pixels (V, P, 2) and validity
-    /// (in front, inside the unpadded image), reference §6.5 "Projector" with align-corners feature scaling.
+    /// (in front, inside the unpadded image), docs/reference.md, "NeRF rendering" (projector), with align-corners
+    /// feature scaling.
     fn project_points<T: Float>(
         &self,
         pts: &[[f64; 3]],
@@ -406,7 +409,7 @@ impl NerfBranch {
     }
 
     /// Renders every ray of target view `t` of `batch` in chunks of `chunk` rays, without gradient and with
-    /// deterministic samples (test-time linspace), and scores it (reference §6.8 `render_testing`).
+    /// deterministic samples (test-time linspace), and scores it (docs/reference.md, "Novel-view testing").
     pub fn render_view<T: Float>(
         &self,
         ctx: &Ctx<T>,
@@ -484,7 +487,8 @@ impl NerfBranch {
         self.render_at(ctx, maps, batch, rays, &z, gt_rgb, gt_depth)
     }
 
-    /// The sample depths of the configured sampler (R·S): stratified uniform, or DIS (design §4.5) from the
+    /// The sample depths of the configured sampler (R·S): stratified uniform, or DIS (docs/decisions.md, "DIS")
+    /// from the
     /// coarse density (computed without gradient, as the reference does) and the voxel proximity; a function of
     /// the parameters through which no gradient flows.
     pub fn sample_depths<T: Float>(

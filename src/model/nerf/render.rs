@@ -1,4 +1,5 @@
-//! Ray sampling and volume rendering (reference §6.5, `raw2outputs`): stratified uniform depths, inverse-CDF
+//! Ray sampling and volume rendering (docs/reference.md, "NeRF rendering", `raw2outputs`): stratified uniform
+//! depths, inverse-CDF
 //! importance depths, α = 1 − exp(−σ) (no interval length), T_j = Π_{i<j}(1 − α_i + 1e−10), w = α·T,
 //! rgb = Σ w·c, depth = Σ w·z / (Σ w + 1e−8) clamped to the sampled range, and the masked photometric and depth
 //! losses.
@@ -41,7 +42,7 @@ pub fn stratified_depths(
     out
 }
 
-/// Inverse-CDF sampling (reference §6.5 "DIS, as implemented", step 4): per ray, weights `w` over the `n`
+/// Inverse-CDF sampling (docs/reference.md, "DIS as released"): per ray, weights `w` over the `n`
 /// sample depths `z` (bins [z_0 … z_{n−1}, z_{n−1}]), pdf = w / (Σ w + 1e−5), cdf = [0, cumsum]; `m` values
 /// u ~ U[0, 1) (or linspace when `rng` is None), idx = searchsorted(cdf, u, right), and the depth interpolated
 /// linearly inside the bin (denominators below 1e−5 replaced by 1). Returned sorted per ray.
@@ -123,7 +124,8 @@ pub fn volume_render<T: Float>(sigma: &Tensor<T>, rgb: &Tensor<T>, z: &[f64]) ->
     }
 }
 
-/// Masked losses (reference §6.5): Σ mask·‖rgb − gt‖² / (Σ mask + 1e−6) and Σ mask·|d − gt_d| / (Σ mask + 1e−6).
+/// Masked losses (docs/reference.md, "NeRF rendering"): Σ mask·‖rgb − gt‖² / (Σ mask + 1e−6) and Σ mask·|d − gt_d|
+/// / (Σ mask + 1e−6).
 pub fn masked_losses<T: Float>(
     out: &Rendered<T>,
     gt_rgb: &[f64],
