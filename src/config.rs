@@ -30,8 +30,10 @@ pub struct BackboneConfig {
     pub depth: usize,
     /// Channel multiplier (1.0 = torchvision widths).
     pub width: f64,
-    /// Frozen stages: 1 = stem + layer1 (the reference).
-    pub frozen_stages: usize,
+    /// Frozen stages with mmdet's meaning (`docs/reference.md`, "Backbone"): -1 = nothing, 0 = the stem
+    /// (conv1 + bn1), N = the stem and layers 1..N (the reference: 1). Frozen stages get no gradient and keep
+    /// their BN in eval mode.
+    pub frozen_stages: i64,
     /// Every BN in eval mode with frozen affine (the reference, for ImageNet-initialised backbones); `false`
     /// trains the BN of unfrozen stages with batch statistics over the views (training from scratch).
     #[serde(default = "default_true")]
@@ -284,12 +286,42 @@ pub struct Config {
     pub train: TrainConfig,
     /// Frames drawn per scene at test time (201 in the paper: 200 sources + 1 target).
     pub test_n_images: usize,
+    /// Config format. 1 (absent): `backbone.frozen_stages = 0` meant "nothing frozen"; it is read as -1 with
+    /// a warning. 2: mmdet's meaning, 0 = the stem. Written configs (checkpoints, run folders) carry 2.
+    #[serde(default = "format_v1")]
+    pub format: u32,
+}
+
+/// The config format this version writes.
+pub const CONFIG_FORMAT: u32 = 2;
+
+fn format_v1() -> u32 {
+    1
 }
 
 impl Config {
     /// Parses TOML text (unknown keys are errors) and validates it; `origin` names the source in messages.
     pub fn from_toml(text: &str, origin: &str) -> Result<Config> {
-        let c: Config = toml::from_str(text).map_err(|e| Error::msg(format!("{origin}: {e}")))?;
+        let mut c: Config =
+            toml::from_str(text).map_err(|e| Error::msg(format!("{origin}: {e}")))?;
+        if c.format > CONFIG_FORMAT {
+            return Err(Error::msg(format!(
+                "{origin}: format = {} is newer than this version understands ({CONFIG_FORMAT})",
+                c.format
+            )));
+        }
+        if c.format < 2 && c.backbone.frozen_stages == 0 {
+            // format 1's 0 froze nothing; mmdet's 0 freezes the stem. Keep the old behaviour, say so once.
+            c.backbone.frozen_stages = -1;
+            static ONCE: std::sync::Once = std::sync::Once::new();
+            ONCE.call_once(|| {
+                eprintln!(
+                    "warning: {origin}: backbone.frozen_stages = 0 is read as -1 (nothing frozen), its meaning \
+                     before config format 2; add `format = 2` for mmdet's meaning (0 = the stem) or write -1"
+                )
+            });
+        }
+        c.format = CONFIG_FORMAT;
         c.validate()
             .map_err(|e| Error::msg(format!("{origin}: {e}")))?;
         Ok(c)
@@ -330,9 +362,9 @@ impl Config {
         if !(b.width > 0.0 && b.width <= 4.0) {
             return Err(format!("backbone.width = {} must be in (0, 4]", b.width));
         }
-        if b.frozen_stages > 4 {
+        if !(-1..=4).contains(&b.frozen_stages) {
             return Err(format!(
-                "backbone.frozen_stages = {} must be at most 4",
+                "backbone.frozen_stages = {} must be -1 (nothing frozen), 0 (the stem) or 1..4 (the stem and layers 1..N)",
                 b.frozen_stages
             ));
         }

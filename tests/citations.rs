@@ -67,7 +67,8 @@ fn each_kind_of_broken_citation_is_reported_with_file_and_line() {
             "src/lib.rs:1: cites @missing.md, which does not exist",
         ),
         (
-            "// a heading inside a code fence is not one: @notes.md, \"not a heading\"\n".to_string(),
+            "// a heading inside a code fence is not one: @notes.md, \"not a heading\"\n"
+                .to_string(),
             "has no heading \"not a heading\"",
         ),
         (
@@ -88,7 +89,10 @@ fn each_kind_of_broken_citation_is_reported_with_file_and_line() {
         let expected = cite(expected);
         let (code, out) = check(dir.path());
         assert_eq!(code, 1, "{text:?} must fail, got {out:?}");
-        assert!(out.contains(&expected), "{text:?}: {out:?} lacks {expected:?}");
+        assert!(
+            out.contains(&expected),
+            "{text:?}: {out:?} lacks {expected:?}"
+        );
         assert!(out.contains("1 citation problem(s)"), "{out:?}");
     }
 }

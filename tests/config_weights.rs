@@ -129,3 +129,96 @@ fn backbone_weights_load_and_mismatches_are_listed() {
             .contains("not a valid safetensors")
     );
 }
+
+/// `tiny` with `frozen_stages = value` and trainable BN, in config format `format` (None: no `format` key).
+fn tiny_frozen(value: i64, format: Option<u32>) -> go_n3rdet::error::Result<Config> {
+    let text = Config::preset_text("tiny").unwrap().replace(
+        "frozen_stages = 1",
+        &format!("frozen_stages = {value}\nnorm_eval = false"),
+    );
+    assert!(text.contains(&format!("frozen_stages = {value}")));
+    let text = match format {
+        Some(f) => format!("format = {f}\n{text}"),
+        None => text,
+    };
+    Config::from_toml(&text, "frozen.toml")
+}
+
+#[test]
+fn frozen_stages_has_mmdet_meaning_and_format_1_keeps_its_old_zero() {
+    assert_eq!(tiny_frozen(0, Some(2)).unwrap().backbone.frozen_stages, 0);
+    assert_eq!(tiny_frozen(-1, Some(2)).unwrap().backbone.frozen_stages, -1);
+    // format 1 (no key): 0 meant "nothing frozen" and is read so
+    let old = tiny_frozen(0, None).unwrap();
+    assert_eq!((old.backbone.frozen_stages, old.format), (-1, 2));
+    assert_eq!(tiny_frozen(1, None).unwrap().backbone.frozen_stages, 1);
+    let again = Config::from_toml(&old.to_toml(), "written").unwrap();
+    assert_eq!(again, old, "a written config reads back unchanged");
+    for bad in [-2, 5] {
+        let e = tiny_frozen(bad, Some(2)).unwrap_err().to_string();
+        assert!(
+            e.contains("frozen.toml") && e.contains("backbone.frozen_stages"),
+            "{e}"
+        );
+    }
+    let e = tiny_frozen(1, Some(3)).unwrap_err().to_string();
+    assert!(e.contains("format = 3"), "{e}");
+}
+
+/// Which backbone BNs update their running statistics in a training pass (batch mode), and which backbone
+/// parameters get a gradient.
+fn stem_and_layer1_modes(cfg: &Config) -> (bool, bool, bool, bool) {
+    use go_n3rdet::nn::Ctx;
+    let (det, store) = Detector::new::<f64>(cfg, 3);
+    let dir = tempfile::tempdir().unwrap();
+    let scene = go_n3rdet::interchange::trace_scene(cfg, 3, dir.path()).unwrap();
+    let batch =
+        go_n3rdet::data::pipeline::prepare(&scene, &cfg.data, 3, true).expect("trace batch");
+    let ctx = Ctx::new(&store, true);
+    let out = det.forward(&ctx, &batch);
+    out.total_loss().backward();
+    let updated = |n: &str| ctx.buffer_updates.borrow().iter().any(|(b, _)| b == n);
+    let has_grad = |n: &str| {
+        store
+            .entries()
+            .iter()
+            .any(|e| e.name == n && e.value.grad().is_some())
+    };
+    (
+        updated("backbone.bn1.running_mean"),
+        has_grad("backbone.conv1.weight"),
+        updated("backbone.layer1.0.bn1.running_mean"),
+        has_grad("backbone.layer1.0.conv1.weight"),
+    )
+}
+
+#[test]
+fn frozen_stages_sets_the_stem_bn_mode_as_mmdet() {
+    // -1: nothing frozen, every BN trains with batch statistics
+    let c = tiny_frozen(-1, Some(2)).unwrap();
+    assert_eq!(stem_and_layer1_modes(&c), (true, true, true, true));
+    // 0: the stem is frozen (eval-mode BN, no gradient); layer1 trains
+    let c = tiny_frozen(0, Some(2)).unwrap();
+    assert_eq!(stem_and_layer1_modes(&c), (false, false, true, true));
+    // 1: stem and layer1 frozen
+    let c = tiny_frozen(1, Some(2)).unwrap();
+    assert_eq!(stem_and_layer1_modes(&c), (false, false, false, false));
+    // the trace says the same: the stem's BN has a gradient at -1 and none at 0
+    let dir = tempfile::tempdir().unwrap();
+    for (value, stem_grad) in [(-1, true), (0, false)] {
+        let path = dir.path().join(format!("trace{value}.safetensors"));
+        go_n3rdet::interchange::write_trace::<f64>(&tiny_frozen(value, Some(2)).unwrap(), 3, &path)
+            .unwrap();
+        let (arrays, _) = go_n3rdet::nn::weights::read_safetensors(&path).unwrap();
+        let has = |n: &str| arrays.iter().any(|a| a.name == n);
+        assert_eq!(
+            has("grad.backbone.bn1.weight"),
+            stem_grad,
+            "frozen_stages = {value}"
+        );
+        assert!(
+            has("grad.backbone.layer1.0.bn1.weight"),
+            "frozen_stages = {value}"
+        );
+    }
+}

@@ -251,7 +251,7 @@ fn overfitting_one_scene_lowers_its_loss_and_raises_its_map() {
     cfg.data.n_images = 8; // of the scene's 10 views, in training and in evaluation
     cfg.test_n_images = 10;
     cfg.train.lr = 2e-3;
-    cfg.backbone.frozen_stages = 0;
+    cfg.backbone.frozen_stages = -1;
     cfg.backbone.norm_eval = false;
     cfg.train.backbone_lr_mult = 1.0;
     cfg.data.origin_shift_std = 0.0;

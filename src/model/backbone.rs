@@ -45,7 +45,8 @@ impl ResNet {
         let exp = if bottleneck { 4 } else { 1 };
         let w = cfg.width;
         let stem_c = scaled(64, w);
-        let frozen = |stage: usize| stage < cfg.frozen_stages; // stage 0 = stem + layer1 when frozen_stages = 1
+        // mmdet's `_freeze_stages`: stage 0 is the stem, stage k the k-th layer; frozen_stages = N freezes 0..=N
+        let frozen = |stage: usize| (stage as i64) <= cfg.frozen_stages;
         // reference: every BN in eval mode with frozen affine (norm_eval); from scratch, BN of trainable stages
         // may use batch statistics over the views and learn its affine instead
         let bn = |store: &mut ParamStore<T>, name: &str, c: usize, stage: usize| {
@@ -74,7 +75,7 @@ impl ResNet {
         let mut out_channels = [0; 4];
         for (li, &nb) in blocks.iter().enumerate() {
             let planes = scaled(64 << li, w);
-            let trainable = !frozen(li);
+            let trainable = !frozen(li + 1);
             let mut layer = Vec::new();
             for bi in 0..nb {
                 let stride = if bi == 0 && li > 0 { 2 } else { 1 };
@@ -107,7 +108,7 @@ impl ResNet {
                             Init::KaimingFanOut,
                             trainable,
                         );
-                        (conv, bn(store, &format!("{p}.bn{}", i + 1), b, li))
+                        (conv, bn(store, &format!("{p}.bn{}", i + 1), b, li + 1))
                     })
                     .collect();
                 let down = (stride != 1 || inplanes != planes * exp).then(|| {
@@ -126,7 +127,7 @@ impl ResNet {
                             Init::KaimingFanOut,
                             trainable,
                         ),
-                        bn(store, &format!("{p}.downsample.1"), planes * exp, li),
+                        bn(store, &format!("{p}.downsample.1"), planes * exp, li + 1),
                     )
                 });
                 layer.push(Block { convs, down });
