@@ -728,6 +728,7 @@ pub fn run(opts: &AblateOptions, on_event: &mut dyn FnMut(AblateEvent)) -> Resul
             backbone_weights: None,
             stop_after: None,
             deadline: None,
+            skip_bad_frames: false,
         };
         let summary = train::<f32>(&topts, &mut |e| on_event(AblateEvent::Train(e)))?;
         let res = evaluate_run(

@@ -170,6 +170,7 @@ pub fn run(opts: &DemoOptions, on_event: &mut dyn FnMut(DemoEvent)) -> Result<De
             .steps
             .is_none()
             .then(|| t0 + std::time::Duration::from_secs_f64(train_end.max(60.0))),
+        skip_bad_frames: false,
     };
     let summary = train::<f32>(&topts, &mut |e| on_event(DemoEvent::Train(e)))?;
 

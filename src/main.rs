@@ -113,6 +113,10 @@ enum Cmd {
         /// Layout (default: detected).
         #[arg(long, value_enum)]
         layout: Option<LayoutArg>,
+        /// Train without frames whose images fail the check before step 1 (each dropped with a warning)
+        /// instead of stopping.
+        #[arg(long)]
+        skip_bad_frames: bool,
     },
     /// Evaluate a checkpoint on a split: per-class AP and recall at IoU 0.25 and 0.5, mAP, mAR.
     Eval {
@@ -246,8 +250,8 @@ enum Cmd {
         out: PathBuf,
         /// Comma-separated rows; the first is the reference for the deltas. Rows: naive, peom, nerf-det, dis, oom,
         /// peom-nerf, peom-dis, full, full-no-opacity, full-no-depth, full-detach, nerf-det-detach, peom-mean-pool,
-        /// peom-no-encoder, peom-relative, peom-zero-offsets, full-relative, t5-uniform, t5-uniform-2x,
-        /// t5-importance, t5-importance-2x, t5-union.
+        /// nerf-det-no-pe, nerf-det-no-opacity, full-no-pe, peom-no-encoder, peom-relative, peom-zero-offsets,
+        /// full-relative, t5-uniform, t5-uniform-2x, t5-importance, t5-importance-2x, t5-union.
         #[arg(long, default_value = "naive,nerf-det,peom-dis,full")]
         rows: String,
         /// Seeds per row (0..N): initialisation, scene order, views, origin shifts.
@@ -268,6 +272,22 @@ enum Cmd {
         /// Seed of the generated rooms.
         #[arg(long, default_value_t = 0)]
         data_seed: u64,
+    },
+    /// Validate a data set before training: every scene of every split, every image fully decoded, poses,
+    /// intrinsics, boxes, classes, frame counts and split lists. Exits 1 on errors (warnings alone exit 0).
+    Check {
+        /// Data root (ScanNet or ARKitScenes layout).
+        #[arg(long)]
+        data: PathBuf,
+        /// Layout (default: detected).
+        #[arg(long, value_enum)]
+        layout: Option<LayoutArg>,
+        /// Splits to check, comma-separated (default: every split that exists).
+        #[arg(long, value_delimiter = ',')]
+        split: Vec<String>,
+        /// Also write the findings as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
     },
     /// Draw a contact sheet of a scene's views with its GT boxes and a bird's-eye plot.
     ShowScene {
@@ -388,6 +408,7 @@ fn run_train<T: go_n3rdet::Float>(opts: &go_n3rdet::train::trainer::TrainOptions
             ),
         ),
         Event::Checkpoint(_) => {}
+        Event::Warning(w) => note(&bar, format!("warning: {w}")),
     })?;
     bar.finish_and_clear();
     println!(
@@ -447,6 +468,7 @@ fn cmd_ablate(opts: go_n3rdet::ablate::AblateOptions) -> Result<()> {
                 eprintln!("  step {}/{}", r.step, r.total);
             }
         }
+        AblateEvent::Train(Event::Warning(w)) => note(&bar, format!("warning: {w}")),
         AblateEvent::Train(_) => {}
         AblateEvent::Done(r) => note(
             &bar,
@@ -524,6 +546,15 @@ fn run(cli: Cli) -> Result<()> {
                 println!("  {sp}: {}", names.join(" "));
             }
         }
+        Cmd::Check {
+            data: root,
+            layout,
+            split,
+            json,
+        } => {
+            let layout = layout_of(layout, &root);
+            cmd_check(&root, layout, &split, json.as_deref())?;
+        }
         Cmd::Train {
             config,
             data: root,
@@ -537,6 +568,7 @@ fn run(cli: Cli) -> Result<()> {
             no_val,
             backbone_weights,
             layout,
+            skip_bad_frames,
         } => {
             use go_n3rdet::train::trainer::{Length, TrainOptions};
             let layout = layout_of(layout, &root);
@@ -557,6 +589,7 @@ fn run(cli: Cli) -> Result<()> {
                 backbone_weights,
                 stop_after: None,
                 deadline: None,
+                skip_bad_frames,
             };
             match dtype {
                 DtypeArg::F32 => run_train::<f32>(&opts)?,
@@ -786,6 +819,7 @@ fn run(cli: Cli) -> Result<()> {
                         terms.join(" ")
                     ));
                 }
+                DemoEvent::Train(Event::Warning(w)) => note(&bar, format!("warning: {w}")),
                 DemoEvent::Train(_) => {}
             })?;
             bar.finish_and_clear();
@@ -842,6 +876,63 @@ fn run(cli: Cli) -> Result<()> {
                 s.boxes.len()
             );
         }
+    }
+    Ok(())
+}
+
+/// `go-n3rdet check`: the per-scene summary, every finding with its file, and exit 1 on errors.
+fn cmd_check(
+    root: &std::path::Path,
+    layout: Layout,
+    splits: &[String],
+    json: Option<&std::path::Path>,
+) -> Result<()> {
+    use go_n3rdet::data::check::{Severity, check_dataset};
+    let bar = progress_bar("{bar:30} {pos}/{len} scenes  {elapsed} (eta {eta})");
+    let report = check_dataset(root, layout, splits, true, &|done, total| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+    })?;
+    bar.finish_and_clear();
+    for f in &report.split_findings {
+        println!("{f}");
+    }
+    for s in &report.scenes {
+        let (e, w) = (s.count(Severity::Error), s.count(Severity::Warning));
+        let status = match (e, w) {
+            (0, 0) => "ok".to_string(),
+            _ => format!("{e} error(s), {w} warning(s)"),
+        };
+        println!(
+            "{} ({}): {} frames, {} boxes: {status}",
+            s.scene,
+            s.splits.join(", "),
+            s.frames,
+            s.boxes
+        );
+        for f in &s.findings {
+            println!("  {f}");
+        }
+    }
+    if let Some(p) = json {
+        let text = serde_json::to_string_pretty(&report).map_err(|e| Error::msg(e.to_string()))?;
+        data::io::write_atomic(p, text.as_bytes())?;
+    }
+    let (e, w) = (
+        report.count(Severity::Error),
+        report.count(Severity::Warning),
+    );
+    println!(
+        "checked {} scenes of {} in {}: {e} error(s), {w} warning(s)",
+        report.scenes.len(),
+        report.splits.join(", "),
+        root.display()
+    );
+    if e > 0 {
+        return Err(Error::msg(format!(
+            "{e} error(s) in the data set {}",
+            root.display()
+        )));
     }
     Ok(())
 }

@@ -38,6 +38,7 @@ fn options(data: &Path, out: &Path, cfg: Config, steps: u64) -> TrainOptions {
         backbone_weights: None,
         stop_after: None,
         deadline: None,
+        skip_bad_frames: false,
     }
 }
 
@@ -345,4 +346,125 @@ fn a_failed_checkpoint_write_removes_its_temporary_file_and_keeps_the_previous_o
     let listed = checkpoint::list(dir.path());
     assert_eq!(listed.last().unwrap().1, first);
     assert_eq!(checkpoint::load::<f32>(&first).unwrap().state, state(1));
+}
+
+/// Every `.png` (depth) of a generated data set: (path, bytes), to corrupt and restore.
+fn depth_files(data: &Path) -> Vec<(std::path::PathBuf, Vec<u8>)> {
+    let mut out = Vec::new();
+    for scene in std::fs::read_dir(data.join("posed_images")).unwrap() {
+        for f in std::fs::read_dir(scene.unwrap().path()).unwrap() {
+            let p = f.unwrap().path();
+            if p.extension().is_some_and(|e| e == "png") {
+                let bytes = std::fs::read(&p).unwrap();
+                out.push((p, bytes));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+#[test]
+fn a_truncated_depth_png_stops_training_before_step_1_unless_frames_are_skipped() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    make_data(&data, 2, 6);
+    let bad = data.join("posed_images/scene0001_00/00003.png");
+    let bytes = std::fs::read(&bad).unwrap();
+    std::fs::write(&bad, &bytes[..bytes.len() / 2]).unwrap();
+    let cfg = Config::load("tiny").unwrap();
+    let opts = options(&data, &dir.path().join("run"), cfg.clone(), 2);
+    let mut steps = 0;
+    let err = train::<f32>(&opts, &mut |e| {
+        if let Event::Step(_) = e {
+            steps += 1
+        }
+    })
+    .unwrap_err()
+    .to_string();
+    assert_eq!(steps, 0);
+    assert!(
+        err.contains(&bad.display().to_string())
+            && err.contains("truncated")
+            && err.contains("--skip-bad-frames"),
+        "{err}"
+    );
+    assert!(checkpoint::list(&dir.path().join("run/checkpoints")).is_empty());
+    // with --skip-bad-frames the same run trains, and says which frame it left out
+    let mut skip = options(&data, &dir.path().join("skip"), cfg, 2);
+    skip.skip_bad_frames = true;
+    let mut warnings = Vec::new();
+    let done = train::<f32>(&skip, &mut |e| {
+        if let Event::Warning(w) = e {
+            warnings.push(w.to_string())
+        }
+    })
+    .unwrap();
+    assert_eq!(done.steps, 2);
+    assert_eq!(warnings.len(), 1, "{warnings:?}");
+    assert!(
+        warnings[0].contains("skipped frame 00003 of scene0001_00")
+            && warnings[0].contains("00003.png"),
+        "{warnings:?}"
+    );
+}
+
+#[test]
+fn a_file_broken_mid_run_stops_with_a_checkpoint_and_resumes_bit_identically() {
+    let dir = tempfile::tempdir().unwrap();
+    let (clean, flaky) = (dir.path().join("clean"), dir.path().join("flaky"));
+    make_data(&clean, 2, 6);
+    make_data(&flaky, 2, 6);
+    let mut cfg = Config::load("tiny").unwrap();
+    cfg.train.repeat = 2;
+    let a = train::<f32>(
+        &options(&clean, &dir.path().join("a"), cfg.clone(), 8),
+        &mut |_| {},
+    )
+    .unwrap();
+    // after step 2, every depth image of the flaky copy is truncated on disk
+    let originals = depth_files(&flaky);
+    let mut opts = options(&flaky, &dir.path().join("b"), cfg, 8);
+    let err = train::<f32>(&opts, &mut |e| {
+        if let Event::Step(r) = e
+            && r.step == 2
+        {
+            for (p, b) in &originals {
+                std::fs::write(p, &b[..b.len() / 2]).unwrap();
+            }
+        }
+    })
+    .unwrap_err()
+    .to_string();
+    let ckpts = checkpoint::list(&dir.path().join("b/checkpoints"));
+    let (stopped, ck) = ckpts
+        .last()
+        .cloned()
+        .expect("a checkpoint of the last completed step");
+    assert!((2..8).contains(&stopped), "stopped at {stopped}");
+    assert!(
+        err.contains("training stopped")
+            && err.contains(&ck.display().to_string())
+            && err.contains(".png")
+            && err.contains(&format!("the {stopped} completed step(s)")),
+        "{err}"
+    );
+    // the files are restored; --resume continues from the checkpoint and ends where the clean run ended
+    for (p, b) in &originals {
+        std::fs::write(p, b).unwrap();
+    }
+    opts.resume = true;
+    let b = train::<f32>(&opts, &mut |_| {}).unwrap();
+    let (ca, cb) = (
+        checkpoint::load::<f32>(&a.checkpoint).unwrap(),
+        checkpoint::load::<f32>(&b.checkpoint).unwrap(),
+    );
+    assert_eq!((ca.state.step, cb.state.step), (8, 8));
+    for (ea, eb) in ca.store.entries().iter().zip(cb.store.entries()) {
+        assert!(ea.value.bit_eq(&eb.value), "{} differs", ea.name);
+    }
+    assert_eq!(
+        log_without_times(&dir.path().join("a")),
+        log_without_times(&dir.path().join("b"))
+    );
 }

@@ -2,6 +2,7 @@
 //! multi-view pipeline that turns a scene into model input.
 
 pub mod arkit;
+pub mod check;
 pub mod classes;
 pub mod io;
 pub mod pipeline;

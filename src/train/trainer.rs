@@ -59,6 +59,8 @@ pub struct TrainOptions {
     pub stop_after: Option<u64>,
     /// Stop cleanly after the first step that ends past this instant (the demo's time budget).
     pub deadline: Option<Instant>,
+    /// Drop frames that fail the screening before step 1 (with a warning each) instead of stopping.
+    pub skip_bad_frames: bool,
 }
 
 /// Progress after each step.
@@ -90,6 +92,8 @@ pub enum Event<'a> {
     Validation(usize, &'a MapResult),
     /// A checkpoint was written.
     Checkpoint(&'a Path),
+    /// Something was skipped or looks off (a dropped frame, box or scene); training goes on.
+    Warning(&'a str),
 }
 
 /// What a run ends with.
@@ -190,6 +194,31 @@ pub fn load_split(root: &Path, split: &str, layout: Layout) -> Result<Vec<Arc<Sc
     Ok(scenes.into_iter().map(Arc::new).collect())
 }
 
+/// Reads a split and screens its frames before step 1 (`data::check::screen_frames`): a bad frame stops the
+/// run here, named, unless `skip_bad_frames` drops it with a warning. The reader's own warnings are passed on.
+fn screened_split(
+    opts: &TrainOptions,
+    split: &str,
+    on_event: &mut dyn FnMut(Event),
+) -> Result<Vec<Arc<Scene>>> {
+    let scenes = crate::data::read_split_scenes(&opts.data, split, opts.layout)?;
+    for w in scenes.iter().flat_map(|s| &s.warnings) {
+        on_event(Event::Warning(w));
+    }
+    let (scenes, warnings) = crate::data::check::screen_frames(scenes, opts.skip_bad_frames)
+        .map_err(|e| {
+            Error::msg(format!(
+                "{split} split of {}: {}",
+                opts.data.display(),
+                e.message
+            ))
+        })?;
+    for w in &warnings {
+        on_event(Event::Warning(w));
+    }
+    Ok(scenes.into_iter().map(Arc::new).collect())
+}
+
 /// Validation mAP of the current parameters on `scenes`.
 pub fn validate<T: Float>(
     det: &Detector,
@@ -206,10 +235,10 @@ pub fn train<T: Float>(
     on_event: &mut dyn FnMut(Event),
 ) -> Result<TrainSummary> {
     let t0 = Instant::now();
-    let train_scenes = load_split(&opts.data, "train", opts.layout)?;
+    let train_scenes = screened_split(opts, "train", on_event)?;
     let val_scenes = if opts.validate {
         match crate::data::split_scene_ids(&opts.data, "val", opts.layout) {
-            Ok(ids) if !ids.is_empty() => load_split(&opts.data, "val", opts.layout)?,
+            Ok(ids) if !ids.is_empty() => screened_split(opts, "val", on_event)?,
             _ => Vec::new(),
         }
     } else {
@@ -295,7 +324,25 @@ pub fn train<T: Float>(
             .collect();
         let lr = multistep_lr(tc.lr, state.epoch, &tc.milestones, tc.gamma);
         for batch in Prefetcher::new(jobs, cfg.data.clone(), true) {
-            let batch = batch?;
+            let batch = match batch {
+                Ok(b) => b,
+                Err(e) => {
+                    // a file that passed the screening failed now (changed on disk): keep every completed step
+                    let here = ckpt_dir.join(checkpoint::file_name(state.step));
+                    let p = if last_ckpt.as_ref() == Some(&here) {
+                        here
+                    } else {
+                        save(&store, &opt, &state)?
+                    };
+                    return Err(Error::msg(format!(
+                        "step {}: {e}\ntraining stopped; the {} completed step(s) are in {}: fix or remove the \
+                         file, then continue with --resume",
+                        state.step + 1,
+                        state.step,
+                        p.display()
+                    )));
+                }
+            };
             let ts = Instant::now();
             let ctx = Ctx::new(&store, true);
             let out = det.forward(&ctx, &batch);
