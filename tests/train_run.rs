@@ -468,3 +468,41 @@ fn a_file_broken_mid_run_stops_with_a_checkpoint_and_resumes_bit_identically() {
         log_without_times(&dir.path().join("b"))
     );
 }
+
+#[test]
+fn without_depth_maps_the_nerf_rays_train_the_photometric_loss_alone_with_a_warning() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    make_data(&data, 2, 6);
+    for (p, _) in depth_files(&data) {
+        std::fs::remove_file(p).unwrap();
+    }
+    let cfg = Config::load("tiny").unwrap();
+    assert!(cfg.nerf.as_ref().is_some_and(|n| n.depth_loss));
+    let opts = options(&data, &dir.path().join("run"), cfg, 3);
+    let mut warnings = Vec::new();
+    train::<f32>(&opts, &mut |e| {
+        if let Event::Warning(w) = e {
+            warnings.push(w.to_string())
+        }
+    })
+    .unwrap();
+    assert_eq!(warnings.len(), 1, "{warnings:?}");
+    assert!(
+        warnings[0].contains("2 of 2 training scenes")
+            && warnings[0].contains("photometric loss L_c only"),
+        "{warnings:?}"
+    );
+    let log = std::fs::read_to_string(dir.path().join("run/log.jsonl")).unwrap();
+    let lines: Vec<serde_json::Value> = log
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 3);
+    for l in &lines {
+        let nvs = l["losses"]["nvs_loss"].as_f64().unwrap();
+        let depth = l["losses"]["depth_loss"].as_f64().unwrap();
+        assert!(nvs > 1e-4 && nvs.is_finite(), "{l}");
+        assert_eq!(depth, 0.0, "{l}");
+    }
+}

@@ -67,6 +67,8 @@ pub struct TargetRays {
     pub rgb: Vec<[f32; 3]>,
     /// Target depths in metres (0 = unknown), (R).
     pub depth: Vec<f32>,
+    /// Whether the view has a depth map (without one, every pixel is a ray and only L_c trains on it).
+    pub has_depth: bool,
     /// Grid size (rows, cols).
     pub grid: (usize, usize),
     /// Frame index in the scene.
@@ -246,6 +248,7 @@ fn target_rays(v: &Loaded, frame: usize, margin: usize) -> TargetRays {
         dirs,
         rgb,
         depth,
+        has_depth: v.depth.is_some(),
         grid: (v1 - v0, u1 - u0),
         frame,
     }

@@ -244,6 +244,23 @@ pub fn train<T: Float>(
     } else {
         Vec::new()
     };
+    if opts.config.nerf.is_some() {
+        let without: Vec<&str> = train_scenes
+            .iter()
+            .filter(|s| s.frames.iter().any(|f| f.depth_path.is_none()))
+            .map(|s| s.name.as_str())
+            .collect();
+        if !without.is_empty() {
+            on_event(Event::Warning(&format!(
+                "{} of {} training scenes have frames without a depth map ({}{}): their NeRF rays are drawn \
+                 from every pixel and train the photometric loss L_c only (no depth loss L_d)",
+                without.len(),
+                train_scenes.len(),
+                without[..without.len().min(3)].join(", "),
+                if without.len() > 3 { ", ..." } else { "" }
+            )));
+        }
+    }
     let ckpt_dir = opts.out.join("checkpoints");
     std::fs::create_dir_all(&ckpt_dir)
         .map_err(|e| Error::at(&ckpt_dir, format!("cannot create run directory: {e}")))?;

@@ -7,7 +7,8 @@
 //! Decisions (design.md is followed; where it is silent): the multi-view mean and variance are taken over the
 //! valid views only (the reference lets invalid views contribute the mapping bias and, for the variance, all
 //! views); voxels sample colours and features bilinearly at the same pixel the volume used (PEOM-adjusted);
-//! rays are drawn from the target pixels with depth > 0 with the batch's seed; a ray counts in the losses when
+//! rays are drawn from the target pixels with depth > 0 with the batch's seed (from every pixel of a view without
+//! a depth map, whose rays then train L_c only); a ray counts in the losses when
 //! more than S/16 of its S samples are seen by at least two views (the reference's 8 of 128).
 
 pub mod dis;
@@ -368,14 +369,15 @@ impl NerfBranch {
         rng: &mut SeededRng,
         training: bool,
     ) -> Option<RayOutput<T>> {
-        // the ray batch: target pixels with depth, n_rays without replacement
+        // the ray batch, n_rays without replacement: the target pixels with depth, or every pixel of a view
+        // without a depth map (its rays train L_c only)
         let all: Vec<(usize, usize)> = batch
             .targets
             .iter()
             .enumerate()
             .flat_map(|(t, tr)| {
                 (0..tr.depth.len())
-                    .filter(move |&i| tr.depth[i] > 0.0)
+                    .filter(move |&i| !tr.has_depth || tr.depth[i] > 0.0)
                     .map(move |i| (t, i))
             })
             .collect();

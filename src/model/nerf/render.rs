@@ -124,8 +124,9 @@ pub fn volume_render<T: Float>(sigma: &Tensor<T>, rgb: &Tensor<T>, z: &[f64]) ->
     }
 }
 
-/// Masked losses (docs/reference.md, "NeRF rendering"): Σ mask·‖rgb − gt‖² / (Σ mask + 1e−6) and Σ mask·|d − gt_d|
-/// / (Σ mask + 1e−6).
+/// Masked losses (docs/reference.md, "NeRF rendering"): Σ mask·‖rgb − gt‖² / (Σ mask + 1e−6) and
+/// Σ m_d·|d − gt_d| / (Σ m_d + 1e−6), where m_d = mask ∧ gt_d > 0 (a ray without ground-truth depth, from a
+/// view without a depth map, has no depth term; with depth everywhere m_d = mask).
 pub fn masked_losses<T: Float>(
     out: &Rendered<T>,
     gt_rgb: &[f64],
@@ -133,22 +134,30 @@ pub fn masked_losses<T: Float>(
     mask: &[bool],
 ) -> (Tensor<T>, Tensor<T>) {
     let r = mask.len();
-    let m: Vec<f64> = mask.iter().map(|&b| b as u8 as f64).collect();
-    let denom = m.iter().sum::<f64>() + 1e-6;
-    let mt = Tensor::<T>::from_f64s(&m, &[r]);
+    let weights = |m: Vec<f64>| {
+        let denom = m.iter().sum::<f64>() + 1e-6;
+        (Tensor::<T>::from_f64s(&m, &[r]), 1.0 / denom)
+    };
+    let (mt, scale) = weights(mask.iter().map(|&b| b as u8 as f64).collect());
     let diff = out.rgb.sub(&Tensor::from_f64s(gt_rgb, &[r, 3]));
     let l_rgb = diff
         .mul(&diff)
         .sum_axis(1, false)
         .mul(&mt)
         .sum_all()
-        .mul_scalar(1.0 / denom);
+        .mul_scalar(scale);
+    let (md, scale_d) = weights(
+        mask.iter()
+            .zip(gt_depth)
+            .map(|(&b, &d)| (b && d > 0.0) as u8 as f64)
+            .collect(),
+    );
     let l_depth = out
         .depth
         .sub(&Tensor::from_f64s(gt_depth, &[r]))
         .abs()
-        .mul(&mt)
+        .mul(&md)
         .sum_all()
-        .mul_scalar(1.0 / denom);
+        .mul_scalar(scale_d);
     (l_rgb, l_depth)
 }
