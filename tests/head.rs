@@ -2,6 +2,7 @@
 //! IoU losses, NMS, the valid-mask rule, and PEOM with zero and with known offsets.
 
 use go_n3rdet::Tensor;
+use go_n3rdet::data::GtBox;
 use go_n3rdet::geometry::Aabb;
 use go_n3rdet::model::head::{
     aligned_iou, assign, centerness_of, focal_loss_sum, level_points, level_valid_mask, nms,
@@ -10,6 +11,14 @@ use go_n3rdet::model::head::{
 const O: [f64; 3] = [0.0, 0.0, 0.5];
 const N0: [usize; 3] = [40, 40, 16];
 const V0: [f64; 3] = [0.16, 0.16, 0.2];
+
+fn gt(center: [f64; 3], size: [f64; 3], label: usize) -> GtBox {
+    GtBox {
+        center,
+        size,
+        label,
+    }
+}
 
 fn all_points() -> (Vec<[f64; 3]>, Vec<usize>) {
     let mut pts = Vec::new();
@@ -48,7 +57,7 @@ fn assignment_picks_the_level_before_the_first_sparse_one() {
         counts[0] >= 27 && counts[1] >= 27 && counts[2] < 27,
         "test box must span levels: {counts:?}"
     );
-    let t = assign(&pts, &lv, 3, &[(c, s, 4)], 27, 18);
+    let t = assign(&pts, &lv, 3, &[gt(c, s, 4)], 27, 18);
     let pos: Vec<usize> = (0..pts.len()).filter(|&i| t.labels[i] >= 0).collect();
     assert!(
         pos.iter()
@@ -97,9 +106,9 @@ fn assignment_picks_the_level_before_the_first_sparse_one() {
 fn assignment_small_box_wins_overlaps_and_outside_boxes_get_nothing() {
     let (pts, lv) = all_points();
     // a small chair-sized box inside a large table-sized one, and a box outside the grid
-    let small = ([0.4, 0.4, 0.5], [0.5, 0.5, 0.6], 2usize);
-    let big = ([0.3, 0.3, 0.5], [1.2, 1.2, 0.8], 4usize);
-    let outside = ([10.0, 10.0, 0.5], [1.0, 1.0, 1.0], 7usize);
+    let small = gt([0.4, 0.4, 0.5], [0.5, 0.5, 0.6], 2);
+    let big = gt([0.3, 0.3, 0.5], [1.2, 1.2, 0.8], 4);
+    let outside = gt([10.0, 10.0, 0.5], [1.0, 1.0, 1.0], 7);
     let t = assign(&pts, &lv, 3, &[big, small, outside], 27, 18);
     let by_label = |l: i64| {
         (0..pts.len())
@@ -114,12 +123,12 @@ fn assignment_small_box_wins_overlaps_and_outside_boxes_get_nothing() {
     assert!(!small_pos.is_empty());
     // every point inside both boxes (and selected for both) went to the smaller one
     for &i in &small_pos {
-        assert!(inside(&pts[i], small.0, small.1));
+        assert!(inside(&pts[i], small.center, small.size));
     }
     assert!(
         by_label(4)
             .iter()
-            .all(|&i| !inside(&pts[i], small.0, small.1) || lv[i] != 0),
+            .all(|&i| !inside(&pts[i], small.center, small.size) || lv[i] != 0),
         "overlap goes to the smaller box"
     );
     // no boxes: all negative

@@ -234,7 +234,12 @@ fn head_case<T: Float>(g: &Golden) {
         ([0.3, 0.1, 0.9], [2.4, 2.2, 1.8], 4),
         ([-0.9, 0.6, 0.6], [0.8, 0.9, 1.0], 2),
         ([1.2, -1.1, 0.7], [1.1, 0.7, 1.2], 0),
-    ];
+    ]
+    .map(|(center, size, label)| go_n3rdet::data::GtBox {
+        center,
+        size,
+        label,
+    });
     let losses = head.loss(&outs, &counts, [0.1, -0.2, 0.5], [0.5, 0.5, 0.6], &gt);
     let get = |n: &str| losses.iter().find(|(k, _)| k == n).unwrap().1.clone();
     let (cls, cen, bbox) = (get("cls_loss"), get("center_loss"), get("bbox_loss"));

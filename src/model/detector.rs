@@ -304,12 +304,9 @@ impl Detector {
         }
         let v0 = self.cfg.volume.voxel_size;
         if ctx.training {
-            let gt: Vec<([f64; 3], [f64; 3], usize)> = batch
-                .boxes
-                .iter()
-                .map(|b| (b.center, b.size, b.label))
-                .collect();
-            let mut losses = self.head.loss(&outs, &vol.count, batch.origin, v0, &gt);
+            let mut losses = self
+                .head
+                .loss(&outs, &vol.count, batch.origin, v0, &batch.boxes);
             losses.extend(nerf_losses);
             Output {
                 losses,

@@ -4,6 +4,7 @@
 //! loss, the optional centreness branch, the valid mask, and inference with class-aware axis-aligned NMS.
 
 use crate::config::HeadConfig;
+use crate::data::GtBox;
 use crate::geometry::Aabb;
 use crate::nn::init::prior_bias;
 use crate::nn::layers::{Conv, Init};
@@ -61,12 +62,11 @@ pub fn centerness_of(d: &[f64; 6]) -> f64 {
 
 /// The FCAF3D/ImVoxelNet assignment (docs/reference.md, "Head: target assignment") over all points with their level
 /// index.
-/// `gt` holds (centre, size, label).
 pub fn assign(
     points: &[[f64; 3]],
     levels: &[usize],
     n_levels: usize,
-    gt: &[([f64; 3], [f64; 3], usize)],
+    gt: &[GtBox],
     assign_thr: usize,
     center_thr: usize,
 ) -> Targets {
@@ -82,7 +82,11 @@ pub fn assign(
     // 1-2. face distances and the strict inside test
     let dist: Vec<Vec<[f64; 6]>> = points
         .iter()
-        .map(|p| gt.iter().map(|(c, s, _)| face_distances(p, c, s)).collect())
+        .map(|p| {
+            gt.iter()
+                .map(|g| face_distances(p, &g.center, &g.size))
+                .collect()
+        })
         .collect();
     let inside =
         |pi: usize, b: usize| dist[pi][b].iter().fold(f64::INFINITY, |a, &x| a.min(x)) > 0.0;
@@ -129,7 +133,7 @@ pub fn assign(
         let mut best = (1e8, usize::MAX);
         for b in 0..b_n {
             if inside(pi, b) && levels[pi] == best_level[b] && ctr[pi][b] > thresh[b] {
-                let vol = gt[b].1[0] * gt[b].1[1] * gt[b].1[2];
+                let vol = gt[b].size[0] * gt[b].size[1] * gt[b].size[2];
                 if vol < best.0 {
                     best = (vol, b);
                 }
@@ -137,7 +141,7 @@ pub fn assign(
         }
         if best.1 != usize::MAX {
             let b = best.1;
-            labels[pi] = gt[b].2 as i64;
+            labels[pi] = gt[b].label as i64;
             let d = dist[pi][b];
             let p = points[pi];
             boxes[pi] = [
@@ -390,7 +394,7 @@ impl Head {
         count: &[u32],
         origin: [f64; 3],
         v0: [f64; 3],
-        gt: &[([f64; 3], [f64; 3], usize)],
+        gt: &[GtBox],
     ) -> Vec<(String, Tensor<T>)> {
         let sizes: Vec<[usize; 3]> = outs.iter().map(|o| o.size).collect();
         let (pts, lv) = self.points(&sizes, origin, v0);
