@@ -5,6 +5,7 @@
 //!
 //! Run: `cargo bench --bench nerf`
 
+use go_n3rdet::model::nerf::RayTargets;
 use std::time::Duration;
 
 use criterion::{Criterion, criterion_group, criterion_main};
@@ -53,7 +54,17 @@ fn bench_render(c: &mut Criterion) {
         b.iter(|| {
             let ctx = Ctx::new(&store, true);
             let maps = nb.source_maps(&ctx, &p2, &batch);
-            let o = nb.render_at(&ctx, &maps, &batch, &rays, &z, &gt_rgb, &gt_d);
+            let o = nb.render_at(
+                &ctx,
+                &maps,
+                &batch,
+                &rays,
+                &z,
+                RayTargets {
+                    rgb: &gt_rgb,
+                    depth: &gt_d,
+                },
+            );
             o.rgb_loss.add(&o.depth_loss).backward();
             store.zero_grad();
         })

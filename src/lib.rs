@@ -14,11 +14,7 @@
 //! assert_eq!(w.grad().unwrap().shape(), [8, 3, 3, 3]);
 //! ```
 
-#![allow(
-    clippy::needless_range_loop,
-    clippy::too_many_arguments,
-    clippy::manual_is_multiple_of
-)]
+#![allow(clippy::needless_range_loop, clippy::manual_is_multiple_of)]
 
 pub mod ablate;
 pub mod autograd;

@@ -8,6 +8,7 @@ mod common;
 
 use go_n3rdet::config::Config;
 use go_n3rdet::model::Detector;
+use go_n3rdet::model::nerf::RayTargets;
 use go_n3rdet::model::nerf::dis::{BucketGrid, knn_mean_distance_brute, mix_densities};
 use go_n3rdet::model::nerf::oom_combine;
 use go_n3rdet::model::nerf::render::{inverse_cdf, stratified_depths, volume_render};
@@ -392,8 +393,7 @@ fn dis_render_with_fixed_depths_matches_finite_differences() {
         &batch,
         &voxels,
         &rays,
-        &mut SeededRng::new(2),
-        true,
+        Some(&mut SeededRng::new(2)),
     );
     assert_eq!(
         z.len(),
@@ -406,7 +406,17 @@ fn dis_render_with_fixed_depths_matches_finite_differences() {
         s.set_tracked("mapping.weight", xs[1].clone());
         let c = Ctx::new(&s, true);
         let m = nb.source_maps(&c, &p2, &batch);
-        let o = nb.render_at(&c, &m, &batch, &rays, &z, &gt_rgb, &gt_d);
+        let o = nb.render_at(
+            &c,
+            &m,
+            &batch,
+            &rays,
+            &z,
+            RayTargets {
+                rgb: &gt_rgb,
+                depth: &gt_d,
+            },
+        );
         o.rgb_loss.add(&o.depth_loss)
     };
     let inputs = vec![
@@ -455,8 +465,7 @@ fn depths_with(edit: impl Fn(&mut go_n3rdet::config::NerfConfig)) -> (Vec<f64>, 
         &batch,
         &voxels,
         &rays,
-        &mut SeededRng::new(9),
-        true,
+        Some(&mut SeededRng::new(9)),
     );
     (z, rays.len())
 }

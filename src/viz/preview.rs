@@ -26,14 +26,13 @@ pub struct DrawBox {
 pub fn draw_box_edges(
     cv: &mut Canvas,
     cam: &Camera,
-    b: &Aabb,
+    bx: &DrawBox,
     ox: f64,
     oy: f64,
     scale: f64,
-    color: [u8; 3],
-    thick: i64,
     region: (f64, f64),
 ) {
+    let (b, color, thick) = (&bx.aabb, bx.color, bx.thick);
     let w2c = cam.world_to_cam();
     let (fx, fy, cx, cy) = cam.fxfycxcy();
     let corners = b.corners();
@@ -194,17 +193,7 @@ fn sheet(
         cv.blit(&thumb, ox, oy);
         let cam = &scene.frames[fi].camera;
         for b in boxes {
-            draw_box_edges(
-                &mut cv,
-                cam,
-                &b.aabb,
-                ox as f64,
-                oy as f64,
-                scale,
-                b.color,
-                b.thick,
-                (w0, h0),
-            );
+            draw_box_edges(&mut cv, cam, b, ox as f64, oy as f64, scale, (w0, h0));
         }
         cv.text(ox + 3, oy + 3, &scene.frames[fi].name, [255, 255, 255], 1);
     }

@@ -27,6 +27,15 @@ use crate::tensor::{Float, SeededRng, Tensor};
 use mlp::VanillaNerf;
 use render::{inverse_cdf, masked_losses, stratified_depths, volume_render};
 
+/// The ground truth of a ray batch: colours (R·3, RGB in [0, 1]) and depths (R, metres; 0 = unknown).
+#[derive(Clone, Copy, Debug)]
+pub struct RayTargets<'a> {
+    /// Target colours.
+    pub rgb: &'a [f64],
+    /// Target depths.
+    pub depth: &'a [f64],
+}
+
 /// The NeRF branch's modules.
 #[derive(Clone, Debug)]
 pub struct NerfBranch {
@@ -405,9 +414,12 @@ impl NerfBranch {
             .iter()
             .map(|&(t, i)| batch.targets[t].depth[i] as f64)
             .collect();
-        Some(self.render_given(
-            ctx, maps, batch, voxel_pts, &rays, &gt_rgb, &gt_depth, rng, training,
-        ))
+        let z = self.sample_depths(ctx, maps, batch, voxel_pts, &rays, training.then_some(rng));
+        let gt = RayTargets {
+            rgb: &gt_rgb,
+            depth: &gt_depth,
+        };
+        Some(self.render_at(ctx, maps, batch, &rays, &z, gt))
     }
 
     /// Renders every ray of target view `t` of `batch` in chunks of `chunk` rays, without gradient and with
@@ -424,7 +436,6 @@ impl NerfBranch {
         let tr = &batch.targets[t];
         let mut rgb = Vec::with_capacity(tr.dirs.len());
         let mut depth = Vec::with_capacity(tr.dirs.len());
-        let mut rng = SeededRng::new(0);
         crate::autograd::no_grad(|| {
             for start in (0..tr.dirs.len()).step_by(chunk.max(1)) {
                 let end = (start + chunk.max(1)).min(tr.dirs.len());
@@ -435,9 +446,12 @@ impl NerfBranch {
                     .flat_map(|i| tr.rgb[i].map(|x| x as f64))
                     .collect();
                 let gt_d: Vec<f64> = (start..end).map(|i| tr.depth[i] as f64).collect();
-                let o = self.render_given(
-                    ctx, maps, batch, voxel_pts, &rays, &gt_rgb, &gt_d, &mut rng, false,
-                );
+                let z = self.sample_depths(ctx, maps, batch, voxel_pts, &rays, None);
+                let gt = RayTargets {
+                    rgb: &gt_rgb,
+                    depth: &gt_d,
+                };
+                let o = self.render_at(ctx, maps, batch, &rays, &z, gt);
                 let c = o.rgb.to_f64_vec();
                 rgb.extend(c.chunks(3).map(|p| [p[0] as f32, p[1] as f32, p[2] as f32]));
                 depth.extend(o.depth.to_f64_vec().iter().map(|&d| d as f32));
@@ -472,23 +486,6 @@ impl NerfBranch {
         }
     }
 
-    /// Renders the given rays (see [`NerfBranch::render_rays`]); `rng` jitters samples when `training`.
-    pub fn render_given<T: Float>(
-        &self,
-        ctx: &Ctx<T>,
-        maps: &SourceMaps<T>,
-        batch: &ViewBatch,
-        voxel_pts: &[[f64; 3]],
-        rays: &[([f64; 3], [f64; 3])],
-        gt_rgb: &[f64],
-        gt_depth: &[f64],
-        rng: &mut SeededRng,
-        training: bool,
-    ) -> RayOutput<T> {
-        let z = self.sample_depths(ctx, maps, batch, voxel_pts, rays, rng, training);
-        self.render_at(ctx, maps, batch, rays, &z, gt_rgb, gt_depth)
-    }
-
     /// The sample depths of the configured sampler (R·S): stratified uniform, or DIS (docs/decisions.md, "DIS")
     /// from the
     /// coarse density (computed without gradient, as the reference does) and the voxel proximity; a function of
@@ -500,13 +497,12 @@ impl NerfBranch {
         batch: &ViewBatch,
         voxel_pts: &[[f64; 3]],
         rays: &[([f64; 3], [f64; 3])],
-        rng: &mut SeededRng,
-        training: bool,
+        mut jitter: Option<&mut SeededRng>,
     ) -> Vec<f64> {
         let cfg = &self.cfg;
         let r = rays.len();
         let nu = cfg.n_uniform;
-        let z_u = stratified_depths(r, nu, cfg.near, cfg.far, training.then_some(&mut *rng));
+        let z_u = stratified_depths(r, nu, cfg.near, cfg.far, jitter.as_deref_mut());
         match cfg.sampler {
             Sampler::Uniform => z_u,
             Sampler::Dis => {
@@ -524,13 +520,7 @@ impl NerfBranch {
                     })
                     .collect();
                 let w = dis::mix_densities(&rho_m, &rho_v, nu, cfg.dis_alpha, cfg.dis_beta);
-                let zi = inverse_cdf(
-                    &z_u,
-                    &w,
-                    nu,
-                    cfg.n_importance,
-                    training.then_some(&mut *rng),
-                );
+                let zi = inverse_cdf(&z_u, &w, nu, cfg.n_importance, jitter);
                 match cfg.render_from {
                     RenderFrom::Importance => zi,
                     RenderFrom::Union => {
@@ -562,8 +552,7 @@ impl NerfBranch {
         batch: &ViewBatch,
         rays: &[([f64; 3], [f64; 3])],
         z: &[f64],
-        gt_rgb: &[f64],
-        gt_depth: &[f64],
+        gt: RayTargets,
     ) -> RayOutput<T> {
         let r = rays.len();
         let s = z.len() / r;
@@ -573,7 +562,7 @@ impl NerfBranch {
         let mask: Vec<bool> = (0..r)
             .map(|i| pix_mask[i * s..(i + 1) * s].iter().filter(|&&b| b).count() > need)
             .collect();
-        let (rgb_loss, depth_loss) = masked_losses(&out, gt_rgb, gt_depth, &mask);
+        let (rgb_loss, depth_loss) = masked_losses(&out, gt.rgb, gt.depth, &mask);
         RayOutput {
             rgb_loss,
             depth_loss,
