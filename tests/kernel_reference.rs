@@ -79,10 +79,7 @@ fn tiled_conv_matches_direct_convolution() {
         let w = rt(&ws, -1.0, 1.0, 100 + i as u64);
         let b = rt(&[ws[0]], -1.0, 1.0, 200 + i as u64);
         let (want, ys) = naive_conv3d(x.data(), xs, w.data(), ws, Some(b.data()), s, p);
-        let kdim = ws[1] * ws[2] * ws[3] * ws[4];
-        // the default tile (one GEMM over every item), 5-column tiles (per item), and 37-column tiles (across
-        // items, split between them: cases 0 and 4 have 30 and 36 output positions per item)
-        for budget in [None, Some(8 * kdim * 5), Some(8 * kdim * 37)] {
+        for budget in [None, Some(8 * ws[1] * ws[2] * ws[3] * ws[4] * 5)] {
             set_thread_im2col_budget(budget);
             let got = if xs[2] == 1 && ws[2] == 1 {
                 let x2 = x.reshape(&[xs[0], xs[1], xs[3], xs[4]]);
@@ -105,40 +102,6 @@ fn tiled_conv_matches_direct_convolution() {
             assert!(err32 < 1e-4, "case {i}: f32 error {err32}");
         }
         set_thread_im2col_budget(None);
-    }
-}
-
-/// The gradients of a convolution over two batch items, with tiles spanning the items (the default and 37
-/// columns) and within each item (5 columns): the same up to f64 rounding, and the loss agrees too.
-#[test]
-fn conv_gradients_agree_across_tilings_over_batch_items() {
-    for (xs, ws, s, p) in [
-        ([2, 3, 1, 9, 11], [4, 3, 1, 3, 3], [1, 2, 2], [0, 1, 1]),
-        ([3, 2, 6, 5, 7], [3, 2, 3, 3, 3], [2, 2, 2], [1, 1, 1]),
-    ] {
-        let kdim = ws[1] * ws[2] * ws[3] * ws[4];
-        let x0 = rt(&xs, -1.0, 1.0, 7);
-        let w0 = rt(&ws, -1.0, 1.0, 8);
-        let g0 = rt(&xs, -1.0, 1.0, 9); // its first y.numel() values weight the outputs
-        let mut results = Vec::new();
-        for budget in [None, Some(8 * kdim * 5), Some(8 * kdim * 37)] {
-            set_thread_im2col_budget(budget);
-            let (x, w) = (x0.clone().with_grad(), w0.clone().with_grad());
-            let y = x.conv3d(&w, None, s, p);
-            let weight = g0
-                .reshape(&[g0.numel()])
-                .narrow(0, 0, y.numel())
-                .reshape(y.shape());
-            let loss = y.mul(&weight).sum_all();
-            loss.backward();
-            results.push((loss.item(), x.grad().unwrap(), w.grad().unwrap()));
-        }
-        set_thread_im2col_budget(None);
-        for r in &results[1..] {
-            assert!((r.0 - results[0].0).abs() < 1e-10);
-            assert!(r.1.max_abs_diff(&results[0].1) < 1e-12, "dx");
-            assert!(r.2.max_abs_diff(&results[0].2) < 1e-12, "dw");
-        }
     }
 }
 

@@ -197,26 +197,11 @@ fn kernel_offsets(g: &ConvGeom, rem: usize) -> (usize, usize, usize) {
 
 /// Fills `col` (kdim × cols) with the im2col columns p0..p0+cols of one batch item `x` (cin × p_in).
 fn im2col<T: Float>(x: &[T], g: &ConvGeom, p0: usize, cols: usize, col: &mut [T]) {
-    im2col_at(x, g, p0, cols, col, cols, 0);
-}
-
-/// Writes the im2col columns p0..p0+cols of one batch item `x` into columns off..off+cols of `col`, a
-/// (kdim × ld) row-major matrix (a tile whose columns span several batch items).
-fn im2col_at<T: Float>(
-    x: &[T],
-    g: &ConvGeom,
-    p0: usize,
-    cols: usize,
-    col: &mut [T],
-    ld: usize,
-    off: usize,
-) {
     let kk = g.kk();
     let pin = g.p_in();
     let rs = runs(g, p0, cols);
     let sx = g.stride[2];
-    col.par_chunks_mut(ld).enumerate().for_each(|(r, row)| {
-        let row = &mut row[off..off + cols];
+    col.par_chunks_mut(cols).enumerate().for_each(|(r, row)| {
         let (c, rem) = (r / kk, r % kk);
         let (kz, ky, kx) = kernel_offsets(g, rem);
         let xc = &x[c * pin..(c + 1) * pin];
@@ -243,20 +228,6 @@ fn im2col_at<T: Float>(
 
 /// Adds the columns `dcol` (kdim × cols) back into the input gradient `dx` (cin × p_in) of one batch item.
 fn col2im_add<T: Float>(dcol: &[T], g: &ConvGeom, p0: usize, cols: usize, dx: &mut [T]) {
-    col2im_add_at(dcol, g, p0, cols, dx, cols, 0);
-}
-
-/// Adds columns off..off+cols of `dcol` (kdim × ld) back into `dx` (cin × p_in) of one batch item, as the
-/// im2col columns p0..p0+cols.
-fn col2im_add_at<T: Float>(
-    dcol: &[T],
-    g: &ConvGeom,
-    p0: usize,
-    cols: usize,
-    dx: &mut [T],
-    ld: usize,
-    off: usize,
-) {
     let kk = g.kk();
     let rs = runs(g, p0, cols);
     let sx = g.stride[2];
@@ -264,8 +235,7 @@ fn col2im_add_at<T: Float>(
         .enumerate()
         .for_each(|(c, dxc)| {
             for rem in 0..kk {
-                let r = c * kk + rem;
-                let row = &dcol[r * ld + off..r * ld + off + cols];
+                let row = &dcol[(c * kk + rem) * cols..(c * kk + rem + 1) * cols];
                 let (kz, ky, kx) = kernel_offsets(g, rem);
                 for run in &rs {
                     if let Some((base, ix0, lo, hi)) = run_span(g, run, kz, ky, kx) {
@@ -285,66 +255,6 @@ fn col2im_add_at<T: Float>(
                 }
             }
         });
-}
-
-/// One batch item's share of a column tile over all items: item `b`, its output columns p0..p0+cols, at
-/// column `off` of the tile.
-struct Segment {
-    b: usize,
-    p0: usize,
-    cols: usize,
-    off: usize,
-}
-
-/// The column tiles over all batch items' output positions (global column q = b·p_out + position), each
-/// split into per-item segments. Used when one item has fewer positions than a tile holds, so that one GEMM
-/// covers several views (a GEMM over 20 positions per view would mostly stream the weights); the tiling
-/// depends only on the geometry, never on the thread count.
-fn batch_tiles(g: &ConvGeom, tile: usize) -> Vec<(usize, Vec<Segment>)> {
-    let p = g.p_out();
-    let total = g.n * p;
-    (0..total)
-        .step_by(tile.max(1))
-        .map(|q0| {
-            let cols = tile.min(total - q0);
-            let mut segs = Vec::new();
-            let mut q = q0;
-            while q < q0 + cols {
-                let (b, p0) = (q / p, q % p);
-                let n = (p - p0).min(q0 + cols - q);
-                segs.push(Segment {
-                    b,
-                    p0,
-                    cols: n,
-                    off: q - q0,
-                });
-                q += n;
-            }
-            (cols, segs)
-        })
-        .collect()
-}
-
-/// Whether the convolution runs as GEMMs over column tiles that span batch items.
-fn spans_items(g: &ConvGeom, tile: usize) -> bool {
-    g.n > 1 && g.p_out() < tile
-}
-
-/// Copies rows of `src` (rows × p per item, row stride p) for a tile's segments into `dst` (rows × ld).
-fn gather_tile<T: Float>(
-    src: &[T],
-    rows: usize,
-    p: usize,
-    segs: &[Segment],
-    dst: &mut [T],
-    ld: usize,
-) {
-    dst.par_chunks_mut(ld).enumerate().for_each(|(r, row)| {
-        for s in segs {
-            let from = (s.b * rows + r) * p + s.p0;
-            row[s.off..s.off + s.cols].copy_from_slice(&src[from..from + s.cols]);
-        }
-    });
 }
 
 fn rm<T: Float>(s: &[T], rows: usize, cols: usize, ld: usize) -> MatRef<'_, T> {
@@ -368,38 +278,6 @@ pub fn conv_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom
     let mut y = vec![T::zero(); g.n * g.cout * p];
     let par = gemm_par();
     let tile = g.tile_cols::<T>();
-    if spans_items(g, tile) {
-        let mut col = vec![T::zero(); kd * tile];
-        let mut out = vec![T::zero(); g.cout * tile];
-        for (cols, segs) in batch_tiles(g, tile) {
-            let cb = &mut col[..kd * cols];
-            for sg in &segs {
-                let xb = &x[sg.b * g.cin * pin..(sg.b + 1) * g.cin * pin];
-                im2col_at(xb, g, sg.p0, sg.cols, cb, cols, sg.off);
-            }
-            let ob = &mut out[..g.cout * cols];
-            matmul(
-                rm_mut(ob, g.cout, cols, cols),
-                Accum::Replace,
-                rm(w, g.cout, kd, kd),
-                rm(cb, kd, cols, cols),
-                T::one(),
-                par,
-            );
-            // scatter the tile's columns to their items (adding the bias on the way)
-            y.par_chunks_mut(p).enumerate().for_each(|(row, yr)| {
-                let (b, o) = (row / g.cout, row % g.cout);
-                let bv = bias.map_or(T::zero(), |bs| bs[o]);
-                for sg in segs.iter().filter(|sg| sg.b == b) {
-                    let src = &ob[o * cols + sg.off..o * cols + sg.off + sg.cols];
-                    for (d, &v) in yr[sg.p0..sg.p0 + sg.cols].iter_mut().zip(src) {
-                        *d = v + bv;
-                    }
-                }
-            });
-        }
-        return y;
-    }
     let mut col = if g.pointwise() {
         Vec::new()
     } else {
@@ -450,28 +328,6 @@ pub fn conv_backward_data<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Vec<T> {
     let mut dx = vec![T::zero(); g.n * g.cin * pin];
     let par = gemm_par();
     let tile = g.tile_cols::<T>();
-    if spans_items(g, tile) {
-        let mut dcol = vec![T::zero(); kd * tile];
-        let mut dyt = vec![T::zero(); g.cout * tile];
-        for (cols, segs) in batch_tiles(g, tile) {
-            let dyb = &mut dyt[..g.cout * cols];
-            gather_tile(dy, g.cout, p, &segs, dyb, cols);
-            let cb = &mut dcol[..kd * cols];
-            matmul(
-                rm_mut(cb, kd, cols, cols),
-                Accum::Replace,
-                rm(w, g.cout, kd, kd).transpose(),
-                rm(dyb, g.cout, cols, cols),
-                T::one(),
-                par,
-            );
-            for sg in &segs {
-                let dxb = &mut dx[sg.b * g.cin * pin..(sg.b + 1) * g.cin * pin];
-                col2im_add_at(cb, g, sg.p0, sg.cols, dxb, cols, sg.off);
-            }
-        }
-        return dx;
-    }
     let mut dcol = if g.pointwise() {
         Vec::new()
     } else {
@@ -515,28 +371,6 @@ pub fn conv_backward_weight<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Vec<T>
     let mut dw = vec![T::zero(); g.cout * kd];
     let par = gemm_par();
     let tile = g.tile_cols::<T>();
-    if spans_items(g, tile) {
-        let mut col = vec![T::zero(); kd * tile];
-        let mut dyt = vec![T::zero(); g.cout * tile];
-        for (cols, segs) in batch_tiles(g, tile) {
-            let cb = &mut col[..kd * cols];
-            for sg in &segs {
-                let xb = &x[sg.b * g.cin * pin..(sg.b + 1) * g.cin * pin];
-                im2col_at(xb, g, sg.p0, sg.cols, cb, cols, sg.off);
-            }
-            let dyb = &mut dyt[..g.cout * cols];
-            gather_tile(dy, g.cout, p, &segs, dyb, cols);
-            matmul(
-                rm_mut(&mut dw, g.cout, kd, kd),
-                Accum::Add,
-                rm(dyb, g.cout, cols, cols),
-                rm(cb, kd, cols, cols).transpose(),
-                T::one(),
-                par,
-            );
-        }
-        return dw;
-    }
     let mut col = if g.pointwise() {
         Vec::new()
     } else {
