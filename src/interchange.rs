@@ -154,6 +154,14 @@ pub fn write_trace<T: Float>(config: &Config, seed: u64, path: &Path) -> Result<
         ("seed".to_string(), seed.to_string()),
         ("dtype".to_string(), T::NAME.to_string()),
         ("scene".to_string(), scene.name.clone()),
+        (
+            "order".to_string(),
+            arrays
+                .iter()
+                .map(|a| a.name.as_str())
+                .collect::<Vec<_>>()
+                .join("\n"),
+        ),
     ]);
     let dtype = if T::NAME == "f64" {
         FileDtype::F64
@@ -174,4 +182,141 @@ fn tempfile_dir() -> Result<std::path::PathBuf> {
     ));
     std::fs::create_dir_all(&d).map_err(|e| Error::at(&d, format!("cannot create: {e}")))?;
     Ok(d)
+}
+
+/// How one tensor of two traces compares (`go-n3rdet compare`).
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct TensorDiff {
+    /// Tensor name.
+    pub name: String,
+    /// Shape in A.
+    pub shape_a: Vec<usize>,
+    /// Shape in B.
+    pub shape_b: Vec<usize>,
+    /// Max |a − b|.
+    pub max_abs: f64,
+    /// Max |a − b| / |b| over elements with b ≠ 0.
+    pub max_rel: f64,
+    /// Share of elements with |a − b| > atol + rtol·|b|.
+    pub outside: f64,
+    /// Max distance in units in the last place, when both traces have the same element type.
+    pub max_ulp: Option<u64>,
+    /// Outside the tolerance (any element outside, or the shapes differ).
+    pub exceeds: bool,
+}
+
+/// Two traces compared tensor by tensor, in data-flow order.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct TraceComparison {
+    /// Element types of A and B (`f32`, `f64`, or `?` when not a trace).
+    pub dtypes: (String, String),
+    /// Relative and absolute tolerance.
+    pub rtol: f64,
+    /// Absolute tolerance.
+    pub atol: f64,
+    /// Every tensor present in both.
+    pub tensors: Vec<TensorDiff>,
+    /// The first tensor, in data-flow order, outside the tolerance.
+    pub first_divergence: Option<String>,
+    /// Names only in A.
+    pub only_in_a: Vec<String>,
+    /// Names only in B.
+    pub only_in_b: Vec<String>,
+}
+
+/// The position of a value on the line of representable numbers of its type, so that adjacent values differ
+/// by 1 (signed magnitude made monotonic).
+fn ulp_index(x: f64, f32_type: bool) -> i128 {
+    if f32_type {
+        let u = (x as f32).to_bits();
+        let m = (u & 0x7fff_ffff) as i128;
+        if u >> 31 == 1 { -m } else { m }
+    } else {
+        let u = x.to_bits();
+        let m = (u & 0x7fff_ffff_ffff_ffff) as i128;
+        if u >> 63 == 1 { -m } else { m }
+    }
+}
+
+/// Compares every tensor that two traces share (A against the reference B): element `i` is outside the tolerance
+/// when |a − b| > `atol` + `rtol`·|b| (NumPy's `allclose`). The order is A's recorded data flow (inputs,
+/// parameters, activations, losses, gradients), or by name prefix in that order for files without one.
+pub fn compare_traces(a: &Path, b: &Path, rtol: f64, atol: f64) -> Result<TraceComparison> {
+    let (ta, ma) = crate::nn::weights::read_safetensors(a)?;
+    let (tb, mb) = crate::nn::weights::read_safetensors(b)?;
+    let dtype = |m: &HashMap<String, String>| m.get("dtype").cloned().unwrap_or_else(|| "?".into());
+    let (da, db) = (dtype(&ma), dtype(&mb));
+    let same_type = da == db && (da == "f32" || da == "f64");
+    let rank = |n: &str| {
+        ["input.", "param.", "act.", "loss.", "grad."]
+            .iter()
+            .position(|p| n.starts_with(p))
+            .unwrap_or(5)
+    };
+    let mut order: Vec<String> = match ma.get("order") {
+        Some(o) => o.lines().map(String::from).collect(),
+        None => ta.iter().map(|t| t.name.clone()).collect(),
+    };
+    if ma.get("order").is_none() {
+        order.sort_by(|x, y| (rank(x), x).cmp(&(rank(y), y)));
+    }
+    let by_b: HashMap<&str, &NamedArray> = tb.iter().map(|t| (t.name.as_str(), t)).collect();
+    let by_a: HashMap<&str, &NamedArray> = ta.iter().map(|t| (t.name.as_str(), t)).collect();
+    let mut tensors = Vec::new();
+    let mut only_in_a = Vec::new();
+    for name in &order {
+        let Some(x) = by_a.get(name.as_str()) else {
+            continue;
+        };
+        let Some(y) = by_b.get(name.as_str()) else {
+            only_in_a.push(name.clone());
+            continue;
+        };
+        let mut d = TensorDiff {
+            name: name.clone(),
+            shape_a: x.shape.clone(),
+            shape_b: y.shape.clone(),
+            max_abs: 0.0,
+            max_rel: 0.0,
+            outside: 0.0,
+            max_ulp: same_type.then_some(0),
+            exceeds: x.shape != y.shape,
+        };
+        if !d.exceeds {
+            let mut out = 0usize;
+            for (&p, &q) in x.data.iter().zip(&y.data) {
+                let e = (p - q).abs();
+                let bad = !(e <= atol + rtol * q.abs()) && !(p == q);
+                out += bad as usize;
+                d.max_abs = d.max_abs.max(if e.is_nan() { f64::INFINITY } else { e });
+                if q != 0.0 {
+                    d.max_rel = d.max_rel.max(e / q.abs());
+                }
+                if let Some(u) = d.max_ulp.as_mut() {
+                    let f32_type = da == "f32";
+                    let dist = (ulp_index(p, f32_type) - ulp_index(q, f32_type)).unsigned_abs();
+                    *u = (*u).max(dist.min(u64::MAX as u128) as u64);
+                }
+            }
+            d.outside = out as f64 / x.data.len().max(1) as f64;
+            d.exceeds = out > 0;
+        }
+        tensors.push(d);
+    }
+    let mut only_in_b: Vec<String> = tb
+        .iter()
+        .filter(|t| !by_a.contains_key(t.name.as_str()))
+        .map(|t| t.name.clone())
+        .collect();
+    only_in_b.sort_by(|x, y| (rank(x), x).cmp(&(rank(y), y)));
+    let first_divergence = tensors.iter().find(|t| t.exceeds).map(|t| t.name.clone());
+    Ok(TraceComparison {
+        dtypes: (da, db),
+        rtol,
+        atol,
+        tensors,
+        first_divergence,
+        only_in_a,
+        only_in_b,
+    })
 }

@@ -218,6 +218,24 @@ enum Cmd {
         #[arg(long, value_enum, default_value = "f32")]
         dtype: DtypeArg,
     },
+    /// Compare two traces tensor by tensor (A against the reference B), in data-flow order: max abs / rel error,
+    /// share outside tolerance, ULP distance, the first divergence, and tensors missing on either side. Exits 1
+    /// when a tensor exceeds the tolerance or shapes differ.
+    Compare {
+        /// The trace under test.
+        a: PathBuf,
+        /// The reference trace.
+        b: PathBuf,
+        /// Relative tolerance: |a − b| ≤ atol + rtol·|b|.
+        #[arg(long, default_value_t = 1e-5)]
+        rtol: f64,
+        /// Absolute tolerance.
+        #[arg(long, default_value_t = 1e-8)]
+        atol: f64,
+        /// Also write the comparison as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Everything on defaults: synthetic rooms -> training of `small` from scratch -> held-out mAP -> pictures.
     Demo {
         /// Output folder.
@@ -546,6 +564,13 @@ fn run(cli: Cli) -> Result<()> {
                 println!("  {sp}: {}", names.join(" "));
             }
         }
+        Cmd::Compare {
+            a,
+            b,
+            rtol,
+            atol,
+            json,
+        } => cmd_compare(&a, &b, rtol, atol, json.as_deref())?,
         Cmd::Check {
             data: root,
             layout,
@@ -878,6 +903,67 @@ fn run(cli: Cli) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// `go-n3rdet compare`: one line per shared tensor, the first divergence, the missing names; exit 1 beyond
+/// tolerance.
+fn cmd_compare(
+    a: &std::path::Path,
+    b: &std::path::Path,
+    rtol: f64,
+    atol: f64,
+    json: Option<&std::path::Path>,
+) -> Result<()> {
+    let c = go_n3rdet::interchange::compare_traces(a, b, rtol, atol)?;
+    println!(
+        "A = {} ({}), B = {} ({}); outside means |a - b| > {atol:e} + {rtol:e}·|b|",
+        a.display(),
+        c.dtypes.0,
+        b.display(),
+        c.dtypes.1
+    );
+    println!(
+        "{:<48} {:>18} {:>10} {:>10} {:>9} {:>10}",
+        "tensor", "shape", "max abs", "max rel", "outside", "max ULP"
+    );
+    for t in &c.tensors {
+        let shape = if t.shape_a == t.shape_b {
+            format!("{:?}", t.shape_a)
+        } else {
+            format!("{:?} vs {:?}", t.shape_a, t.shape_b)
+        };
+        let ulp = t.max_ulp.map_or("-".to_string(), |u| u.to_string());
+        println!(
+            "{:<48} {:>18} {:>10.3e} {:>10.3e} {:>8.3}% {:>10}{}",
+            t.name,
+            shape,
+            t.max_abs,
+            t.max_rel,
+            100.0 * t.outside,
+            ulp,
+            if t.exceeds { "  EXCEEDS" } else { "" }
+        );
+    }
+    for (side, names) in [("A", &c.only_in_a), ("B", &c.only_in_b)] {
+        if !names.is_empty() {
+            println!("only in {side} ({}): {}", names.len(), names.join(", "));
+        }
+    }
+    if let Some(p) = json {
+        let text = serde_json::to_string_pretty(&c).map_err(|e| Error::msg(e.to_string()))?;
+        data::io::write_atomic(p, text.as_bytes())?;
+    }
+    let n_bad = c.tensors.iter().filter(|t| t.exceeds).count();
+    match &c.first_divergence {
+        Some(first) => Err(Error::msg(format!(
+            "{n_bad} of {} tensors exceed the tolerance; the first in data-flow order is {first}",
+            c.tensors.len()
+        ))),
+        None => {
+            println!("all {} shared tensors within tolerance", c.tensors.len());
+            Ok(())
+        }
+    }
 }
 
 /// `go-n3rdet check`: the per-scene summary, every finding with its file, and exit 1 on errors.

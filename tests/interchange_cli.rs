@@ -298,3 +298,98 @@ fn zero_threads_is_refused() {
     // and 1 works
     assert!(run_ok(bin().args(["--threads", "1", "info"])).contains("thread"));
 }
+
+/// Runs `compare A B` with extra args: (exit code, stdout, stderr).
+fn compare(a: &Path, b: &Path, extra: &[&str]) -> (i32, String, String) {
+    let out = bin()
+        .arg("compare")
+        .arg(a)
+        .arg(b)
+        .args(extra)
+        .output()
+        .unwrap();
+    (
+        out.status.code().unwrap(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn compare_finds_the_first_divergence_and_lists_missing_tensors() {
+    use go_n3rdet::nn::weights::encode_safetensors;
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = Config::load("tiny").unwrap();
+    let (a, b) = (
+        dir.path().join("a.safetensors"),
+        dir.path().join("b.safetensors"),
+    );
+    write_trace::<f32>(&cfg, 2, &a).unwrap();
+    write_trace::<f32>(&cfg, 2, &b).unwrap();
+    // identical traces: every tensor at 0 ULP, exit 0
+    let json = dir.path().join("c.json");
+    let (code, out, err) = compare(
+        &a,
+        &b,
+        &[
+            "--rtol",
+            "0",
+            "--atol",
+            "0",
+            "--json",
+            json.to_str().unwrap(),
+        ],
+    );
+    assert_eq!(code, 0, "{out}{err}");
+    assert!(out.contains("within tolerance"), "{out}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let tensors = report["tensors"].as_array().unwrap();
+    assert!(tensors.len() > 100);
+    assert!(
+        tensors
+            .iter()
+            .all(|t| t["max_ulp"] == 0 && t["exceeds"] == false)
+    );
+    // data-flow order: inputs, then parameters, activations, losses, gradients
+    let names: Vec<&str> = tensors
+        .iter()
+        .map(|t| t["name"].as_str().unwrap())
+        .collect();
+    let first_of = |p: &str| names.iter().position(|n| n.starts_with(p)).unwrap();
+    assert!(first_of("input.") < first_of("param.") && first_of("param.") < first_of("act."));
+    assert!(first_of("act.") < first_of("loss.") && first_of("loss.") < first_of("grad."));
+    assert!(
+        names.iter().position(|n| *n == "act.backbone.c2").unwrap()
+            < names.iter().position(|n| *n == "act.neck_3d.out0").unwrap()
+    );
+    // one activation moved by one ULP in B (and one tensor dropped from B)
+    let (mut arrays, meta) = read_safetensors(&b).unwrap();
+    let target = "act.neck_3d.out0";
+    let t = arrays.iter_mut().find(|t| t.name == target).unwrap();
+    let v = t.data[5] as f32;
+    t.data[5] = f32::from_bits(v.to_bits() + 1) as f64;
+    let dropped = "grad.bbox_head.conv_cls.bias";
+    arrays.retain(|t| t.name != dropped);
+    std::fs::write(
+        &b,
+        encode_safetensors(&arrays, FileDtype::F32, &meta).unwrap(),
+    )
+    .unwrap();
+    let (code, out, err) = compare(&a, &b, &["--rtol", "0", "--atol", "0"]);
+    assert_eq!(code, 1, "{out}");
+    assert!(
+        err.contains(&format!("1 of {} tensors exceed", tensors.len() - 1))
+            && err.contains(&format!("the first in data-flow order is {target}")),
+        "{err}"
+    );
+    let line = out.lines().find(|l| l.starts_with(target)).unwrap();
+    assert!(
+        line.contains("EXCEEDS") && line.trim_end().ends_with("1  EXCEEDS"),
+        "{line}"
+    );
+    assert!(out.contains(&format!("only in A (1): {dropped}")), "{out}");
+    // within a tolerance that allows it, the same pair passes
+    let (code, out, _) = compare(&a, &b, &["--rtol", "1e-6"]);
+    assert_eq!(code, 0, "{out}");
+}
