@@ -257,7 +257,7 @@ pub fn compare_traces(a: &Path, b: &Path, rtol: f64, atol: f64) -> Result<TraceC
         Some(o) => o.lines().map(String::from).collect(),
         None => ta.iter().map(|t| t.name.clone()).collect(),
     };
-    if ma.get("order").is_none() {
+    if !ma.contains_key("order") {
         order.sort_by(|x, y| (rank(x), x).cmp(&(rank(y), y)));
     }
     let by_b: HashMap<&str, &NamedArray> = tb.iter().map(|t| (t.name.as_str(), t)).collect();
@@ -286,7 +286,9 @@ pub fn compare_traces(a: &Path, b: &Path, rtol: f64, atol: f64) -> Result<TraceC
             let mut out = 0usize;
             for (&p, &q) in x.data.iter().zip(&y.data) {
                 let e = (p - q).abs();
-                let bad = !(e <= atol + rtol * q.abs()) && !(p == q);
+                // NaN errors count as outside (`within` is false for them); equal values never do
+                let within = e <= atol + rtol * q.abs();
+                let bad = !within && p != q;
                 out += bad as usize;
                 d.max_abs = d.max_abs.max(if e.is_nan() { f64::INFINITY } else { e });
                 if q != 0.0 {
