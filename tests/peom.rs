@@ -6,9 +6,8 @@
 use go_n3rdet::config::{Fusion, PeomEncoding, VolumeConfig};
 use go_n3rdet::geometry::Camera;
 use go_n3rdet::geometry::camera::look_at;
-use go_n3rdet::model::volume::{
-    FEATURE_STRIDE, PEOM_PE_FREQS, Volume, grid_points, positional_encoding, project,
-};
+use go_n3rdet::model::peom::PEOM_PE_FREQS;
+use go_n3rdet::model::volume::{FEATURE_STRIDE, Volume, grid_points, positional_encoding, project};
 use go_n3rdet::nn::{Ctx, ParamStore};
 use go_n3rdet::{SeededRng, Tensor};
 use nalgebra::Vector3;
