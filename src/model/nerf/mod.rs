@@ -13,7 +13,10 @@
 
 pub mod dis;
 pub mod mlp;
+pub mod oom;
 pub mod render;
+
+pub use oom::oom_combine;
 
 use nalgebra::Vector4;
 
@@ -105,45 +108,6 @@ fn mean_and_expvar<T: Float>(mv: &Tensor<T>, count: &[u32]) -> (Tensor<T>, Tenso
     (mv.narrow(1, 0, c), mv.narrow(1, c, c).neg().exp().mul(&m))
 }
 
-/// OOM's per-voxel combination of per-view opacities `alpha` (P, 1) of pairs (view, `voxel[p]`) at camera
-/// distances `dist` (P, 1): the distance-weighted opacity ᾱ^w_j = Σ_i w_ij α_ij / Σ_i w_ij with
-/// w_ij = 1/(d_ij + 1e−5) (Eqs. 20-21), (N, 1), 0 for voxels without pairs; and the consistency loss (Eq. 19)
-/// (1/M) Σ_j Σ_i (α_ij − ᾱ_j)², ᾱ_j the plain mean, M the voxels with pairs. Differentiable in both the
-/// opacities and the distances (the distances follow the PEOM positions p_s).
-pub fn oom_combine<T: Float>(
-    alpha: &Tensor<T>,
-    voxel: &[usize],
-    dist: &Tensor<T>,
-    n: usize,
-) -> (Tensor<T>, Tensor<T>) {
-    let mut k = vec![0.0; n];
-    for &j in voxel {
-        k[j] += 1.0;
-    }
-    let zeros = Tensor::<T>::zeros(&[n, 1]);
-    let inv_k: Vec<f64> = k
-        .iter()
-        .map(|&c| if c > 0.0 { 1.0 / c } else { 0.0 })
-        .collect();
-    let mean = zeros
-        .scatter_add(0, voxel, alpha)
-        .mul(&Tensor::from_f64s(&inv_k, &[n, 1]));
-    let dev = alpha.sub(&mean.index_select(0, voxel));
-    let m = k.iter().filter(|&&c| c > 0.0).count().max(1) as f64;
-    let consistency = dev.mul(&dev).sum_all().mul_scalar(1.0 / m);
-    let w = dist.add_scalar(1e-5).powf(-1.0);
-    let wsum = zeros.scatter_add(0, voxel, &w);
-    let weighted = zeros.scatter_add(0, voxel, &alpha.mul(&w)).div(
-        &wsum.add(&Tensor::from_f64s(
-            &k.iter()
-                .map(|&c| (c == 0.0) as u8 as f64)
-                .collect::<Vec<_>>(),
-            &[n, 1],
-        )),
-    );
-    (weighted, consistency)
-}
-
 impl NerfBranch {
     /// Registers `mapping` (C -> M, PyTorch default init) and `nerf_mlp.mlp.*`.
     pub fn new<T: Float>(
@@ -210,7 +174,7 @@ impl NerfBranch {
         (Tensor::concat(&[m0, m1, v0, v1], 1), count)
     }
 
-    /// Voxel opacity (docs/reference.md, "Voxel opacity"; OOM Eqs. 19-21 when `oom`): density at the volume's
+    /// Voxel opacity (docs/reference.md, "Voxel opacity"; OOM, Eqs. 19-22 in `oom.rs`, when `oom`): density at the volume's
     /// positions p_s from the
     /// multi-view feature there.
     pub fn voxel_opacity<T: Float>(
@@ -233,65 +197,7 @@ impl NerfBranch {
                 consistency: None,
             };
         }
-        // OOM: the K nearest valid views of each voxel (ties by index), their single-view features in the mean
-        // slot and the multi-view exp(−var) in the var slot
-        let v = batch.cameras.len();
-        let pos = vol.positions.data();
-        let centers: Vec<[f64; 3]> = batch
-            .cameras
-            .iter()
-            .map(|c| {
-                let o = c.center();
-                [o.x, o.y, o.z]
-            })
-            .collect();
-        let (mut pair_view, mut pair_voxel) = (Vec::new(), Vec::new());
-        for j in 0..n {
-            let p = [
-                pos[3 * j].as_f64(),
-                pos[3 * j + 1].as_f64(),
-                pos[3 * j + 2].as_f64(),
-            ];
-            let mut views: Vec<(f64, usize)> = (0..v)
-                .filter(|&i| vol.valid[i * n + j])
-                .map(|i| {
-                    let d = ((0..3).map(|a| (centers[i][a] - p[a]).powi(2)).sum::<f64>()).sqrt();
-                    (d, i)
-                })
-                .collect();
-            views.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
-            for &(_, i) in views.iter().take(self.cfg.oom_views) {
-                pair_view.push(i);
-                pair_voxel.push(j);
-            }
-        }
-        let rows: Vec<usize> = pair_view
-            .iter()
-            .zip(&pair_voxel)
-            .map(|(&i, &j)| i * n + j)
-            .collect();
-        // per-view samples of colours and mapped features, (V·N, 3 + M) then the chosen pairs
-        let chw = |t: &Tensor<T>| t.permute(&[0, 3, 1, 2]);
-        let s_rgb = chw(&maps.rgb).bilinear_sample(rgb_px); // (V, 3, N)
-        let s_feat = chw(&maps.feat).bilinear_sample(&vol.pixels); // (V, M, N)
-        let x = Tensor::concat(&[s_rgb, s_feat], 1).permute(&[0, 2, 1]);
-        let xw = x.dim(2);
-        let x = x.reshape(&[v * n, xw]).index_select(0, &rows); // (P, 3 + M)
-        let varslot = g.narrow(1, xw, xw).index_select(0, &pair_voxel);
-        let gij = Tensor::concat(&[x, varslot], 1);
-        let pij = vol.positions.index_select(0, &pair_voxel);
-        let sigma = self.mlp.query_density(ctx, &pij, &gij); // (P, 1)
-        let a = sigma.neg().exp().neg().add_scalar(1.0); // α_ij
-        // d_ij = |c_i − p_s,j| as a function of the positions, so the weights pass gradients to the offsets
-        let cij: Vec<f64> = pair_view.iter().flat_map(|&i| centers[i]).collect();
-        let cij = Tensor::<T>::from_f64s(&cij, &[pair_view.len(), 3]);
-        let diff = pij.sub(&cij);
-        let dist = diff.mul(&diff).sum_axis(1, true).sqrt();
-        let (weighted, consistency) = oom_combine(&a, &pair_voxel, &dist, n);
-        VoxelOpacity {
-            opacity: weighted.mul(&has_t),
-            consistency: Some(consistency),
-        }
+        self.oom_opacity(ctx, maps, vol, batch, &g, &has_t)
     }
 
     /// Projects world points into every source view: colour pixels and feature pixels (V, P, 2) and validity
