@@ -9,9 +9,11 @@ mod common;
 use go_n3rdet::config::Config;
 use go_n3rdet::model::Detector;
 use go_n3rdet::model::nerf::RayTargets;
-use go_n3rdet::model::nerf::dis::{BucketGrid, knn_mean_distance_brute, mix_densities};
+use go_n3rdet::model::nerf::dis::{
+    BucketGrid, inverse_cdf, knn_mean_distance_brute, mix_densities,
+};
 use go_n3rdet::model::nerf::oom_combine;
-use go_n3rdet::model::nerf::render::{inverse_cdf, stratified_depths, volume_render};
+use go_n3rdet::model::nerf::render::{stratified_depths, volume_render};
 use go_n3rdet::nn::Ctx;
 use go_n3rdet::{SeededRng, Tensor};
 

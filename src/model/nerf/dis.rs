@@ -1,8 +1,15 @@
-//! Double Importance Sampling's voxel term (paper Eqs. 12-14, docs/decisions.md, "DIS" step 3): the voxel-proximity
-//! density
-//! ρ^v = 1 / (mean distance to the k nearest voxel positions + ε), with an exact k-nearest search over a
-//! uniform bucket grid (equal to brute force, which is kept for tests), and the mixture of the two normalised
-//! densities (step 4).
+//! Double Importance Sampling (paper Eqs. 10–18; docs/decisions.md, "DIS"), all of it but the coarse density
+//! query, which runs the shared NeRF MLP in `nerf/mod.rs` (`sample_depths`):
+//!
+//! - Eqs. 12–14, the voxel-proximity density ρ^v = 1 / (mean distance to the k nearest voxel positions + ε),
+//!   with an exact k-nearest search over a uniform bucket grid (equal to brute force, which is kept for tests);
+//! - Eqs. 15–16, the mixture of the two densities normalised per ray, w = α·ρ̂^m + β·ρ̂^v;
+//! - Eqs. 17–18, inverse-CDF sampling of the importance depths (`docs/reference.md`, "DIS as released", for the
+//!   bins and the degenerate-bin rule);
+//! - `render_from`: the importance depths alone or their union with the uniform ones ([`importance_depths`]).
+
+use crate::config::{NerfConfig, RenderFrom};
+use crate::tensor::SeededRng;
 
 /// ε of ρ^v = 1 / (mean kNN distance + ε).
 pub const PROXIMITY_EPS: f64 = 1e-6;
@@ -157,4 +164,93 @@ pub fn mix_densities(
         }
     }
     w
+}
+
+/// Inverse-CDF sampling (docs/reference.md, "DIS as released"): per ray, weights `w` over the `n`
+/// sample depths `z` (bins [z_0 … z_{n−1}, z_{n−1}]), pdf = w / (Σ w + 1e−5), cdf = [0, cumsum]; `m` values
+/// u ~ U[0, 1) (or linspace when `rng` is None), idx = searchsorted(cdf, u, right), and the depth interpolated
+/// linearly inside the bin (denominators below 1e−5 replaced by 1). Returned sorted per ray.
+pub fn inverse_cdf(
+    z: &[f64],
+    w: &[f64],
+    n: usize,
+    m: usize,
+    mut rng: Option<&mut SeededRng>,
+) -> Vec<f64> {
+    let rays = z.len() / n;
+    let mut out = Vec::with_capacity(rays * m);
+    for r in 0..rays {
+        let zr = &z[r * n..(r + 1) * n];
+        let wr = &w[r * n..(r + 1) * n];
+        let total: f64 = wr.iter().sum::<f64>() + 1e-5;
+        let mut cdf = Vec::with_capacity(n + 1);
+        cdf.push(0.0);
+        for &x in wr {
+            cdf.push(cdf.last().unwrap() + x / total);
+        }
+        let bins: Vec<f64> = zr
+            .iter()
+            .copied()
+            .chain(std::iter::once(zr[n - 1]))
+            .collect();
+        let mut zs: Vec<f64> = (0..m)
+            .map(|k| {
+                let u = match rng.as_deref_mut() {
+                    Some(g) => g.uniform(),
+                    None => k as f64 / (m.max(2) - 1) as f64,
+                };
+                let idx = cdf.partition_point(|&c| c <= u); // searchsorted right
+                let below = idx.saturating_sub(1);
+                let above = idx.min(n);
+                let denom = cdf[above] - cdf[below];
+                let denom = if denom < 1e-5 { 1.0 } else { denom };
+                bins[below] + (u - cdf[below]) / denom * (bins[above] - bins[below])
+            })
+            .collect();
+        zs.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
+        out.extend(zs);
+    }
+    out
+}
+
+/// DIS after the coarse pass: from the coarse ray density `rho_m` (R·S, no gradient) at the uniform depths
+/// `z_u` (R·S), the voxel-proximity density of each sample (Eqs. 12–14) over `voxel_pts`, the mixture (Eqs.
+/// 15–16), `n_importance` inverse-CDF depths (Eqs. 17–18; jittered with `jitter`, linspace without), and what
+/// `render_from` asks for: those alone (`importance`) or merged with the uniform ones and sorted (`union`).
+pub fn importance_depths(
+    cfg: &NerfConfig,
+    rho_m: &[f64],
+    voxel_pts: &[[f64; 3]],
+    rays: &[([f64; 3], [f64; 3])],
+    z_u: &[f64],
+    jitter: Option<&mut SeededRng>,
+) -> Vec<f64> {
+    let (r, nu) = (rays.len(), cfg.n_uniform);
+    let grid = BucketGrid::new(voxel_pts, 0.25);
+    let rho_v: Vec<f64> = (0..r * nu)
+        .map(|i| {
+            let (o, d) = &rays[i / nu];
+            let p = [0, 1, 2].map(|a| o[a] + z_u[i] * d[a]);
+            1.0 / (grid.knn_mean_distance(&p, cfg.dis_knn) + PROXIMITY_EPS)
+        })
+        .collect();
+    let w = mix_densities(rho_m, &rho_v, nu, cfg.dis_alpha, cfg.dis_beta);
+    let zi = inverse_cdf(z_u, &w, nu, cfg.n_importance, jitter);
+    match cfg.render_from {
+        RenderFrom::Importance => zi,
+        RenderFrom::Union => {
+            let m = cfg.n_importance;
+            let mut out = Vec::with_capacity(r * (nu + m));
+            for ray in 0..r {
+                let mut row: Vec<f64> = z_u[ray * nu..(ray + 1) * nu]
+                    .iter()
+                    .chain(&zi[ray * m..(ray + 1) * m])
+                    .copied()
+                    .collect();
+                row.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
+                out.extend(row);
+            }
+            out
+        }
+    }
 }

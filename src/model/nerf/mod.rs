@@ -20,7 +20,7 @@ pub use oom::oom_combine;
 
 use nalgebra::Vector4;
 
-use crate::config::{NerfConfig, RenderFrom, Sampler};
+use crate::config::{NerfConfig, Sampler};
 use crate::data::pipeline::ViewBatch;
 use crate::kernels::fusion::bilinear_mean_var;
 use crate::model::volume::VolumeOut;
@@ -28,7 +28,7 @@ use crate::nn::layers::{Init, Linear};
 use crate::nn::{Ctx, ParamStore};
 use crate::tensor::{Float, SeededRng, Tensor};
 use mlp::VanillaNerf;
-use render::{inverse_cdf, masked_losses, stratified_depths, volume_render};
+use render::{masked_losses, stratified_depths, volume_render};
 
 /// The ground truth of a ray batch: colours (R·3, RGB in [0, 1]) and depths (R, metres; 0 = unknown).
 #[derive(Clone, Copy, Debug)]
@@ -417,35 +417,7 @@ impl NerfBranch {
                     let (_, sigma, _) = self.shade(ctx, maps, batch, rays, &z_u);
                     sigma.to_f64_vec()
                 });
-                let grid = dis::BucketGrid::new(voxel_pts, 0.25);
-                let rho_v: Vec<f64> = (0..r * nu)
-                    .map(|i| {
-                        let (o, d) = &rays[i / nu];
-                        let p = [0, 1, 2].map(|a| o[a] + z_u[i] * d[a]);
-                        1.0 / (grid.knn_mean_distance(&p, cfg.dis_knn) + dis::PROXIMITY_EPS)
-                    })
-                    .collect();
-                let w = dis::mix_densities(&rho_m, &rho_v, nu, cfg.dis_alpha, cfg.dis_beta);
-                let zi = inverse_cdf(&z_u, &w, nu, cfg.n_importance, jitter);
-                match cfg.render_from {
-                    RenderFrom::Importance => zi,
-                    RenderFrom::Union => {
-                        let m = cfg.n_importance;
-                        let mut out = Vec::with_capacity(r * (nu + m));
-                        for ray in 0..r {
-                            let mut row: Vec<f64> = z_u[ray * nu..(ray + 1) * nu]
-                                .iter()
-                                .chain(&zi[ray * m..(ray + 1) * m])
-                                .copied()
-                                .collect();
-                            row.sort_by(|a, b| {
-                                a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal)
-                            });
-                            out.extend(row);
-                        }
-                        out
-                    }
-                }
+                dis::importance_depths(cfg, &rho_m, voxel_pts, rays, &z_u, jitter)
             }
         }
     }

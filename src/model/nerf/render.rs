@@ -42,53 +42,6 @@ pub fn stratified_depths(
     out
 }
 
-/// Inverse-CDF sampling (docs/reference.md, "DIS as released"): per ray, weights `w` over the `n`
-/// sample depths `z` (bins [z_0 … z_{n−1}, z_{n−1}]), pdf = w / (Σ w + 1e−5), cdf = [0, cumsum]; `m` values
-/// u ~ U[0, 1) (or linspace when `rng` is None), idx = searchsorted(cdf, u, right), and the depth interpolated
-/// linearly inside the bin (denominators below 1e−5 replaced by 1). Returned sorted per ray.
-pub fn inverse_cdf(
-    z: &[f64],
-    w: &[f64],
-    n: usize,
-    m: usize,
-    mut rng: Option<&mut SeededRng>,
-) -> Vec<f64> {
-    let rays = z.len() / n;
-    let mut out = Vec::with_capacity(rays * m);
-    for r in 0..rays {
-        let zr = &z[r * n..(r + 1) * n];
-        let wr = &w[r * n..(r + 1) * n];
-        let total: f64 = wr.iter().sum::<f64>() + 1e-5;
-        let mut cdf = Vec::with_capacity(n + 1);
-        cdf.push(0.0);
-        for &x in wr {
-            cdf.push(cdf.last().unwrap() + x / total);
-        }
-        let bins: Vec<f64> = zr
-            .iter()
-            .copied()
-            .chain(std::iter::once(zr[n - 1]))
-            .collect();
-        let mut zs: Vec<f64> = (0..m)
-            .map(|k| {
-                let u = match rng.as_deref_mut() {
-                    Some(g) => g.uniform(),
-                    None => k as f64 / (m.max(2) - 1) as f64,
-                };
-                let idx = cdf.partition_point(|&c| c <= u); // searchsorted right
-                let below = idx.saturating_sub(1);
-                let above = idx.min(n);
-                let denom = cdf[above] - cdf[below];
-                let denom = if denom < 1e-5 { 1.0 } else { denom };
-                bins[below] + (u - cdf[below]) / denom * (bins[above] - bins[below])
-            })
-            .collect();
-        zs.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
-        out.extend(zs);
-    }
-    out
-}
-
 /// What volume rendering returns.
 pub struct Rendered<T: Float> {
     /// Colour per ray (R, 3).
