@@ -45,19 +45,18 @@ pub struct Finding {
 }
 
 impl Finding {
-    fn error(file: impl AsRef<Path>, message: impl Into<String>) -> Self {
+    fn new(severity: Severity, file: impl AsRef<Path>, message: impl Into<String>) -> Self {
         Self {
-            severity: Severity::Error,
+            severity,
             file: file.as_ref().to_path_buf(),
             message: message.into(),
         }
     }
+    fn error(file: impl AsRef<Path>, message: impl Into<String>) -> Self {
+        Self::new(Severity::Error, file, message)
+    }
     fn warning(file: impl AsRef<Path>, message: impl Into<String>) -> Self {
-        Self {
-            severity: Severity::Warning,
-            file: file.as_ref().to_path_buf(),
-            message: message.into(),
-        }
+        Self::new(Severity::Warning, file, message)
     }
     fn of_error(e: &Error, fallback: &Path) -> Self {
         Self::error(e.path.as_deref().unwrap_or(fallback), e.message.clone())
@@ -194,16 +193,8 @@ fn camera_findings(scene: &Scene, i: usize) -> Vec<Finding> {
             ));
         }
     }
-    let k = c.intrinsic;
-    if k.iter().any(|v| !v.is_finite()) || k[(0, 0)] <= 0.0 || k[(1, 1)] <= 0.0 {
-        out.push(Finding::error(
-            &f.rgb_path,
-            format!(
-                "the intrinsic must be finite with positive focal lengths (fx = {}, fy = {})",
-                k[(0, 0)],
-                k[(1, 1)]
-            ),
-        ));
+    if let Err(e) = crate::data::scannet::check_intrinsic(&c.intrinsic, &f.rgb_path) {
+        out.push(Finding::of_error(&e, &f.rgb_path));
     }
     out
 }
