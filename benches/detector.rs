@@ -28,11 +28,19 @@ fn bench_steps(c: &mut Criterion) {
     g.sample_size(10)
         .warm_up_time(Duration::from_secs(2))
         .measurement_time(Duration::from_secs(10));
-    for (preset, w, h, views) in [("tiny", 64, 48, 8), ("small", 160, 120, 30)] {
-        let cfg = Config::load(preset).unwrap();
+    // `small_no_oom`: the same step with OOM off, so OOM's share of a step is the difference
+    for (name, w, h, views) in [
+        ("tiny", 64, 48, 8),
+        ("small", 160, 120, 30),
+        ("small_no_oom", 160, 120, 30),
+    ] {
+        let mut cfg = Config::load(name.trim_end_matches("_no_oom")).unwrap();
+        if name.ends_with("_no_oom") {
+            cfg.nerf.as_mut().unwrap().oom = false;
+        }
         let (_d, batch) = batch_for(&cfg, w, h, views);
         let (det, store) = Detector::new::<f32>(&cfg, 0);
-        g.bench_function(format!("{preset}_fwd_bwd"), |b| {
+        g.bench_function(format!("{name}_fwd_bwd"), |b| {
             b.iter(|| {
                 let ctx = Ctx::new(&store, true);
                 det.forward(&ctx, &batch).total_loss().backward();

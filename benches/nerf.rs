@@ -69,6 +69,37 @@ fn bench_render(c: &mut Criterion) {
             store.zero_grad();
         })
     });
+    // the voxel opacity of `small` (32x32x12 voxels, 20 views) with the multi-view density (OOM off) and with
+    // OOM's per-view opacities of the 3 nearest views, forward + backward: OOM's cost is the difference
+    for oom in [false, true] {
+        let mut cfg = Config::load("small").unwrap();
+        cfg.nerf.as_mut().unwrap().oom = oom;
+        let (det, store) = Detector::new::<f32>(&cfg, 0);
+        let nb = det.nerf.as_ref().unwrap();
+        let ctx = Ctx::new(&store, true);
+        let feat = go_n3rdet::no_grad(|| det.features(&ctx, &batch)).with_grad();
+        g.bench_function(
+            format!(
+                "voxel_opacity_small_{}_fwd_bwd",
+                if oom { "oom" } else { "multi_view" }
+            ),
+            |b| {
+                b.iter(|| {
+                    let ctx = Ctx::new(&store, true);
+                    let vol = det.volume(&ctx, &feat, &batch);
+                    let maps = nb.source_maps(&ctx, &feat, &batch);
+                    let op = nb.voxel_opacity(&ctx, &maps, &vol, &batch);
+                    let loss = op.opacity.sum_all();
+                    match op.consistency {
+                        Some(c) => loss.add(&c),
+                        None => loss,
+                    }
+                    .backward();
+                    store.zero_grad();
+                })
+            },
+        );
+    }
     g.finish();
 }
 

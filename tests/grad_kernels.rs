@@ -100,4 +100,24 @@ proptest! {
         let wts = rt(&[p, 2 * c], 0.5, 1.5, seed ^ 3);
         check(|t| bilinear_mean_var(&t[0], &t[1], &valid).0.mul(&wts), vec![maps.clone(), pts.clone()]);
     }
+
+    #[test]
+    fn pair_sampling_gradients(v in 1usize..4, c in 1usize..4, h in 2usize..6, w in 2usize..6, n in 1usize..8, seed in any::<u64>()) {
+        use go_n3rdet::kernels::fusion::bilinear_pairs;
+        let maps = rt(&[v, h, w, c], -1.0, 1.0, seed);
+        let mut r = go_n3rdet::SeededRng::new(seed ^ 7);
+        // points partly outside the map, fractional parts away from the kinks
+        let pts: Vec<f64> = (0..v * n * 2).map(|i| {
+            let size = if i % 2 == 0 { w } else { h } as f64;
+            (r.uniform_range(-1.0, size + 1.0)).floor() + r.uniform_range(0.05, 0.95)
+        }).collect();
+        let pts = Tensor::from_vec(pts, &[v, n, 2]);
+        // up to two views per point, some points twice through the same view (gradients add)
+        let mut pairs: Vec<(u32, u32)> = (0..n)
+            .flat_map(|j| (0..v).filter(move |i| (i + j) % 2 == 0).take(2).map(move |i| (i as u32, j as u32)))
+            .collect();
+        pairs.push((0, 0));
+        let wts = rt(&[pairs.len(), c], 0.5, 1.5, seed ^ 3);
+        check(|t| bilinear_pairs(&t[0], &t[1], &pairs).mul(&wts), vec![maps.clone(), pts.clone()]);
+    }
 }

@@ -392,3 +392,168 @@ pub fn bilinear_mean_var<T: Float>(
     );
     (res, count)
 }
+
+/// Shape of a channel-last stack of maps (V, H, W, C) and its points (V, N, 2), for the raw pair kernels.
+#[derive(Clone, Copy, Debug)]
+pub struct PairShape {
+    /// Views V.
+    pub views: usize,
+    /// Map height H.
+    pub h: usize,
+    /// Map width W.
+    pub w: usize,
+    /// Channels C.
+    pub c: usize,
+    /// Points per view N.
+    pub n: usize,
+}
+
+impl PairShape {
+    fn plane(&self) -> usize {
+        self.h * self.w * self.c
+    }
+
+    fn stencil<T: Float>(&self, pts: &[T], (i, j): (u32, u32)) -> Corners<T> {
+        let q = 2 * (i as usize * self.n + j as usize);
+        corners(pts[q], pts[q + 1], self.h, self.w)
+    }
+}
+
+/// Forward of [`bilinear_pairs`] on raw slices: row p of `out` (P, C) is the bilinear sample of view
+/// `pairs[p].0` at point `pts[pairs[p].0, pairs[p].1]`.
+pub fn bilinear_pairs_forward<T: Float>(
+    s: PairShape,
+    maps: &[T],
+    pts: &[T],
+    pairs: &[(u32, u32)],
+) -> Vec<T> {
+    let mut out = vec![T::zero(); pairs.len() * s.c];
+    out.par_chunks_mut(s.c.max(1))
+        .zip(pairs.par_iter())
+        .with_min_len(256)
+        .for_each(|(o, &pair)| {
+            let plane = &maps[pair.0 as usize * s.plane()..];
+            sample_into(plane, &s.stencil(pts, pair), o);
+        });
+    out
+}
+
+/// Backward of [`bilinear_pairs`] on raw slices, given the output gradient `g` (P, C): the maps' gradient
+/// (V, H, W, C) if `want_maps` and the points' gradient (V, N, 2) if `want_pts` (empty vectors otherwise).
+/// Parallel over views; each view's planes are written by one task in pair order, so the result does not depend
+/// on the thread count.
+pub fn bilinear_pairs_backward<T: Float>(
+    s: PairShape,
+    maps: &[T],
+    pts: &[T],
+    pairs: &[(u32, u32)],
+    g: &[T],
+    (want_maps, want_pts): (bool, bool),
+) -> (Vec<T>, Vec<T>) {
+    let (c, plane) = (s.c, s.plane());
+    let mut by_view = vec![Vec::new(); s.views];
+    for (p, &(i, _)) in pairs.iter().enumerate() {
+        by_view[i as usize].push(p);
+    }
+    let mut gm = vec![T::zero(); if want_maps { s.views * plane } else { 0 }];
+    let mut gp = vec![T::zero(); if want_pts { s.views * s.n * 2 } else { 0 }];
+    let work = |i: usize, mut gmp: Option<&mut [T]>, mut gpv: Option<&mut [T]>| {
+        let fv = &maps[i * plane..(i + 1) * plane];
+        for &p in &by_view[i] {
+            let st = s.stencil(pts, pairs[p]);
+            let gr = &g[p * c..(p + 1) * c];
+            let (mut dx, mut dy) = (T::zero(), T::zero());
+            for k in (0..4).filter(|k| st.valid >> k & 1 == 1) {
+                let base = st.off[k] * c;
+                if let Some(gmp) = gmp.as_deref_mut() {
+                    let wk = st.w[k];
+                    gmp[base..base + c]
+                        .iter_mut()
+                        .zip(gr)
+                        .for_each(|(a, &b)| *a += wk * b);
+                }
+                if gpv.is_some() {
+                    let dot = fv[base..base + c]
+                        .iter()
+                        .zip(gr)
+                        .fold(T::zero(), |a, (&x, &y)| a + x * y);
+                    dx += st.dwx[k] * dot;
+                    dy += st.dwy[k] * dot;
+                }
+            }
+            if let Some(gpv) = gpv.as_deref_mut() {
+                let j = pairs[p].1 as usize;
+                gpv[2 * j] += dx;
+                gpv[2 * j + 1] += dy;
+            }
+        }
+    };
+    match (want_maps, want_pts) {
+        (true, true) => gm
+            .par_chunks_mut(plane.max(1))
+            .zip(gp.par_chunks_mut(2 * s.n.max(1)))
+            .enumerate()
+            .for_each(|(i, (gmp, gpv))| work(i, Some(gmp), Some(gpv))),
+        (true, false) => gm
+            .par_chunks_mut(plane.max(1))
+            .enumerate()
+            .for_each(|(i, gmp)| work(i, Some(gmp), None)),
+        (false, true) => gp
+            .par_chunks_mut(2 * s.n.max(1))
+            .enumerate()
+            .for_each(|(i, gpv)| work(i, None, Some(gpv))),
+        (false, false) => {}
+    }
+    (gm, gp)
+}
+
+/// Bilinear samples of `maps` (V, H, W, C) at chosen (view, point) pairs only: row p of the result (P, C) reads
+/// view `pairs[p].0` at `pts[pairs[p].0, pairs[p].1]` (`pts` (V, N, 2) pixel coordinates (x, y), zero padding).
+/// Differentiable in the maps and the points. OOM's per-view features of each voxel's K nearest views
+/// (paper Eqs. 19–22) use it instead of sampling every view at every voxel.
+pub fn bilinear_pairs<T: Float>(
+    maps: &Tensor<T>,
+    pts: &Tensor<T>,
+    pairs: &[(u32, u32)],
+) -> Tensor<T> {
+    assert_eq!(maps.rank(), 4, "bilinear_pairs: maps must be (V, H, W, C)");
+    let s = PairShape {
+        views: maps.dim(0),
+        h: maps.dim(1),
+        w: maps.dim(2),
+        c: maps.dim(3),
+        n: pts.dim(1),
+    };
+    assert!(
+        pts.rank() == 3 && pts.dim(0) == s.views && pts.dim(2) == 2,
+        "bilinear_pairs: points must be (V, N, 2)"
+    );
+    assert!(
+        pairs
+            .iter()
+            .all(|&(i, j)| (i as usize) < s.views && (j as usize) < s.n),
+        "bilinear_pairs: pair out of range"
+    );
+    let out = bilinear_pairs_forward(s, maps.data(), pts.data(), pairs);
+    let (m2, p2, pairs) = (maps.clone(), pts.clone(), pairs.to_vec());
+    Tensor::from_op(
+        out,
+        vec![pairs.len(), s.c],
+        "bilinear_pairs",
+        vec![maps.clone(), pts.clone()],
+        move |g, needs| {
+            let (gm, gp) = bilinear_pairs_backward(
+                s,
+                m2.data(),
+                p2.data(),
+                &pairs,
+                g.data(),
+                (needs[0], needs[1]),
+            );
+            vec![
+                needs[0].then(|| Tensor::from_vec(gm, m2.shape())),
+                needs[1].then(|| Tensor::from_vec(gp, p2.shape())),
+            ]
+        },
+    )
+}

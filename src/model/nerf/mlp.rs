@@ -41,7 +41,7 @@ impl VanillaNerf {
         let w = cfg.net_width;
         let lin =
             |store: &mut ParamStore<T>, rng: &mut SeededRng, name: String, a: usize, b: usize| {
-                Linear::new(store, rng, &name, a, b, true, Init::Xavier, true)
+                Linear::new(store, rng, &name, a, b, Init::Xavier)
             };
         let base = (0..cfg.net_depth)
             .map(|i| {
@@ -89,9 +89,24 @@ impl VanillaNerf {
         }
     }
 
+    /// The sinusoidal encoding PE(x) of points `x` (N, 3) that the base MLP reads: (N, 3 + 6·pos_freqs).
+    pub fn encode_positions<T: Float>(&self, x: &Tensor<T>) -> Tensor<T> {
+        x.sinusoidal_encoding(self.pos_freqs)
+    }
+
     /// The base MLP's output concatenated with its input: (N, W + in).
     fn base_out<T: Float>(&self, ctx: &Ctx<T>, x: &Tensor<T>, feat: &Tensor<T>) -> Tensor<T> {
-        let inp = Tensor::concat(&[x.sinusoidal_encoding(self.pos_freqs), feat.clone()], 1);
+        self.base_out_encoded(ctx, &self.encode_positions(x), feat)
+    }
+
+    /// [`Self::base_out`] from already encoded positions `pe` (N, 3 + 6·pos_freqs).
+    fn base_out_encoded<T: Float>(
+        &self,
+        ctx: &Ctx<T>,
+        pe: &Tensor<T>,
+        feat: &Tensor<T>,
+    ) -> Tensor<T> {
+        let inp = Tensor::concat(&[pe.clone(), feat.clone()], 1);
         let mut h = inp.clone();
         for l in &self.base {
             h = l.forward(ctx, &h).relu();
@@ -107,6 +122,19 @@ impl VanillaNerf {
         feat: &Tensor<T>,
     ) -> Tensor<T> {
         self.sigma.forward(ctx, &self.base_out(ctx, x, feat)).relu()
+    }
+
+    /// [`Self::query_density`] from encoded positions `pe` ([`Self::encode_positions`]): OOM queries several
+    /// views per voxel and encodes each voxel once.
+    pub fn query_density_encoded<T: Float>(
+        &self,
+        ctx: &Ctx<T>,
+        pe: &Tensor<T>,
+        feat: &Tensor<T>,
+    ) -> Tensor<T> {
+        self.sigma
+            .forward(ctx, &self.base_out_encoded(ctx, pe, feat))
+            .relu()
     }
 
     /// (rgb (N, 3) in (0, 1), σ (N, 1)) at points `x` seen along directions `dirs` (N, 3).

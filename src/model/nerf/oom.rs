@@ -9,7 +9,10 @@
 //!   as a function of the PEOM positions;
 //! - Eq. 22: the volume is scaled by ᾱ^w_j instead of the multi-view α_j.
 
+use rayon::prelude::*;
+
 use crate::data::pipeline::ViewBatch;
+use crate::kernels::fusion::bilinear_pairs;
 use crate::model::nerf::{NerfBranch, SourceMaps, VoxelOpacity};
 use crate::model::volume::VolumeOut;
 use crate::nn::Ctx;
@@ -80,42 +83,45 @@ impl NerfBranch {
                 [o.x, o.y, o.z]
             })
             .collect();
-        let (mut pair_view, mut pair_voxel) = (Vec::new(), Vec::new());
-        for j in 0..n {
-            let p = [
-                pos[3 * j].as_f64(),
-                pos[3 * j + 1].as_f64(),
-                pos[3 * j + 2].as_f64(),
-            ];
-            let mut views: Vec<(f64, usize)> = (0..v)
-                .filter(|&i| vol.valid[i * n + j])
-                .map(|i| {
-                    let d = ((0..3).map(|a| (centers[i][a] - p[a]).powi(2)).sum::<f64>()).sqrt();
-                    (d, i)
-                })
-                .collect();
-            views.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
-            for &(_, i) in views.iter().take(self.cfg.oom_views) {
-                pair_view.push(i);
-                pair_voxel.push(j);
-            }
-        }
-        let rows: Vec<usize> = pair_view
-            .iter()
-            .zip(&pair_voxel)
-            .map(|(&i, &j)| i * n + j)
+        // per voxel (in parallel, in voxel order) its K nearest valid views
+        let k = self.cfg.oom_views;
+        let pairs: Vec<(u32, u32)> = (0..n)
+            .into_par_iter()
+            .flat_map_iter(|j| {
+                let p = [3 * j, 3 * j + 1, 3 * j + 2].map(|q| pos[q].as_f64());
+                let mut views: Vec<(f64, usize)> = (0..v)
+                    .filter(|&i| vol.valid[i * n + j])
+                    .map(|i| {
+                        let d =
+                            ((0..3).map(|a| (centers[i][a] - p[a]).powi(2)).sum::<f64>()).sqrt();
+                        (d, i)
+                    })
+                    .collect();
+                views.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
+                views.truncate(k);
+                views.into_iter().map(move |(_, i)| (i as u32, j as u32))
+            })
             .collect();
-        // per-view samples of colours and mapped features, (V·N, 3 + M) then the chosen pairs
-        let chw = |t: &Tensor<T>| t.permute(&[0, 3, 1, 2]);
-        let s_rgb = chw(&maps.rgb).bilinear_sample(rgb_px); // (V, 3, N)
-        let s_feat = chw(&maps.feat).bilinear_sample(&vol.pixels); // (V, M, N)
-        let x = Tensor::concat(&[s_rgb, s_feat], 1).permute(&[0, 2, 1]);
-        let xw = x.dim(2);
-        let x = x.reshape(&[v * n, xw]).index_select(0, &rows); // (P, 3 + M)
+        let pair_view: Vec<usize> = pairs.iter().map(|&(i, _)| i as usize).collect();
+        let pair_voxel: Vec<usize> = pairs.iter().map(|&(_, j)| j as usize).collect();
+        // each pair's single-view colour and mapped feature, sampled at that pair only: (P, 3 + M)
+        let x = Tensor::concat(
+            &[
+                bilinear_pairs(&maps.rgb, rgb_px, &pairs),
+                bilinear_pairs(&maps.feat, &vol.pixels, &pairs),
+            ],
+            1,
+        );
+        let xw = x.dim(1);
         let varslot = g.narrow(1, xw, xw).index_select(0, &pair_voxel);
         let gij = Tensor::concat(&[x, varslot], 1);
         let pij = vol.positions.index_select(0, &pair_voxel);
-        let sigma = self.mlp.query_density(ctx, &pij, &gij); // (P, 1)
+        // each voxel's position encoded once, then repeated for its pairs
+        let pe = self
+            .mlp
+            .encode_positions(&vol.positions)
+            .index_select(0, &pair_voxel);
+        let sigma = self.mlp.query_density_encoded(ctx, &pe, &gij); // (P, 1)
         let a = sigma.neg().exp().neg().add_scalar(1.0); // α_ij
         // d_ij = |c_i − p_s,j| as a function of the positions, so the weights pass gradients to the offsets
         let cij: Vec<f64> = pair_view.iter().flat_map(|&i| centers[i]).collect();
