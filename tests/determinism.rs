@@ -59,6 +59,9 @@ fn faer_gemm_is_bit_identical_sequential_and_parallel() {
         // vector products with a long reduction (a 1-output linear layer's weight gradient)
         (1, 93, 40000),
         (77, 1, 30000),
+        // long reductions into a small output, split along k (a linear layer's weight gradient)
+        (64, 101, 33213),
+        (7, 17, 8193),
     ]
     .iter()
     .enumerate()
@@ -67,19 +70,21 @@ fn faer_gemm_is_bit_identical_sequential_and_parallel() {
         let b = rt(&[k, n], -1.0, 1.0, 9 + i as u64).cast::<f32>();
         let mut seq = vec![0.0f32; m * n];
         let mut par = vec![0.0f32; m * n];
-        gemm(
-            m,
-            n,
-            k,
-            a.data(),
-            false,
-            b.data(),
-            false,
-            &mut seq,
-            false,
-            1.0,
-            faer::Par::Seq,
-        );
+        in_pool(1, || {
+            gemm(
+                m,
+                n,
+                k,
+                a.data(),
+                false,
+                b.data(),
+                false,
+                &mut seq,
+                false,
+                1.0,
+                faer::Par::Seq,
+            )
+        });
         in_pool(2, || {
             gemm(
                 m,

@@ -375,3 +375,97 @@ fn multi_view_mean_var_matches_brute_force() {
         }
     }
 }
+
+#[test]
+fn pair_sampling_matches_sampling_every_view() {
+    use go_n3rdet::kernels::fusion::bilinear_pairs;
+    let (v, h, w, c, n) = (3, 4, 5, 3, 7);
+    let mut r = go_n3rdet::SeededRng::new(5);
+    let maps = Tensor::<f64>::rand_uniform(&[v, h, w, c], -1.0, 1.0, &mut r);
+    let pts: Vec<f64> = (0..v * n * 2)
+        .map(|i| r.uniform_range(-1.5, if i % 2 == 0 { 5.5 } else { 4.5 }))
+        .collect();
+    let pts = Tensor::from_vec(pts, &[v, n, 2]);
+    let pairs: Vec<(u32, u32)> = (0..n as u32)
+        .flat_map(|j| [(j % 3, j), ((j + 2) % 3, j)])
+        .collect();
+    let out = bilinear_pairs(&maps, &pts, &pairs);
+    assert_eq!(out.shape(), &[pairs.len(), c]);
+    // reference: the plain bilinear op on (C, H, W) maps at every (view, point), then the pairs picked out
+    let all = maps.permute(&[0, 3, 1, 2]).bilinear_sample(&pts); // (V, C, N)
+    for (p, &(i, j)) in pairs.iter().enumerate() {
+        for ch in 0..c {
+            let want = all.at(&[i as usize, ch, j as usize]);
+            assert!(
+                (out.at(&[p, ch]) - want).abs() < 1e-12,
+                "pair {p} channel {ch}"
+            );
+        }
+    }
+    // the map gradient of the sum equals the plain op's, restricted to the pairs
+    let maps_g = maps.with_grad();
+    bilinear_pairs(&maps_g, &pts, &pairs).sum_all().backward();
+    let sel: Vec<f64> = (0..v * n)
+        .map(|q| {
+            pairs
+                .iter()
+                .filter(|&&(i, j)| (i as usize) * n + j as usize == q)
+                .count() as f64
+        })
+        .collect();
+    let maps_r = maps.with_grad();
+    let mask = Tensor::from_vec(sel, &[v, 1, n]);
+    maps_r
+        .permute(&[0, 3, 1, 2])
+        .bilinear_sample(&pts)
+        .mul(&mask)
+        .sum_all()
+        .backward();
+    let (a, b) = (maps_g.grad().unwrap(), maps_r.grad().unwrap());
+    for (x, y) in a.data().iter().zip(b.data()) {
+        assert!((x - y).abs() < 1e-12);
+    }
+}
+
+#[test]
+fn long_reduction_gemm_matches_f64_reference_for_every_transpose() {
+    // k long enough for the split-k path (8 ranges of 1025, the last one shorter), small odd m and n
+    let (m, n, k) = (7, 17, 8193);
+    let a = rt(&[m * k], -1.0, 1.0, 1);
+    let b = rt(&[k * n], -1.0, 1.0, 2);
+    let c0 = rt(&[m * n], -1.0, 1.0, 3);
+    for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+        // element (i, p) of op(A) and (p, j) of op(B) in their stored layouts
+        let at = |i: usize, p: usize| a.data()[if ta { p * m + i } else { i * k + p }];
+        let bt = |p: usize, j: usize| b.data()[if tb { j * k + p } else { p * n + j }];
+        for acc in [false, true] {
+            let mut c = c0.cast::<f32>().data().to_vec();
+            gemm(
+                m,
+                n,
+                k,
+                a.cast::<f32>().data(),
+                ta,
+                b.cast::<f32>().data(),
+                tb,
+                &mut c,
+                acc,
+                0.5,
+                faer::Par::Seq,
+            );
+            for i in 0..m {
+                for j in 0..n {
+                    let dot: f64 = (0..k).map(|p| at(i, p) * bt(p, j)).sum();
+                    let want = 0.5 * dot + if acc { c0.data()[i * n + j] } else { 0.0 };
+                    // f32 accumulation error grows like sqrt(k)·eps·|terms|
+                    let tol = 1e-6 * (k as f64).sqrt() * 4.0;
+                    let got = c[i * n + j] as f64;
+                    assert!(
+                        (got - want).abs() < tol,
+                        "ta {ta} tb {tb} acc {acc} ({i}, {j}): {got} vs {want}"
+                    );
+                }
+            }
+        }
+    }
+}

@@ -53,6 +53,9 @@ pub fn gemm<T: Float>(
     } else {
         MatRef::from_row_major_slice(b, k, n)
     };
+    if k >= K_SPLIT_MIN && m * n <= K_SPLIT_MAX_OUTPUT && m > 1 && n > 1 {
+        return gemm_split_k(c, acc, am, bm, alpha);
+    }
     let cm = MatMut::from_row_major_slice_mut(c, m, n);
     // matrix-vector shapes run sequentially: faer splits the reduction of a vector product across threads,
     // which would make the bits depend on the thread count (and threading such small products does not pay)
@@ -65,6 +68,49 @@ pub fn gemm<T: Float>(
         alpha,
         par,
     );
+}
+
+/// Reductions at least this long with a small output (a linear layer's weight gradient over many rows) are
+/// split along k (see [`gemm_split_k`]).
+const K_SPLIT_MIN: usize = 8192;
+/// Largest output (m·n) that [`gemm_split_k`] takes: larger outputs already give every thread work.
+const K_SPLIT_MAX_OUTPUT: usize = 1 << 18;
+/// Number of k ranges of [`gemm_split_k`]; fixed, so the bits do not depend on the thread count.
+const K_SPLITS: usize = 8;
+
+/// C = alpha·A·B for a long reduction into a small C: faer parallelises over C only, so a (64 x 101) weight
+/// gradient summed over 33k rows runs on one core. Here k is cut into [`K_SPLITS`] equal contiguous ranges,
+/// each range's product is computed sequentially (in parallel across ranges), and the partial products are
+/// added in range order: the same ranges and the same order at any thread count, so the result is
+/// bit-identical for 1 and N threads.
+fn gemm_split_k<T: Float>(c: &mut [T], acc: bool, a: MatRef<'_, T>, b: MatRef<'_, T>, alpha: T) {
+    use rayon::prelude::*;
+    let (m, k, n) = (a.nrows(), a.ncols(), b.ncols());
+    let step = k.div_ceil(K_SPLITS);
+    let partials: Vec<Vec<T>> = (0..K_SPLITS)
+        .into_par_iter()
+        .map(|r| {
+            let (k0, k1) = ((r * step).min(k), ((r + 1) * step).min(k));
+            let mut p = vec![T::zero(); m * n];
+            if k1 > k0 {
+                matmul(
+                    MatMut::from_row_major_slice_mut(&mut p, m, n),
+                    Accum::Replace,
+                    a.subcols(k0, k1 - k0),
+                    b.subrows(k0, k1 - k0),
+                    alpha,
+                    Par::Seq,
+                );
+            }
+            p
+        })
+        .collect();
+    if !acc {
+        c.iter_mut().for_each(|v| *v = T::zero());
+    }
+    for p in &partials {
+        c.iter_mut().zip(p).for_each(|(v, &x)| *v += x);
+    }
 }
 
 /// Strided variant: `c` is an (m x n) block with row stride `ldc` (columns contiguous), e.g. a column tile of a
