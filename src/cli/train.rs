@@ -1,0 +1,329 @@
+//! Training verbs: `train` (one run), `demo` (rooms -> training -> held-out mAP -> pictures) and `ablate` (the
+//! paper's tables as rows x seeds).
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use clap::Args;
+use go_n3rdet::Float;
+use go_n3rdet::ablate::{AblateEvent, AblateOptions};
+use go_n3rdet::config::Config;
+use go_n3rdet::demo::{DemoEvent, DemoOptions};
+use go_n3rdet::error::Result;
+use go_n3rdet::train::trainer::{Event, Length, StepReport, TrainOptions, train};
+
+use super::{DtypeArg, LayoutArg, layout_of, loss_terms, note, progress_bar};
+
+/// Flags of `train`.
+#[derive(Args)]
+pub struct TrainArgs {
+    /// Preset name or TOML file.
+    #[arg(long, default_value = "small")]
+    config: String,
+    /// Data root (ScanNet or ARKitScenes layout).
+    #[arg(long)]
+    data: PathBuf,
+    /// Run directory (log, checkpoints, loss curve).
+    #[arg(long)]
+    out: PathBuf,
+    /// Optimiser steps (default: the config's epochs).
+    #[arg(long, conflicts_with = "epochs")]
+    steps: Option<u64>,
+    /// Epochs of `repeat` passes over the train split.
+    #[arg(long)]
+    epochs: Option<usize>,
+    /// Seed of initialisation, scene order and view sampling.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Element type.
+    #[arg(long, value_enum, default_value = "f32")]
+    dtype: DtypeArg,
+    /// Continue from the newest checkpoint in --out (bit-identical to an uninterrupted run).
+    #[arg(long)]
+    resume: bool,
+    /// Also checkpoint every N steps.
+    #[arg(long, default_value_t = 0)]
+    checkpoint_every: u64,
+    /// Skip validation at epoch ends.
+    #[arg(long)]
+    no_val: bool,
+    /// ImageNet backbone weights (safetensors, torchvision names) to start from.
+    #[arg(long)]
+    backbone_weights: Option<PathBuf>,
+    /// Layout (default: detected).
+    #[arg(long, value_enum)]
+    layout: Option<LayoutArg>,
+    /// Train without frames whose images fail the check before step 1 (each dropped with a warning)
+    /// instead of stopping.
+    #[arg(long)]
+    skip_bad_frames: bool,
+}
+
+/// Flags of `demo`.
+#[derive(Args)]
+pub struct DemoArgs {
+    /// Output folder.
+    #[arg(long, default_value = "demo-out")]
+    out: PathBuf,
+    /// Time budget in minutes.
+    #[arg(long, default_value_t = 15.0)]
+    minutes: f64,
+    /// Preset or TOML file.
+    #[arg(long, default_value = "small")]
+    config: String,
+    /// Rooms to generate (20% held out).
+    #[arg(long, default_value_t = 30)]
+    scenes: usize,
+    /// Views per room.
+    #[arg(long, default_value_t = 40)]
+    views: usize,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Train exactly this many steps instead of filling the time budget.
+    #[arg(long)]
+    steps: Option<u64>,
+}
+
+/// Flags of `ablate`.
+#[derive(Args)]
+pub struct AblateArgs {
+    /// Output folder (data, one run folder per row and seed, the table).
+    #[arg(long)]
+    out: PathBuf,
+    /// Comma-separated rows; the first is the reference for the deltas. Rows: naive, peom, nerf-det, dis, oom,
+    /// peom-nerf, peom-dis, full, full-no-opacity, full-no-depth, full-detach, nerf-det-detach, peom-mean-pool,
+    /// nerf-det-no-pe, nerf-det-no-opacity, full-no-pe, peom-no-encoder, peom-relative, peom-zero-offsets,
+    /// full-relative, t5-uniform, t5-uniform-2x, t5-importance, t5-importance-2x, t5-union.
+    #[arg(long, default_value = "naive,nerf-det,peom-dis,full")]
+    rows: String,
+    /// Seeds per row (0..N): initialisation, scene order, views, origin shifts.
+    #[arg(long, default_value_t = 3)]
+    seeds: usize,
+    /// Training steps of every run.
+    #[arg(long, default_value_t = 700)]
+    steps: u64,
+    /// Rooms to generate (20% held out).
+    #[arg(long, default_value_t = 60)]
+    scenes: usize,
+    /// Views per room.
+    #[arg(long, default_value_t = 40)]
+    views: usize,
+    /// Preset or TOML file every row starts from.
+    #[arg(long, default_value = "small")]
+    base: String,
+    /// Seed of the generated rooms.
+    #[arg(long, default_value_t = 0)]
+    data_seed: u64,
+}
+
+/// `go-n3rdet train`: a progress bar with the losses (a log line every 25 steps without a terminal), the
+/// validation mAP at epoch ends, and the files written.
+pub fn cmd_train(a: TrainArgs) -> Result<()> {
+    let opts = TrainOptions {
+        config: Config::load(&a.config)?,
+        layout: layout_of(a.layout, &a.data),
+        data: a.data,
+        out: a.out,
+        length: match (a.steps, a.epochs) {
+            (Some(n), _) => Length::Steps(n),
+            (None, Some(e)) => Length::Epochs(e),
+            _ => Length::Config,
+        },
+        seed: a.seed,
+        resume: a.resume,
+        checkpoint_every: a.checkpoint_every,
+        validate: !a.no_val,
+        backbone_weights: a.backbone_weights,
+        stop_after: None,
+        deadline: None,
+        skip_bad_frames: a.skip_bad_frames,
+    };
+    match a.dtype {
+        DtypeArg::F32 => train_with::<f32>(&opts),
+        DtypeArg::F64 => train_with::<f64>(&opts),
+    }
+}
+
+/// The full log line of a step, printed when there is no terminal for the bar.
+fn step_line(r: &StepReport) -> String {
+    let losses: Vec<String> = r
+        .losses
+        .iter()
+        .map(|(n, v)| format!("{n} {v:.4}"))
+        .collect();
+    format!(
+        "step {}/{} epoch {} lr {:.2e} {} |g| {:.2}",
+        r.step,
+        r.total,
+        r.epoch,
+        r.lr,
+        losses.join(" "),
+        r.grad_norm
+    )
+}
+
+fn train_with<T: Float>(opts: &TrainOptions) -> Result<()> {
+    let bar = progress_bar("{bar:30} {pos}/{len} steps  {elapsed} (eta {eta})  {msg}");
+    let mut rate = 0.0f64;
+    let summary = train::<T>(opts, &mut |ev| match ev {
+        Event::Start(done, total) => {
+            bar.set_length(total);
+            bar.set_position(done);
+            if done > 0 {
+                note(&bar, format!("resuming at step {done}"));
+            }
+        }
+        Event::Step(r) => {
+            // steps per second, smoothed
+            rate = if rate == 0.0 {
+                1.0 / r.seconds
+            } else {
+                0.9 * rate + 0.1 / r.seconds
+            };
+            bar.set_position(r.step);
+            if bar.is_hidden() && (r.step % 25 == 0 || r.step == r.total) {
+                eprintln!("{}", step_line(r));
+            }
+            bar.set_message(format!(
+                "ep {} lr {:.1e} {} |g| {:.2} {rate:.2} steps/s",
+                r.epoch,
+                r.lr,
+                loss_terms(r),
+                r.grad_norm,
+            ));
+        }
+        Event::Validation(epoch, m) => note(
+            &bar,
+            format!(
+                "epoch {epoch}: val mAP@0.25 {:.4}  mAP@0.5 {:.4}",
+                m.map[0], m.map[1]
+            ),
+        ),
+        Event::Checkpoint(_) => {}
+        Event::Warning(w) => note(&bar, format!("warning: {w}")),
+    })?;
+    bar.finish_and_clear();
+    say!(
+        "trained {} steps in {:.0} s; checkpoint {}; log {}; loss curve {}",
+        summary.steps,
+        summary.seconds,
+        summary.checkpoint.display(),
+        opts.out.join("log.jsonl").display(),
+        opts.out.join("loss.png").display()
+    );
+    Ok(())
+}
+
+/// `go-n3rdet demo`: one line per phase, a training bar, then the metrics and the report's path.
+pub fn cmd_demo(a: DemoArgs) -> Result<()> {
+    let opts = DemoOptions {
+        out: a.out,
+        minutes: a.minutes,
+        config: a.config,
+        scenes: a.scenes,
+        views: a.views,
+        seed: a.seed,
+        steps: a.steps,
+    };
+    let bar = progress_bar("train {bar:30} {pos}/{len} steps  {elapsed} (eta {eta})  {msg}");
+    let t = Instant::now();
+    let s = go_n3rdet::demo::run(&opts, &mut |e| match e {
+        DemoEvent::Phase(p) => note(&bar, format!("[{:>4.0} s] {p}", t.elapsed().as_secs_f64())),
+        DemoEvent::Train(Event::Start(_, total)) => bar.set_length(total),
+        DemoEvent::Train(Event::Step(r)) => {
+            bar.set_position(r.step);
+            if bar.is_hidden() && r.step % 50 == 0 {
+                eprintln!("  step {}/{}", r.step, r.total);
+            }
+            bar.set_message(format!("ep {} lr {:.0e} {}", r.epoch, r.lr, loss_terms(r)));
+        }
+        DemoEvent::Train(Event::Warning(w)) => note(&bar, format!("warning: {w}")),
+        DemoEvent::Train(_) => {}
+    })?;
+    bar.finish_and_clear();
+    say_raw!(
+        "{}",
+        std::fs::read_to_string(opts.out.join("metrics.txt")).unwrap_or_default()
+    );
+    say!(
+        "demo done in {:.1} min: {} steps, held-out mAP@0.25 {:.4}, mAP@0.5 {:.4}\nreport: {}",
+        s.seconds / 60.0,
+        s.steps,
+        s.map[0],
+        s.map[1],
+        s.report.display()
+    );
+    Ok(())
+}
+
+/// `go-n3rdet ablate`: the plan and its time estimate, one progress bar per run, a line per finished run, the
+/// table at the end.
+pub fn cmd_ablate(a: AblateArgs) -> Result<()> {
+    let opts = AblateOptions {
+        out: a.out,
+        rows: a.rows.split(',').map(|r| r.trim().to_string()).collect(),
+        seeds: a.seeds,
+        steps: a.steps,
+        scenes: a.scenes,
+        views: a.views,
+        base: a.base,
+        data_seed: a.data_seed,
+    };
+    let bar = progress_bar("{prefix} {bar:30} {pos}/{len} steps  {elapsed} (eta {eta})");
+    let t = Instant::now();
+    let stamp = || format!("[{:>5.0} s]", t.elapsed().as_secs_f64());
+    go_n3rdet::ablate::run(&opts, &mut |e| match e {
+        AblateEvent::Phase(p) => note(&bar, format!("{} {p}", stamp())),
+        AblateEvent::Plan {
+            todo,
+            total,
+            seconds,
+        } => note(
+            &bar,
+            format!(
+                "{todo} of {total} runs to do, estimated {:.0} min on this machine",
+                seconds / 60.0
+            ),
+        ),
+        AblateEvent::Run {
+            row,
+            seed,
+            index,
+            total,
+        } => {
+            bar.reset();
+            bar.set_prefix(format!("run {}/{total} {row} seed {seed}", index + 1));
+            note(
+                &bar,
+                format!("{} run {}/{total}: {row}, seed {seed}", stamp(), index + 1),
+            );
+        }
+        AblateEvent::Train(Event::Start(done, total)) => {
+            bar.set_length(total);
+            bar.set_position(done);
+        }
+        AblateEvent::Train(Event::Step(r)) => {
+            bar.set_position(r.step);
+            if bar.is_hidden() && r.step % 100 == 0 {
+                eprintln!("  step {}/{}", r.step, r.total);
+            }
+        }
+        AblateEvent::Train(Event::Warning(w)) => note(&bar, format!("warning: {w}")),
+        AblateEvent::Train(_) => {}
+        AblateEvent::Done(r) => note(
+            &bar,
+            format!(
+                "  {} seed {}: mAP@0.25 {:.4}, mAP@0.5 {:.4}, {:.2} s/step",
+                r.row, r.seed, r.map[0], r.map[1], r.seconds_per_step
+            ),
+        ),
+    })?;
+    bar.finish_and_clear();
+    say_raw!(
+        "{}",
+        std::fs::read_to_string(opts.out.join("table.md")).unwrap_or_default()
+    );
+    say!("wrote {}", opts.out.join("table.md").display());
+    Ok(())
+}
