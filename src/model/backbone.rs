@@ -5,7 +5,7 @@
 //! unfrozen stages instead, for training from scratch).
 
 use crate::config::BackboneConfig;
-use crate::nn::layers::{BatchNorm, Conv, Init};
+use crate::nn::layers::{BatchNorm, Conv, ConvSpec};
 use crate::nn::{Ctx, ParamStore};
 use crate::tensor::{Float, SeededRng, Tensor};
 
@@ -58,15 +58,15 @@ impl ResNet {
                 store,
                 rng,
                 &format!("{prefix}.conv1"),
-                2,
-                3,
-                stem_c,
-                7,
-                2,
-                3,
-                false,
-                Init::KaimingFanOut,
-                !frozen(0),
+                ConvSpec {
+                    cin: 3,
+                    cout: stem_c,
+                    k: 7,
+                    stride: 2,
+                    pad: 3,
+                    trainable: !frozen(0),
+                    ..ConvSpec::default()
+                },
             ),
             bn(store, &format!("{prefix}.bn1"), stem_c, 0),
         );
@@ -98,15 +98,15 @@ impl ResNet {
                             store,
                             rng,
                             &format!("{p}.conv{}", i + 1),
-                            2,
-                            a,
-                            b,
-                            k,
-                            s,
-                            k / 2,
-                            false,
-                            Init::KaimingFanOut,
-                            trainable,
+                            ConvSpec {
+                                cin: a,
+                                cout: b,
+                                k,
+                                stride: s,
+                                pad: k / 2,
+                                trainable,
+                                ..ConvSpec::default()
+                            },
                         );
                         (conv, bn(store, &format!("{p}.bn{}", i + 1), b, li + 1))
                     })
@@ -117,15 +117,14 @@ impl ResNet {
                             store,
                             rng,
                             &format!("{p}.downsample.0"),
-                            2,
-                            inplanes,
-                            planes * exp,
-                            1,
-                            stride,
-                            0,
-                            false,
-                            Init::KaimingFanOut,
-                            trainable,
+                            ConvSpec {
+                                cin: inplanes,
+                                cout: planes * exp,
+                                k: 1,
+                                stride,
+                                trainable,
+                                ..ConvSpec::default()
+                            },
                         ),
                         bn(store, &format!("{p}.downsample.1"), planes * exp, li + 1),
                     )

@@ -3,7 +3,7 @@
 //! (stride 4) feeds the volume, so only `fpn_convs.0` is evaluated; the other output convs exist for weight
 //! compatibility and receive no gradient (as in the reference).
 
-use crate::nn::layers::{Conv, Init};
+use crate::nn::layers::{Conv, ConvSpec, Init};
 use crate::nn::{Ctx, ParamStore};
 use crate::tensor::{Float, SeededRng, Tensor};
 
@@ -29,15 +29,14 @@ impl Fpn {
                     store,
                     rng,
                     &format!("{prefix}.lateral_convs.{i}.conv"),
-                    2,
-                    in_channels[i],
-                    out,
-                    1,
-                    1,
-                    0,
-                    true,
-                    Init::Xavier,
-                    true,
+                    ConvSpec {
+                        cin: in_channels[i],
+                        cout: out,
+                        k: 1,
+                        bias: true,
+                        init: Init::Xavier,
+                        ..ConvSpec::default()
+                    },
                 )
             })
             .collect();
@@ -47,15 +46,16 @@ impl Fpn {
                     store,
                     rng,
                     &format!("{prefix}.fpn_convs.{i}.conv"),
-                    2,
-                    out,
-                    out,
-                    3,
-                    1,
-                    1,
-                    true,
-                    Init::Xavier,
-                    i == 0,
+                    ConvSpec {
+                        cin: out,
+                        cout: out,
+                        k: 3,
+                        pad: 1,
+                        bias: true,
+                        init: Init::Xavier,
+                        trainable: i == 0,
+                        ..ConvSpec::default()
+                    },
                 )
             })
             .collect();

@@ -7,7 +7,7 @@ use crate::config::HeadConfig;
 use crate::data::GtBox;
 use crate::geometry::Aabb;
 use crate::nn::init::prior_bias;
-use crate::nn::layers::{Conv, Init};
+use crate::nn::layers::{Conv, ConvSpec, Init};
 use crate::nn::{Ctx, ParamStore};
 use crate::tensor::{Float, SeededRng, Tensor};
 
@@ -289,44 +289,45 @@ impl Head {
                 store,
                 rng,
                 &format!("{prefix}.conv_center"),
-                3,
-                c,
-                1,
-                3,
-                1,
-                1,
-                false,
-                Init::Normal(0.01, 0.0),
-                true,
+                ConvSpec {
+                    rank: 3,
+                    cin: c,
+                    cout: 1,
+                    k: 3,
+                    pad: 1,
+                    init: Init::Normal(0.01, 0.0),
+                    ..ConvSpec::default()
+                },
             )
         });
         let reg = Conv::new(
             store,
             rng,
             &format!("{prefix}.conv_reg"),
-            3,
-            c,
-            6,
-            3,
-            1,
-            1,
-            false,
-            Init::Normal(0.01, 0.0),
-            true,
+            ConvSpec {
+                rank: 3,
+                cin: c,
+                cout: 6,
+                k: 3,
+                pad: 1,
+                init: Init::Normal(0.01, 0.0),
+                ..ConvSpec::default()
+            },
         );
         let cls = Conv::new(
             store,
             rng,
             &format!("{prefix}.conv_cls"),
-            3,
-            c,
-            cfg.n_classes,
-            3,
-            1,
-            1,
-            true,
-            Init::Normal(0.01, prior_bias(0.01)),
-            true,
+            ConvSpec {
+                rank: 3,
+                cin: c,
+                cout: cfg.n_classes,
+                k: 3,
+                pad: 1,
+                bias: true,
+                init: Init::Normal(0.01, prior_bias(0.01)),
+                ..ConvSpec::default()
+            },
         );
         for l in 0..3 {
             store.param(

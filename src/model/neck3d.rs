@@ -3,7 +3,7 @@
 //! transposed-conv up blocks with skip sums, and a 3x3x3 output block per level; returns [O0, O1, O2], finest
 //! first. Names follow the reference (`down_layer_0.0.conv0.conv.weight`, `up_block_2.0.weight`, ...).
 
-use crate::nn::layers::{BatchNorm, Conv, ConvT3, Init};
+use crate::nn::layers::{BatchNorm, Conv, ConvSpec, ConvT3, Init};
 use crate::nn::{Ctx, ParamStore};
 use crate::tensor::{Float, SeededRng, Tensor};
 
@@ -58,15 +58,15 @@ impl Neck3d {
                         store,
                         rng,
                         &format!("{p}.{n}.conv"),
-                        3,
-                        a,
-                        b,
-                        k,
-                        st,
-                        pad,
-                        false,
-                        Init::KaimingFanOut,
-                        true,
+                        ConvSpec {
+                            rank: 3,
+                            cin: a,
+                            cout: b,
+                            k,
+                            stride: st,
+                            pad,
+                            ..ConvSpec::default()
+                        },
                     ),
                     BatchNorm::new(store, &format!("{p}.{n}.bn"), b, true, false),
                 )
@@ -92,15 +92,15 @@ impl Neck3d {
                     store,
                     rng,
                     &format!("{p}.3"),
-                    3,
-                    b,
-                    b,
-                    3,
-                    1,
-                    1,
-                    false,
-                    Init::Default,
-                    true,
+                    ConvSpec {
+                        rank: 3,
+                        cin: b,
+                        cout: b,
+                        k: 3,
+                        pad: 1,
+                        init: Init::Default,
+                        ..ConvSpec::default()
+                    },
                 ),
                 bn1: BatchNorm::new(store, &format!("{p}.4"), b, true, false),
             });
@@ -113,15 +113,15 @@ impl Neck3d {
                         store,
                         rng,
                         &format!("{p}.0"),
-                        3,
-                        chans[i],
-                        cout,
-                        3,
-                        1,
-                        1,
-                        false,
-                        Init::Default,
-                        true,
+                        ConvSpec {
+                            rank: 3,
+                            cin: chans[i],
+                            cout,
+                            k: 3,
+                            pad: 1,
+                            init: Init::Default,
+                            ..ConvSpec::default()
+                        },
                     ),
                     BatchNorm::new(store, &format!("{p}.1"), cout, true, false),
                 )

@@ -52,23 +52,67 @@ pub struct Conv {
     pub bias: bool,
 }
 
+/// What a [`Conv`] is: its rank (2 or 3), channels, cubic kernel size, stride and padding (the same on every axis),
+/// whether it has a bias, how it is initialised, and whether it trains. `Default` is a 2D 1x1 conv, stride 1,
+/// no padding, no bias, mmcv's kaiming fan-out init, trainable; call sites name only what differs:
+/// `ConvSpec { cin: 64, cout: 64, k: 3, pad: 1, ..ConvSpec::default() }`.
+#[derive(Clone, Copy, Debug)]
+pub struct ConvSpec {
+    /// Spatial rank: 2 (images) or 3 (volumes).
+    pub rank: usize,
+    /// Input channels.
+    pub cin: usize,
+    /// Output channels.
+    pub cout: usize,
+    /// Kernel size along every axis.
+    pub k: usize,
+    /// Stride along every axis.
+    pub stride: usize,
+    /// Zero padding along every axis.
+    pub pad: usize,
+    /// A `name.bias` parameter.
+    pub bias: bool,
+    /// Weight (and bias) initialisation.
+    pub init: Init,
+    /// False for a frozen conv (no gradient, no update).
+    pub trainable: bool,
+}
+
+impl Default for ConvSpec {
+    fn default() -> Self {
+        Self {
+            rank: 2,
+            cin: 1,
+            cout: 1,
+            k: 1,
+            stride: 1,
+            pad: 0,
+            bias: false,
+            init: Init::KaimingFanOut,
+            trainable: true,
+        }
+    }
+}
+
 impl Conv {
-    /// Registers a conv of `cin -> cout` with kernel `k`.
-    #[allow(clippy::too_many_arguments)]
+    /// Registers the conv `spec` under `name` (`name.weight` (cout, cin, k, ..), and `name.bias` if it has one).
     pub fn new<T: Float>(
         store: &mut ParamStore<T>,
         rng: &mut SeededRng,
         name: &str,
-        rank: usize,
-        cin: usize,
-        cout: usize,
-        k: usize,
-        stride: usize,
-        pad: usize,
-        bias: bool,
-        init: Init,
-        trainable: bool,
+        spec: ConvSpec,
     ) -> Self {
+        let ConvSpec {
+            rank,
+            cin,
+            cout,
+            k,
+            stride,
+            pad,
+            bias,
+            init,
+            trainable,
+        } = spec;
         let mut shape = vec![cout, cin];
         shape.extend(std::iter::repeat_n(k, rank));
         store.param(
@@ -212,48 +256,40 @@ impl BatchNorm {
     }
 }
 
-/// A linear layer `name.weight` (out, in) + `name.bias`.
+/// A trainable linear layer `name.weight` (out, in) + `name.bias` (every linear layer of the model has both).
 #[derive(Clone, Debug)]
 pub struct Linear {
     /// Name prefix.
     pub name: String,
-    /// Has a bias.
-    pub bias: bool,
 }
 
 impl Linear {
-    /// Registers a linear layer.
-    #[allow(clippy::too_many_arguments)]
+    /// Registers a linear layer `nin -> nout` initialised by `init`.
     pub fn new<T: Float>(
         store: &mut ParamStore<T>,
         rng: &mut SeededRng,
         name: &str,
         nin: usize,
         nout: usize,
-        bias: bool,
         init: Init,
-        trainable: bool,
     ) -> Self {
         store.param(
             &format!("{name}.weight"),
             init_weight(init, &[nout, nin], rng),
-            trainable,
+            true,
         );
-        if bias {
-            store.param(
-                &format!("{name}.bias"),
-                init_bias(init, nout, nin, rng),
-                trainable,
-            );
-        }
+        store.param(
+            &format!("{name}.bias"),
+            init_bias(init, nout, nin, rng),
+            true,
+        );
         Self {
             name: name.to_string(),
-            bias,
         }
     }
     /// Applies it over the last axis.
     pub fn forward<T: Float>(&self, ctx: &Ctx<T>, x: &Tensor<T>) -> Tensor<T> {
-        let b = self.bias.then(|| ctx.p(&format!("{}.bias", self.name)));
-        x.linear(&ctx.p(&format!("{}.weight", self.name)), b.as_ref())
+        let b = ctx.p(&format!("{}.bias", self.name));
+        x.linear(&ctx.p(&format!("{}.weight", self.name)), Some(&b))
     }
 }

@@ -122,9 +122,7 @@ impl NerfBranch {
             "mapping",
             c,
             cfg.mapping_channels,
-            true,
             Init::Default,
-            true,
         );
         let mlp = VanillaNerf::new(
             store,
