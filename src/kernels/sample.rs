@@ -97,6 +97,40 @@ fn corner_dw<T: Float>(s: &Stencil<T>, k: usize, d: usize, a: usize) -> T {
     p
 }
 
+/// The bilinear stencil of one point on an (h, w) channel-last plane, with every corner resolved: flat pixel
+/// offsets, weights, and the weights' derivatives in x and y, for the fused multi-view kernels
+/// (`kernels::fusion`). It is built from [`stencil`], so both kinds of sampling share one rule for
+/// out-of-range and non-finite coordinates: a corner outside the plane, and every corner of a non-finite point,
+/// contributes nothing.
+#[derive(Clone, Copy)]
+pub(crate) struct Corners<T> {
+    pub off: [usize; 4],
+    pub w: [T; 4],
+    pub dwx: [T; 4],
+    pub dwy: [T; 4],
+    pub valid: u8,
+}
+
+/// [`Corners`] of the point (x, y) on an (h, w) plane.
+pub(crate) fn corners<T: Float>(x: T, y: T, h: usize, w: usize) -> Corners<T> {
+    let dims = [h, w];
+    let st = axis_strides(&dims);
+    let s = stencil(&[x, y], &dims, &st);
+    let mut c = Corners {
+        off: [0; 4],
+        w: [T::zero(); 4],
+        dwx: [T::zero(); 4],
+        dwy: [T::zero(); 4],
+        valid: s.valid,
+    };
+    for k in (0..4).filter(|k| s.valid >> k & 1 == 1) {
+        (c.off[k], c.w[k]) = corner(&s, k, 2, &st);
+        c.dwx[k] = corner_dw(&s, k, 2, 0);
+        c.dwy[k] = corner_dw(&s, k, 2, 1);
+    }
+    c
+}
+
 /// Samples `map` (N, C, *dims) at `pts` (N, P, d) -> (N, C, P).
 fn sample_forward<T: Float>(
     map: &[T],
