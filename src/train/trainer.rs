@@ -11,7 +11,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use crate::config::Config;
-use crate::data::pipeline::Prefetcher;
+use crate::data::pipeline::{Prefetcher, ViewBatch};
 use crate::data::{Layout, Scene};
 use crate::error::{Error, Result};
 use crate::eval::map::MapResult;
@@ -235,84 +235,15 @@ pub fn train<T: Float>(
     on_event: &mut dyn FnMut(Event),
 ) -> Result<TrainSummary> {
     let t0 = Instant::now();
-    let train_scenes = screened_split(opts, "train", on_event)?;
-    let val_scenes = if opts.validate {
-        match crate::data::split_scene_ids(&opts.data, "val", opts.layout) {
-            Ok(ids) if !ids.is_empty() => screened_split(opts, "val", on_event)?,
-            _ => Vec::new(),
-        }
-    } else {
-        Vec::new()
-    };
-    if opts.config.nerf.is_some() {
-        let without: Vec<&str> = train_scenes
-            .iter()
-            .filter(|s| s.frames.iter().any(|f| f.depth_path.is_none()))
-            .map(|s| s.name.as_str())
-            .collect();
-        if !without.is_empty() {
-            on_event(Event::Warning(&format!(
-                "{} of {} training scenes have frames without a depth map ({}{}): their NeRF rays are drawn \
-                 from every pixel and train the photometric loss L_c only (no depth loss L_d)",
-                without.len(),
-                train_scenes.len(),
-                without[..without.len().min(3)].join(", "),
-                if without.len() > 3 { ", ..." } else { "" }
-            )));
-        }
-    }
+    let (train_scenes, val_scenes) = training_scenes(opts, on_event)?;
     let ckpt_dir = opts.out.join("checkpoints");
     std::fs::create_dir_all(&ckpt_dir)
         .map_err(|e| Error::at(&ckpt_dir, format!("cannot create run directory: {e}")))?;
     let log_path = opts.out.join("log.jsonl");
     let val_path = opts.out.join("val.jsonl");
 
-    // state: fresh or from the newest checkpoint
-    let (cfg, mut store, mut opt, mut state) = match checkpoint::list(&ckpt_dir).last() {
-        Some((_, path)) if opts.resume => {
-            let ck = checkpoint::load::<T>(path)?;
-            if ck.dtype != T::NAME {
-                return Err(Error::at(
-                    path,
-                    format!("checkpoint is {}, the run asks for {}", ck.dtype, T::NAME),
-                ));
-            }
-            let opt = ck.optimizer(AdamWConfig::from_train(&ck.config.train), path)?;
-            truncate_log(&log_path, ck.state.step)?;
-            truncate_log(&val_path, ck.state.step)?;
-            (ck.config, ck.store, opt, ck.state)
-        }
-        Some((_, path)) if !opts.resume => {
-            return Err(Error::at(
-                path.parent().unwrap_or(path),
-                "run directory already has checkpoints: pass --resume to continue, or choose a new --out",
-            ));
-        }
-        None if opts.resume => {
-            return Err(Error::at(
-                &ckpt_dir,
-                "--resume: there is no checkpoint here to continue from (leave out --resume to start a new run)",
-            ));
-        }
-        _ => {
-            let cfg = opts.config.clone();
-            let (_, mut store) = Detector::new::<T>(&cfg, opts.seed);
-            if let Some(w) = &opts.backbone_weights {
-                Detector::load_backbone_weights(&mut store, w)?;
-            }
-            let opt = AdamW::new(AdamWConfig::from_train(&cfg.train), &store);
-            let state = RunState {
-                step: 0,
-                epoch: 0,
-                seed: opts.seed,
-                data_rng: SeededRng::new(opts.seed ^ 0xda7a_5eed).state(),
-            };
-            for p in [&log_path, &val_path] {
-                let _ = std::fs::remove_file(p);
-            }
-            (cfg, store, opt, state)
-        }
-    };
+    let (cfg, mut store, mut opt, mut state) =
+        initial_state::<T>(opts, &ckpt_dir, &log_path, &val_path)?;
     let (det, _) = Detector::new::<T>(&cfg, 0);
     let tc = cfg.train.clone();
     let spe = (train_scenes.len() * tc.repeat) as u64;
@@ -361,36 +292,18 @@ pub fn train<T: Float>(
                 }
             };
             let ts = Instant::now();
-            let ctx = Ctx::new(&store, true);
-            let out = det.forward(&ctx, &batch);
-            let losses: Vec<(String, f64)> = out
-                .losses
-                .iter()
-                .map(|(n, l)| (n.clone(), l.item().as_f64()))
-                .collect();
-            if let Some((name, v)) = losses.iter().find(|(_, v)| !v.is_finite()) {
-                let kept = last_ckpt
-                    .as_ref()
-                    .map_or("none yet".to_string(), |p| p.display().to_string());
-                return Err(Error::msg(format!(
-                    "step {}: loss {name} is {v} (scene {}); training stopped. Last good checkpoint: {kept}",
-                    state.step + 1,
-                    batch.scene
-                )));
-            }
-            out.total_loss().backward();
-            drop(out);
-            let updates = ctx.buffer_updates.into_inner();
-            for (n, v) in updates {
-                store.set(&n, v)?;
-            }
-            let grad_norm = if tc.grad_clip > 0.0 {
-                clip_grad_norm(&store, tc.grad_clip)
-            } else {
-                clip_grad_norm(&store, f64::INFINITY)
-            };
-            opt.step(&mut store, lr);
-            store.zero_grad();
+            let (losses, grad_norm) =
+                optimizer_step(&det, &mut store, &mut opt, &batch, lr, tc.grad_clip).map_err(
+                    |e| {
+                        let kept = last_ckpt
+                            .as_ref()
+                            .map_or("none yet".to_string(), |p| p.display().to_string());
+                        Error::msg(format!(
+                            "step {}: {e}; training stopped. Last good checkpoint: {kept}",
+                            state.step + 1
+                        ))
+                    },
+                )?;
             state.step += 1;
             let report = StepReport {
                 step: state.step,
@@ -446,6 +359,140 @@ pub fn train<T: Float>(
         seconds: t0.elapsed().as_secs_f64(),
         stopped_at_deadline,
     })
+}
+
+/// Loaded scenes, shared with the prefetch thread.
+type Scenes = Vec<Arc<Scene>>;
+
+/// The screened train split and, when validating, the screened val split (empty if there is none); warns when
+/// training scenes of a NeRF config have frames without depth.
+fn training_scenes(
+    opts: &TrainOptions,
+    on_event: &mut dyn FnMut(Event),
+) -> Result<(Scenes, Scenes)> {
+    let train_scenes = screened_split(opts, "train", on_event)?;
+    let val_scenes = if opts.validate {
+        match crate::data::split_scene_ids(&opts.data, "val", opts.layout) {
+            Ok(ids) if !ids.is_empty() => screened_split(opts, "val", on_event)?,
+            _ => Vec::new(),
+        }
+    } else {
+        Vec::new()
+    };
+    if opts.config.nerf.is_some() {
+        let without: Vec<&str> = train_scenes
+            .iter()
+            .filter(|s| s.frames.iter().any(|f| f.depth_path.is_none()))
+            .map(|s| s.name.as_str())
+            .collect();
+        if !without.is_empty() {
+            on_event(Event::Warning(&format!(
+                "{} of {} training scenes have frames without a depth map ({}{}): their NeRF rays are drawn \
+                 from every pixel and train the photometric loss L_c only (no depth loss L_d)",
+                without.len(),
+                train_scenes.len(),
+                without[..without.len().min(3)].join(", "),
+                if without.len() > 3 { ", ..." } else { "" }
+            )));
+        }
+    }
+    Ok((train_scenes, val_scenes))
+}
+
+/// The run's config, parameters, optimiser and counters: from the newest checkpoint with `--resume` (the logs
+/// cut back to its step), fresh otherwise (logs removed). Refuses a fresh start over existing checkpoints and a
+/// resume without one.
+fn initial_state<T: Float>(
+    opts: &TrainOptions,
+    ckpt_dir: &Path,
+    log_path: &Path,
+    val_path: &Path,
+) -> Result<(Config, ParamStore<T>, AdamW<T>, RunState)> {
+    Ok(match checkpoint::list(ckpt_dir).last() {
+        Some((_, path)) if opts.resume => {
+            let ck = checkpoint::load::<T>(path)?;
+            if ck.dtype != T::NAME {
+                return Err(Error::at(
+                    path,
+                    format!("checkpoint is {}, the run asks for {}", ck.dtype, T::NAME),
+                ));
+            }
+            let opt = ck.optimizer(AdamWConfig::from_train(&ck.config.train), path)?;
+            truncate_log(log_path, ck.state.step)?;
+            truncate_log(val_path, ck.state.step)?;
+            (ck.config, ck.store, opt, ck.state)
+        }
+        Some((_, path)) if !opts.resume => {
+            return Err(Error::at(
+                path.parent().unwrap_or(path),
+                "run directory already has checkpoints: pass --resume to continue, or choose a new --out",
+            ));
+        }
+        None if opts.resume => {
+            return Err(Error::at(
+                ckpt_dir,
+                "--resume: there is no checkpoint here to continue from (leave out --resume to start a new run)",
+            ));
+        }
+        _ => {
+            let cfg = opts.config.clone();
+            let (_, mut store) = Detector::new::<T>(&cfg, opts.seed);
+            if let Some(w) = &opts.backbone_weights {
+                Detector::load_backbone_weights(&mut store, w)?;
+            }
+            let opt = AdamW::new(AdamWConfig::from_train(&cfg.train), &store);
+            let state = RunState {
+                step: 0,
+                epoch: 0,
+                seed: opts.seed,
+                data_rng: SeededRng::new(opts.seed ^ 0xda7a_5eed).state(),
+            };
+            for p in [log_path, val_path] {
+                let _ = std::fs::remove_file(p);
+            }
+            (cfg, store, opt, state)
+        }
+    })
+}
+
+/// One optimiser step on `batch`: forward, backward, BN buffer updates, gradient-norm clipping (`grad_clip` ≤ 0:
+/// measured only), AdamW at `lr`. Returns the loss terms and the gradient norm before clipping; a non-finite
+/// loss is an error before anything is updated.
+fn optimizer_step<T: Float>(
+    det: &Detector,
+    store: &mut ParamStore<T>,
+    opt: &mut AdamW<T>,
+    batch: &ViewBatch,
+    lr: f64,
+    grad_clip: f64,
+) -> Result<(Vec<(String, f64)>, f64)> {
+    let ctx = Ctx::new(store, true);
+    let out = det.forward(&ctx, batch);
+    let losses: Vec<(String, f64)> = out
+        .losses
+        .iter()
+        .map(|(n, l)| (n.clone(), l.item().as_f64()))
+        .collect();
+    if let Some((name, v)) = losses.iter().find(|(_, v)| !v.is_finite()) {
+        return Err(Error::msg(format!(
+            "loss {name} is {v} (scene {})",
+            batch.scene
+        )));
+    }
+    out.total_loss().backward();
+    drop(out);
+    let updates = ctx.buffer_updates.into_inner();
+    for (n, v) in updates {
+        store.set(&n, v)?;
+    }
+    let grad_norm = if grad_clip > 0.0 {
+        clip_grad_norm(store, grad_clip)
+    } else {
+        clip_grad_norm(store, f64::INFINITY)
+    };
+    opt.step(store, lr);
+    store.zero_grad();
+    Ok((losses, grad_norm))
 }
 
 fn step_json(r: &StepReport) -> serde_json::Value {
