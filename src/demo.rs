@@ -42,7 +42,7 @@ impl Default for DemoOptions {
             out: PathBuf::from("demo-out"),
             minutes: 15.0,
             config: "small".into(),
-            scenes: 30,
+            scenes: 40,
             views: 40,
             seed: 0,
             steps: None,
@@ -94,12 +94,18 @@ pub fn step_seconds(cfg: &Config, data: &Path) -> Result<f64> {
     Ok(times[1..].iter().copied().fold(f64::INFINITY, f64::min))
 }
 
-/// Runs the demo.
+/// Runs the demo: rooms, a speed measurement that sizes the schedule to the budget, training, the held-out
+/// evaluation, the pictures and the report.
 pub fn run(opts: &DemoOptions, on_event: &mut dyn FnMut(DemoEvent)) -> Result<DemoSummary> {
     let t0 = Instant::now();
     let budget = opts.minutes * 60.0;
     if budget.is_nan() || budget <= 0.0 {
         return Err(Error::msg("--minutes must be positive"));
+    }
+    if opts.scenes < 2 {
+        return Err(Error::msg(
+            "the demo needs at least 2 scenes (train and val)",
+        ));
     }
     let mut cfg = Config::load(&opts.config)?;
     std::fs::create_dir_all(&opts.out)
@@ -112,43 +118,14 @@ pub fn run(opts: &DemoOptions, on_event: &mut dyn FnMut(DemoEvent)) -> Result<De
     }
 
     on_event(DemoEvent::Phase("generating synthetic rooms"));
-    let n = opts.scenes;
-    if n < 2 {
-        return Err(Error::msg(
-            "the demo needs at least 2 scenes (train and val)",
-        ));
-    }
-    let [w, h] = cfg.data.image_size;
-    let synth = SynthOptions {
-        scenes: n,
-        views: opts.views,
-        seed: opts.seed,
-        width: w,
-        height: h,
-        layout: Layout::Scannet,
-        splits: vec!["train".into(), "val".into()],
-    };
-    let _ = std::fs::remove_dir_all(&data);
-    let made = generate(&data, &synth, &|_, _| {})?;
+    let made = generate_rooms(opts, &cfg, &data)?;
     let n_val = made.iter().filter(|s| s.split == "val").count();
+    let n_train = made.len() - n_val;
 
     on_event(DemoEvent::Phase("measuring the training speed"));
     let sps = step_seconds(&cfg, &data)?;
-    // keep time for the final evaluation and the pictures (forward passes over the held-out rooms), and 10%
-    // slack for steps slower than the fastest measured one (the prefetch thread competes for the cores); a
-    // deadline stops training cleanly if it still runs over
-    let renders = if cfg.nerf.is_some() {
-        3.0 * sps * 4.0
-    } else {
-        0.0
-    };
-    let reserve = 20.0 + n_val as f64 * sps * 2.0 + renders;
-    let train_end = budget - reserve;
-    let steps = opts.steps.unwrap_or_else(|| {
-        let avail = (train_end - t0.elapsed().as_secs_f64()).max(60.0);
-        ((avail / (sps * 1.10)).floor() as u64).max(20)
-    });
-    let n_train = made.len() - n_val;
+    let (steps, train_end) =
+        plan_steps(opts, &cfg, sps, n_val, budget - t0.elapsed().as_secs_f64());
     // fit the config's epochs to the step count: repeat = steps / (epochs · scenes), at least one pass
     let per_epoch = (steps as f64 / cfg.train.epochs as f64).max(1.0);
     cfg.train.repeat = ((per_epoch / n_train as f64).round() as usize).max(1);
@@ -169,55 +146,178 @@ pub fn run(opts: &DemoOptions, on_event: &mut dyn FnMut(DemoEvent)) -> Result<De
         deadline: opts
             .steps
             .is_none()
-            .then(|| t0 + std::time::Duration::from_secs_f64(train_end.max(60.0))),
+            .then(|| Instant::now() + std::time::Duration::from_secs_f64(train_end)),
         skip_bad_frames: false,
     };
     let summary = train::<f32>(&topts, &mut |e| on_event(DemoEvent::Train(e)))?;
 
     on_event(DemoEvent::Phase("evaluating on the held-out rooms"));
-    let ck = crate::train::checkpoint::load::<f32>(&summary.checkpoint)?;
-    let (det, _) = Detector::new::<f32>(&ck.config, 0);
-    let val: Vec<Arc<crate::data::Scene>> = load_split(&data, "val", Layout::Scannet)?;
-    let preds = predict_scenes(&det, &ck.store, &val, &mut |_, _| {})?;
-    let result = score(&preds, &val);
-    let classes = val[0].classes.clone();
-    let table = format_table(&result, &classes);
-    crate::data::io::write_atomic(&opts.out.join("metrics.txt"), table.as_bytes())?;
-    let json = serde_json::to_string_pretty(&to_json(&result, &classes)).expect("json");
-    crate::data::io::write_atomic(&opts.out.join("metrics.json"), json.as_bytes())?;
-    crate::data::io::write_atomic(
-        &opts.out.join("predictions.json"),
-        serde_json::to_string_pretty(&preds)
-            .expect("json")
-            .as_bytes(),
-    )?;
+    let ev = evaluate(opts, &summary.checkpoint, &data)?;
 
     on_event(DemoEvent::Phase("drawing"));
-    let mut pictures = Vec::new();
-    for (p, s) in preds.iter().zip(&val).take(3) {
+    let pictures = draw(opts, &ev)?;
+    let seconds = t0.elapsed().as_secs_f64();
+    let facts = RunFacts {
+        cfg: &cfg,
+        steps,
+        trained: &summary,
+        n_train,
+        sps,
+        seconds,
+    };
+    let report = write_report(opts, &facts, &ev, &pictures)?;
+    crate::data::io::write_atomic(&run_dir.join("config.toml"), cfg.to_toml().as_bytes())?;
+    Ok(DemoSummary {
+        map: [ev.result.map[0], ev.result.map[1]],
+        novel_view: pictures.novel_view,
+        report,
+        steps: summary.steps,
+        planned_steps: steps,
+        seconds,
+    })
+}
+
+/// The demo's rooms in the ScanNet layout, 20% of them in `val`, at the config's image size.
+fn generate_rooms(
+    opts: &DemoOptions,
+    cfg: &Config,
+    data: &Path,
+) -> Result<Vec<crate::data::synth::SynthScene>> {
+    let [w, h] = cfg.data.image_size;
+    let synth = SynthOptions {
+        scenes: opts.scenes,
+        views: opts.views,
+        seed: opts.seed,
+        width: w,
+        height: h,
+        layout: Layout::Scannet,
+        splits: vec!["train".into(), "val".into()],
+    };
+    let _ = std::fs::remove_dir_all(data);
+    generate(data, &synth, &|_, _| {})
+}
+
+/// Steps to train and the seconds from now at which training must stop, given `left` seconds of the budget
+/// and `sps` seconds per step: time is kept for the final evaluation and the pictures (forward passes over the
+/// held-out rooms), with 10% slack for steps slower than the fastest measured one (the prefetch thread
+/// competes for the cores); the deadline stops training cleanly if it still runs over. `--steps` overrides.
+fn plan_steps(opts: &DemoOptions, cfg: &Config, sps: f64, n_val: usize, left: f64) -> (u64, f64) {
+    let renders = if cfg.nerf.is_some() {
+        3.0 * sps * 4.0
+    } else {
+        0.0
+    };
+    let reserve = 20.0 + n_val as f64 * sps * 2.0 + renders;
+    let train_time = (left - reserve).max(60.0);
+    let steps = opts
+        .steps
+        .unwrap_or_else(|| ((train_time / (sps * 1.10)).floor() as u64).max(20));
+    (steps, train_time)
+}
+
+/// The trained model's results on the held-out rooms.
+struct Evaluation {
+    det: Detector,
+    ck: crate::train::checkpoint::Checkpoint<f32>,
+    val: Vec<Arc<crate::data::Scene>>,
+    preds: Vec<crate::eval::detect::ScenePrediction>,
+    result: crate::eval::map::MapResult,
+    table: String,
+}
+
+/// Loads the final checkpoint, predicts every held-out room, scores it, and writes `metrics.txt`,
+/// `metrics.json` and `predictions.json`.
+fn evaluate(opts: &DemoOptions, checkpoint: &Path, data: &Path) -> Result<Evaluation> {
+    let ck = crate::train::checkpoint::load::<f32>(checkpoint)?;
+    let (det, _) = Detector::new::<f32>(&ck.config, 0);
+    let val = load_split(data, "val", Layout::Scannet)?;
+    let preds = predict_scenes(&det, &ck.store, &val, &mut |_, _| {})?;
+    let result = score(&preds, &val);
+    let classes = &val[0].classes;
+    let table = format_table(&result, classes);
+    let write = |name: &str, text: &str| {
+        crate::data::io::write_atomic(&opts.out.join(name), text.as_bytes())
+    };
+    write("metrics.txt", &table)?;
+    write(
+        "metrics.json",
+        &serde_json::to_string_pretty(&to_json(&result, classes)).expect("json"),
+    )?;
+    write(
+        "predictions.json",
+        &serde_json::to_string_pretty(&preds).expect("json"),
+    )?;
+    Ok(Evaluation {
+        det,
+        ck,
+        val,
+        preds,
+        result,
+        table,
+    })
+}
+
+/// The pictures of the report and the novel-view scores.
+struct Pictures {
+    detections: Vec<PathBuf>,
+    renders: Vec<PathBuf>,
+    novel_view: Option<(f64, f64)>,
+}
+
+/// Detections drawn on six views of the first three held-out rooms, and NeRF renders of their target views.
+fn draw(opts: &DemoOptions, ev: &Evaluation) -> Result<Pictures> {
+    let mut detections = Vec::new();
+    for (p, s) in ev.preds.iter().zip(&ev.val).take(3) {
         let frames: Vec<usize> = (0..6).map(|i| i * s.frames.len() / 6).collect();
         let cv = crate::viz::preview::detection_sheet(s, &frames, &p.detections, 0.3)?;
         let path = opts.out.join(format!("detections_{}.png", s.name));
         cv.save_png(&path)?;
-        pictures.push(path);
+        detections.push(path);
     }
-    let views = crate::eval::detect::render_scenes(&det, &ck.store, &val[..val.len().min(3)])?;
+    let shown = &ev.val[..ev.val.len().min(3)];
+    let views = crate::eval::detect::render_scenes(&ev.det, &ev.ck.store, shown)?;
     let mut renders = Vec::new();
     for (scene, frame, v) in &views {
         let path = opts.out.join(format!("render_{scene}.png"));
         crate::viz::render_sheet(v, &format!("{scene} frame {frame}")).save_png(&path)?;
         renders.push(path);
     }
-    let nvs = crate::eval::detect::render_scores(&views);
-    let loss_png = run_dir.join("loss.png");
-    let seconds = t0.elapsed().as_secs_f64();
+    Ok(Pictures {
+        detections,
+        renders,
+        novel_view: crate::eval::detect::render_scores(&views),
+    })
+}
+
+/// What the report says about the run.
+struct RunFacts<'a> {
+    cfg: &'a Config,
+    steps: u64,
+    trained: &'a crate::train::trainer::TrainSummary,
+    n_train: usize,
+    sps: f64,
+    seconds: f64,
+}
+
+/// Writes `report.md`: the run, how to repeat it, the held-out mAP table, the loss curve and the pictures.
+fn write_report(
+    opts: &DemoOptions,
+    f: &RunFacts,
+    ev: &Evaluation,
+    pictures: &Pictures,
+) -> Result<PathBuf> {
     let report = opts.out.join("report.md");
     let rel = |p: &Path| p.strip_prefix(&opts.out).unwrap_or(p).display().to_string();
-    let stopped = if summary.stopped_at_deadline {
-        format!(" (of {steps} planned: the time budget stopped training early)")
+    let stopped = if f.trained.stopped_at_deadline {
+        format!(
+            " (of {} planned: the time budget stopped training early)",
+            f.steps
+        )
     } else {
         String::new()
     };
+    let [w, h] = f.cfg.data.image_size;
+    let (map, mar) = (&ev.result.map, &ev.result.mar);
     let mut md = format!(
         "# go-n3rdet demo\n\n`{}` trained from scratch for {} steps{} on {} synthetic rooms ({} views each, {}x{}), \
          evaluated on {} held-out rooms. Total time {:.1} min (training {:.1} min, {:.2} s/step measured before \
@@ -225,50 +325,42 @@ pub fn run(opts: &DemoOptions, on_event: &mut dyn FnMut(DemoEvent)) -> Result<De
          Repeat this training exactly with (from this folder)\n\n    go-n3rdet train --config run/config.toml --data data --out run2 --steps {} --seed {} --no-val\n\n\
          ## Held-out mAP\n\nmAP@0.25 = **{:.4}**, mAP@0.5 = **{:.4}** (mAR {:.4} / {:.4})\n\n```\n{}```\n\n\
          ## Loss curve\n\n![loss]({})\n\n## Detections (coloured; GT in white)\n\n",
-        cfg.name,
-        summary.steps,
+        f.cfg.name,
+        f.trained.steps,
         stopped,
-        n_train,
+        f.n_train,
         opts.views,
         w,
         h,
-        val.len(),
-        seconds / 60.0,
-        summary.seconds / 60.0,
-        sps,
+        ev.val.len(),
+        f.seconds / 60.0,
+        f.trained.seconds / 60.0,
+        f.sps,
         rayon::current_num_threads(),
-        summary.steps,
+        f.trained.steps,
         opts.seed,
-        result.map[0],
-        result.map[1],
-        result.mar[0],
-        result.mar[1],
-        table,
-        rel(&loss_png),
+        map[0],
+        map[1],
+        mar[0],
+        mar[1],
+        ev.table,
+        rel(&opts.out.join("run").join("loss.png")),
     );
-    for p in &pictures {
+    for p in &pictures.detections {
         md.push_str(&format!("![detections]({})\n\n", rel(p)));
     }
-    match nvs {
+    match pictures.novel_view {
         Some((psnr, rmse)) => {
             md.push_str(&format!(
                 "## NeRF renders (held-out target views)\n\nMean PSNR {psnr:.2} dB, depth RMSE {rmse:.3} m \
                  (ground truth, rendering, GT depth, rendered depth):\n\n"
             ));
-            for p in &renders {
+            for p in &pictures.renders {
                 md.push_str(&format!("![render]({})\n\n", rel(p)));
             }
         }
         None => md.push_str("## NeRF renders\n\nThis config has no NeRF branch.\n"),
     }
-    crate::data::io::write_atomic(&run_dir.join("config.toml"), cfg.to_toml().as_bytes())?;
     crate::data::io::write_atomic(&report, md.as_bytes())?;
-    Ok(DemoSummary {
-        map: [result.map[0], result.map[1]],
-        novel_view: nvs,
-        report,
-        steps: summary.steps,
-        planned_steps: steps,
-        seconds,
-    })
+    Ok(report)
 }

@@ -71,8 +71,8 @@ pub struct DemoArgs {
     /// Preset or TOML file.
     #[arg(long, default_value = "small")]
     config: String,
-    /// Rooms to generate (20% held out).
-    #[arg(long, default_value_t = 30)]
+    /// Rooms to generate (20% held out: 8 of the default 40).
+    #[arg(long, default_value_t = 40)]
     scenes: usize,
     /// Views per room.
     #[arg(long, default_value_t = 40)]
