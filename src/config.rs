@@ -351,156 +351,207 @@ impl Config {
     }
 
     /// Checks that values are possible, naming the key when not.
-    pub fn validate(&self) -> std::result::Result<(), String> {
-        let b = &self.backbone;
-        if ![18, 34, 50, 101].contains(&b.depth) {
-            return Err(format!(
-                "backbone.depth = {} must be 18, 34, 50 or 101",
-                b.depth
-            ));
-        }
-        if !(b.width > 0.0 && b.width <= 4.0) {
-            return Err(format!("backbone.width = {} must be in (0, 4]", b.width));
-        }
-        if !(-1..=4).contains(&b.frozen_stages) {
-            return Err(format!(
-                "backbone.frozen_stages = {} must be -1 (nothing frozen), 0 (the stem) or 1..4 (the stem and layers 1..N)",
-                b.frozen_stages
-            ));
-        }
-        if b.recompute && !b.norm_eval {
-            return Err("backbone.recompute = true needs backbone.norm_eval = true (batch statistics over all \
-                        views cannot be recomputed one view at a time)"
-                .into());
-        }
-        if self.fpn.out_channels == 0 {
-            return Err("fpn.out_channels must be positive".into());
-        }
-        let v = &self.volume;
-        if v.n_voxels.iter().any(|&n| n < 4 || n % 4 != 0) {
-            return Err(format!(
-                "volume.n_voxels = {:?}: every size must be a positive multiple of 4 (three neck levels)",
-                v.n_voxels
-            ));
-        }
-        if v.voxel_size.iter().any(|&s| !(s > 0.0 && s.is_finite())) {
-            return Err(format!(
-                "volume.voxel_size = {:?} must be positive",
-                v.voxel_size
-            ));
-        }
-        if !(v.max_offset >= 0.0 && v.max_offset.is_finite()) {
-            return Err(format!(
-                "volume.max_offset = {} must be non-negative",
-                v.max_offset
-            ));
-        }
-        if v.offset_hidden == 0 {
-            return Err("volume.offset_hidden must be positive".into());
-        }
-        if self.neck.out_channels == 0 {
-            return Err("neck.out_channels must be positive".into());
-        }
-        let h = &self.head;
-        if h.n_classes == 0 {
-            return Err("head.n_classes must be positive".into());
-        }
-        if h.pts_center_threshold == 0 || h.pts_assign_threshold == 0 {
-            return Err(
-                "head.pts_assign_threshold and head.pts_center_threshold must be positive".into(),
-            );
-        }
-        if !(0.0..1.0).contains(&h.score_thr) {
-            return Err(format!(
-                "head.score_thr = {} must be in [0, 1)",
-                h.score_thr
-            ));
-        }
-        if !(h.iou_thr > 0.0 && h.iou_thr <= 1.0) {
-            return Err(format!("head.iou_thr = {} must be in (0, 1]", h.iou_thr));
-        }
+    pub fn validate(&self) -> Result<()> {
+        self.backbone.validate()?;
+        self.fpn.validate()?;
+        self.volume.validate()?;
+        self.neck.validate()?;
+        self.head.validate()?;
         let d = &self.data;
         if d.n_images == 0 || self.test_n_images == 0 {
-            return Err("data.n_images and test_n_images must be positive".into());
+            return bad("data.n_images and test_n_images must be positive");
         }
         if d.nerf_target_views >= d.n_images {
-            return Err(format!(
+            return bad(format!(
                 "data.nerf_target_views = {} must be smaller than data.n_images = {}",
                 d.nerf_target_views, d.n_images
             ));
         }
         if d.image_size.iter().any(|&s| s < 32) {
-            return Err(format!(
+            return bad(format!(
                 "data.image_size = {:?}: each side must be at least 32 pixels",
                 d.image_size
             ));
         }
         if d.pad_divisor == 0 {
-            return Err("data.pad_divisor must be positive".into());
+            return bad("data.pad_divisor must be positive");
         }
         if let Some(nf) = &self.nerf {
-            if nf.mapping_channels == 0
-                || nf.net_width == 0
-                || nf.net_depth == 0
-                || nf.net_width_condition == 0
-            {
-                return Err("nerf: mapping_channels, net_width, net_depth and net_width_condition must be positive".into());
-            }
-            if nf.n_rays == 0 || nf.n_uniform < 2 {
-                return Err("nerf.n_rays must be positive and nerf.n_uniform at least 2".into());
-            }
-            if !(nf.near > 0.0 && nf.far > nf.near) {
-                return Err(format!(
-                    "nerf.near = {} and nerf.far = {} need 0 < near < far",
-                    nf.near, nf.far
-                ));
-            }
-            if nf.sampler == Sampler::Dis && (nf.n_importance == 0 || nf.dis_knn == 0) {
-                return Err(
-                    "nerf.sampler = \"dis\" needs nerf.n_importance and nerf.dis_knn > 0".into(),
-                );
-            }
-            if !(nf.dis_alpha >= 0.0 && nf.dis_beta >= 0.0 && nf.dis_alpha + nf.dis_beta > 0.0) {
-                return Err(
-                    "nerf.dis_alpha and nerf.dis_beta must be non-negative, not both 0".into(),
-                );
-            }
-            if nf.oom && nf.oom_views == 0 {
-                return Err("nerf.oom needs nerf.oom_views > 0".into());
-            }
+            nf.validate()?;
             if d.nerf_target_views == 0 {
-                return Err("a config with [nerf] needs data.nerf_target_views > 0".into());
+                return bad("a config with [nerf] needs data.nerf_target_views > 0");
             }
         }
-        let t = &self.train;
-        if !(t.lr > 0.0 && t.lr.is_finite()) {
-            return Err(format!("train.lr = {} must be positive", t.lr));
-        }
-        if !(t.weight_decay >= 0.0 && t.backbone_lr_mult >= 0.0 && t.grad_clip >= 0.0) {
-            return Err(
-                "train.weight_decay, train.backbone_lr_mult and train.grad_clip must be non-negative"
-                    .into(),
-            );
-        }
-        if t.epochs == 0 || t.repeat == 0 || t.keep_checkpoints == 0 {
-            return Err(
-                "train.epochs, train.repeat and train.keep_checkpoints must be positive".into(),
-            );
-        }
-        if t.milestones.windows(2).any(|w| w[0] >= w[1]) {
-            return Err(format!(
-                "train.milestones = {:?} must be strictly increasing",
-                t.milestones
-            ));
-        }
-        if !(t.gamma > 0.0 && t.gamma <= 1.0) {
-            return Err(format!("train.gamma = {} must be in (0, 1]", t.gamma));
-        }
-        Ok(())
+        self.train.validate()
     }
 
     /// The config as TOML.
     pub fn to_toml(&self) -> String {
         toml::to_string_pretty(self).expect("config serialises")
+    }
+}
+
+/// An invalid config value: the message names the key.
+fn bad<T>(message: impl Into<String>) -> Result<T> {
+    Err(Error::msg(message))
+}
+
+impl BackboneConfig {
+    /// Checks the `[backbone]` section; the error names the key.
+    pub fn validate(&self) -> Result<()> {
+        if ![18, 34, 50, 101].contains(&self.depth) {
+            return bad(format!(
+                "backbone.depth = {} must be 18, 34, 50 or 101",
+                self.depth
+            ));
+        }
+        if !(self.width > 0.0 && self.width <= 4.0) {
+            return bad(format!("backbone.width = {} must be in (0, 4]", self.width));
+        }
+        if !(-1..=4).contains(&self.frozen_stages) {
+            return bad(format!(
+                "backbone.frozen_stages = {} must be -1 (nothing frozen), 0 (the stem) or 1..4 (the stem and layers 1..N)",
+                self.frozen_stages
+            ));
+        }
+        if self.recompute && !self.norm_eval {
+            return bad(
+                "backbone.recompute = true needs backbone.norm_eval = true (batch statistics over all \
+                    views cannot be recomputed one view at a time)",
+            );
+        }
+        Ok(())
+    }
+}
+
+impl FpnConfig {
+    /// Checks the `[fpn]` section; the error names the key.
+    pub fn validate(&self) -> Result<()> {
+        if self.out_channels == 0 {
+            return bad("fpn.out_channels must be positive");
+        }
+        Ok(())
+    }
+}
+
+impl VolumeConfig {
+    /// Checks the `[volume]` section; the error names the key.
+    pub fn validate(&self) -> Result<()> {
+        if self.n_voxels.iter().any(|&n| n < 4 || n % 4 != 0) {
+            return bad(format!(
+                "volume.n_voxels = {:?}: every size must be a positive multiple of 4 (three neck levels)",
+                self.n_voxels
+            ));
+        }
+        if self.voxel_size.iter().any(|&s| !(s > 0.0 && s.is_finite())) {
+            return bad(format!(
+                "volume.voxel_size = {:?} must be positive",
+                self.voxel_size
+            ));
+        }
+        if !(self.max_offset >= 0.0 && self.max_offset.is_finite()) {
+            return bad(format!(
+                "volume.max_offset = {} must be non-negative",
+                self.max_offset
+            ));
+        }
+        if self.offset_hidden == 0 {
+            return bad("volume.offset_hidden must be positive");
+        }
+        Ok(())
+    }
+}
+
+impl NeckConfig {
+    /// Checks the `[neck]` section; the error names the key.
+    pub fn validate(&self) -> Result<()> {
+        if self.out_channels == 0 {
+            return bad("neck.out_channels must be positive");
+        }
+        Ok(())
+    }
+}
+
+impl HeadConfig {
+    /// Checks the `[head]` section; the error names the key.
+    pub fn validate(&self) -> Result<()> {
+        if self.n_classes == 0 {
+            return bad("head.n_classes must be positive");
+        }
+        if self.pts_center_threshold == 0 || self.pts_assign_threshold == 0 {
+            return bad("head.pts_assign_threshold and head.pts_center_threshold must be positive");
+        }
+        if !(0.0..1.0).contains(&self.score_thr) {
+            return bad(format!(
+                "head.score_thr = {} must be in [0, 1)",
+                self.score_thr
+            ));
+        }
+        if !(self.iou_thr > 0.0 && self.iou_thr <= 1.0) {
+            return bad(format!("head.iou_thr = {} must be in (0, 1]", self.iou_thr));
+        }
+        Ok(())
+    }
+}
+
+impl TrainConfig {
+    /// Checks the `[train]` section; the error names the key.
+    pub fn validate(&self) -> Result<()> {
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return bad(format!("train.lr = {} must be positive", self.lr));
+        }
+        if !(self.weight_decay >= 0.0 && self.backbone_lr_mult >= 0.0 && self.grad_clip >= 0.0) {
+            return bad(
+                "train.weight_decay, train.backbone_lr_mult and train.grad_clip must be non-negative",
+            );
+        }
+        if self.epochs == 0 || self.repeat == 0 || self.keep_checkpoints == 0 {
+            return bad("train.epochs, train.repeat and train.keep_checkpoints must be positive");
+        }
+        if self.milestones.windows(2).any(|w| w[0] >= w[1]) {
+            return bad(format!(
+                "train.milestones = {:?} must be strictly increasing",
+                self.milestones
+            ));
+        }
+        if !(self.gamma > 0.0 && self.gamma <= 1.0) {
+            return bad(format!("train.gamma = {} must be in (0, 1]", self.gamma));
+        }
+        Ok(())
+    }
+}
+
+impl NerfConfig {
+    /// Checks the `[nerf]` section; the error names the key.
+    pub fn validate(&self) -> Result<()> {
+        if self.mapping_channels == 0
+            || self.net_width == 0
+            || self.net_depth == 0
+            || self.net_width_condition == 0
+        {
+            return bad(
+                "nerf: mapping_channels, net_width, net_depth and net_width_condition must be positive",
+            );
+        }
+        if self.n_rays == 0 || self.n_uniform < 2 {
+            return bad("nerf.n_rays must be positive and nerf.n_uniform at least 2");
+        }
+        if !(self.near > 0.0 && self.far > self.near) {
+            return bad(format!(
+                "nerf.near = {} and nerf.far = {} need 0 < near < far",
+                self.near, self.far
+            ));
+        }
+        if self.sampler == Sampler::Dis && (self.n_importance == 0 || self.dis_knn == 0) {
+            return bad("nerf.sampler = \"dis\" needs nerf.n_importance and nerf.dis_knn > 0");
+        }
+        if !(self.dis_alpha >= 0.0 && self.dis_beta >= 0.0 && self.dis_alpha + self.dis_beta > 0.0)
+        {
+            return bad("nerf.dis_alpha and nerf.dis_beta must be non-negative, not both 0");
+        }
+        if self.oom && self.oom_views == 0 {
+            return bad("nerf.oom needs nerf.oom_views > 0");
+        }
+        Ok(())
     }
 }

@@ -1,15 +1,14 @@
 //! The detection path end to end on the `tiny` preset: losses, gradients to every module, determinism across
 //! thread counts, and inference output.
 
-mod common;
-use common::in_pool;
+use crate::common::in_pool;
 use go_n3rdet::config::Config;
 use go_n3rdet::data::pipeline::ViewBatch;
 use go_n3rdet::model::Detector;
 use go_n3rdet::nn::Ctx;
 
 fn tiny_batch(cfg: &Config) -> (tempfile::TempDir, ViewBatch) {
-    common::tiny_scene_batch(cfg, 1)
+    crate::common::tiny_scene_batch(cfg, 1)
 }
 
 /// Named loss values and named gradient bits of one training step.
@@ -173,7 +172,7 @@ fn per_view_recomputation_gives_the_same_losses_and_gradients() {
 fn recomputation_needs_eval_mode_batch_norm() {
     let mut cfg = Config::load("small").unwrap();
     cfg.backbone.recompute = true;
-    let e = cfg.validate().unwrap_err();
+    let e = cfg.validate().unwrap_err().to_string();
     assert!(
         e.contains("backbone.recompute") && e.contains("norm_eval"),
         "{e}"
