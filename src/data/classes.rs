@@ -24,6 +24,46 @@ pub const SCANNET_CLASSES: [&str; 18] = [
     "garbagebin",
 ];
 
+/// The ScanNet labels by name (indices into [`SCANNET_CLASSES`]), for code that builds or tests rooms.
+pub mod label {
+    /// `cabinet`
+    pub const CABINET: usize = 0;
+    /// `bed`
+    pub const BED: usize = 1;
+    /// `chair`
+    pub const CHAIR: usize = 2;
+    /// `sofa`
+    pub const SOFA: usize = 3;
+    /// `table`
+    pub const TABLE: usize = 4;
+    /// `door`
+    pub const DOOR: usize = 5;
+    /// `window`
+    pub const WINDOW: usize = 6;
+    /// `bookshelf`
+    pub const BOOKSHELF: usize = 7;
+    /// `picture`
+    pub const PICTURE: usize = 8;
+    /// `counter`
+    pub const COUNTER: usize = 9;
+    /// `desk`
+    pub const DESK: usize = 10;
+    /// `curtain`
+    pub const CURTAIN: usize = 11;
+    /// `refrigerator`
+    pub const REFRIGERATOR: usize = 12;
+    /// `shower_curtain`
+    pub const SHOWER_CURTAIN: usize = 13;
+    /// `toilet`
+    pub const TOILET: usize = 14;
+    /// `sink`
+    pub const SINK: usize = 15;
+    /// `bathtub`
+    pub const BATHTUB: usize = 16;
+    /// `garbage_bin`
+    pub const GARBAGE_BIN: usize = 17;
+}
+
 /// nyu40 id of each ScanNet label.
 pub const SCANNET_NYU40: [u32; 18] = [
     3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 14, 16, 24, 28, 33, 34, 36, 39,

@@ -4,6 +4,7 @@
 
 use nalgebra::Vector3;
 
+use crate::data::classes::label::*;
 use crate::geometry::Aabb;
 use crate::geometry::camera::look_at;
 use crate::tensor::SeededRng;
@@ -124,33 +125,33 @@ fn bx(x0: f64, y0: f64, z0: f64, x1: f64, y1: f64, z1: f64, m: Material) -> Part
 /// Class palettes: (base, alt, pattern, scale).
 fn palette(label: usize) -> ([f32; 3], [f32; 3], Pattern, f32) {
     match label {
-        0 => (
+        CABINET => (
             [0.55, 0.35, 0.2],
             [0.45, 0.28, 0.15],
             Pattern::Stripes,
             0.25,
         ), // cabinet
-        1 => ([0.25, 0.35, 0.7], [0.9, 0.9, 0.95], Pattern::Checker, 0.3), // bed
-        2 => ([0.75, 0.15, 0.12], [0.55, 0.1, 0.08], Pattern::Plain, 0.1), // chair
-        3 => ([0.2, 0.5, 0.25], [0.15, 0.4, 0.2], Pattern::Noise, 0.15),   // sofa
-        4 => ([0.8, 0.65, 0.4], [0.7, 0.55, 0.32], Pattern::Planks, 0.12), // table
-        5 => ([0.4, 0.22, 0.1], [0.3, 0.16, 0.07], Pattern::Planks, 0.2),  // door
-        6 => (
+        BED => ([0.25, 0.35, 0.7], [0.9, 0.9, 0.95], Pattern::Checker, 0.3), // bed
+        CHAIR => ([0.75, 0.15, 0.12], [0.55, 0.1, 0.08], Pattern::Plain, 0.1), // chair
+        SOFA => ([0.2, 0.5, 0.25], [0.15, 0.4, 0.2], Pattern::Noise, 0.15),  // sofa
+        TABLE => ([0.8, 0.65, 0.4], [0.7, 0.55, 0.32], Pattern::Planks, 0.12), // table
+        DOOR => ([0.4, 0.22, 0.1], [0.3, 0.16, 0.07], Pattern::Planks, 0.2), // door
+        WINDOW => (
             [0.65, 0.85, 1.0],
             [0.95, 0.95, 0.95],
             Pattern::Checker,
             0.35,
         ), // window
-        7 => ([0.3, 0.2, 0.12], [0.8, 0.7, 0.2], Pattern::Stripes, 0.06),  // bookshelf
-        8 => ([0.9, 0.6, 0.1], [0.2, 0.3, 0.8], Pattern::Noise, 0.08),     // picture
-        9 => ([0.6, 0.6, 0.62], [0.45, 0.45, 0.48], Pattern::Noise, 0.05), // counter
-        10 => ([0.9, 0.8, 0.6], [0.3, 0.3, 0.3], Pattern::Plain, 0.1),     // desk
-        11 => ([0.55, 0.2, 0.6], [0.45, 0.15, 0.5], Pattern::Stripes, 0.1), // curtain
-        12 => ([0.92, 0.93, 0.95], [0.7, 0.72, 0.75], Pattern::Plain, 0.1), // refrigerator
-        13 => ([0.2, 0.75, 0.8], [0.9, 0.95, 0.95], Pattern::Stripes, 0.15), // shower curtain
-        14 => ([0.97, 0.97, 0.97], [0.85, 0.85, 0.9], Pattern::Plain, 0.1), // toilet
-        15 => ([0.75, 0.78, 0.82], [0.55, 0.55, 0.6], Pattern::Checker, 0.1), // sink
-        16 => ([0.95, 0.97, 1.0], [0.6, 0.75, 0.9], Pattern::Stripes, 0.3), // bathtub
+        BOOKSHELF => ([0.3, 0.2, 0.12], [0.8, 0.7, 0.2], Pattern::Stripes, 0.06), // bookshelf
+        PICTURE => ([0.9, 0.6, 0.1], [0.2, 0.3, 0.8], Pattern::Noise, 0.08), // picture
+        COUNTER => ([0.6, 0.6, 0.62], [0.45, 0.45, 0.48], Pattern::Noise, 0.05), // counter
+        DESK => ([0.9, 0.8, 0.6], [0.3, 0.3, 0.3], Pattern::Plain, 0.1),     // desk
+        CURTAIN => ([0.55, 0.2, 0.6], [0.45, 0.15, 0.5], Pattern::Stripes, 0.1), // curtain
+        REFRIGERATOR => ([0.92, 0.93, 0.95], [0.7, 0.72, 0.75], Pattern::Plain, 0.1), // refrigerator
+        SHOWER_CURTAIN => ([0.2, 0.75, 0.8], [0.9, 0.95, 0.95], Pattern::Stripes, 0.15), // shower curtain
+        TOILET => ([0.97, 0.97, 0.97], [0.85, 0.85, 0.9], Pattern::Plain, 0.1),          // toilet
+        SINK => ([0.75, 0.78, 0.82], [0.55, 0.55, 0.6], Pattern::Checker, 0.1),          // sink
+        BATHTUB => ([0.95, 0.97, 1.0], [0.6, 0.75, 0.9], Pattern::Stripes, 0.3),         // bathtub
         _ => (
             [0.1, 0.35, 0.15],
             [0.05, 0.05, 0.05],
@@ -194,7 +195,7 @@ fn floor_object(rng: &mut SeededRng, label: usize, fp: [f64; 4], h: f64, back: u
     };
     let mut parts = Vec::new();
     match label {
-        1 => {
+        BED => {
             // bed: frame, mattress, headboard
             parts.push(bx(x0, y0, 0.0, x1, y1, 0.3, dark));
             parts.push(bx(
@@ -208,13 +209,13 @@ fn floor_object(rng: &mut SeededRng, label: usize, fp: [f64; 4], h: f64, back: u
             ));
             parts.push(back_slab(0.07, 0.0, h, dark));
         }
-        2 => {
+        CHAIR => {
             let seat = 0.45;
             parts.extend(legs(seat - 0.04, 0.04, dark));
             parts.push(bx(x0, y0, seat - 0.04, x1, y1, seat, m));
             parts.push(back_slab(0.05, seat, h, m));
         }
-        3 => {
+        SOFA => {
             parts.push(bx(x0, y0, 0.0, x1, y1, 0.42, m));
             parts.push(back_slab(0.2, 0.42, h, m));
             let arm = 0.15;
@@ -226,10 +227,10 @@ fn floor_object(rng: &mut SeededRng, label: usize, fp: [f64; 4], h: f64, back: u
                 parts.push(bx(x0, y1 - arm, 0.42, x1, y1, 0.62, m));
             }
         }
-        4 | 10 => {
+        TABLE | DESK => {
             parts.push(bx(x0, y0, h - 0.04, x1, y1, h, m));
-            parts.extend(legs(h - 0.04, 0.05, if label == 10 { dark } else { m }));
-            if label == 10 {
+            parts.extend(legs(h - 0.04, 0.05, if label == DESK { dark } else { m }));
+            if label == DESK {
                 // a drawer block under one end of the desk
                 let w = (x1 - x0).min(y1 - y0) * 0.8;
                 parts.push(bx(
@@ -243,7 +244,7 @@ fn floor_object(rng: &mut SeededRng, label: usize, fp: [f64; 4], h: f64, back: u
                 ));
             }
         }
-        7 => {
+        BOOKSHELF => {
             // bookshelf: back, sides, shelves and books
             parts.push(back_slab(0.02, 0.0, h, dark));
             let (a0, a1, along_x) = if back % 2 == 0 {
@@ -305,7 +306,7 @@ fn floor_object(rng: &mut SeededRng, label: usize, fp: [f64; 4], h: f64, back: u
                 }
             }
         }
-        9 => {
+        COUNTER => {
             parts.push(bx(
                 x0,
                 y0,
@@ -323,10 +324,10 @@ fn floor_object(rng: &mut SeededRng, label: usize, fp: [f64; 4], h: f64, back: u
             ));
             parts.push(bx(x0, y0, h - 0.04, x1, y1, h, m));
         }
-        12 => {
+        REFRIGERATOR => {
             parts.push(bx(x0, y0, 0.0, x1, y1, h, m));
         }
-        14 => {
+        TOILET => {
             // toilet: bowl and tank at the back
             let tank = 0.2;
             let (bx0, by0, bx1, by1) = match back {
@@ -338,7 +339,7 @@ fn floor_object(rng: &mut SeededRng, label: usize, fp: [f64; 4], h: f64, back: u
             parts.push(bx(bx0, by0, 0.0, bx1, by1, 0.42, m));
             parts.push(back_slab(tank, 0.35, h, m));
         }
-        15 => {
+        SINK => {
             parts.push(bx(
                 x0,
                 y0,
@@ -350,10 +351,10 @@ fn floor_object(rng: &mut SeededRng, label: usize, fp: [f64; 4], h: f64, back: u
             ));
             parts.push(bx(x0, y0, h - 0.06, x1, y1, h, m));
         }
-        16 => {
+        BATHTUB => {
             parts.push(bx(x0, y0, 0.0, x1, y1, h, m));
         }
-        13 => {
+        SHOWER_CURTAIN => {
             parts.push(bx(x0, y0, 0.05, x1, y1, h, m));
         }
         _ => {
@@ -368,27 +369,42 @@ fn floor_object(rng: &mut SeededRng, label: usize, fp: [f64; 4], h: f64, back: u
 /// wall.
 fn floor_dims(label: usize) -> ([f64; 2], [f64; 2], [f64; 2], bool) {
     match label {
-        0 => ([0.6, 1.2], [0.4, 0.6], [0.8, 1.2], true),
-        1 => ([1.4, 1.9], [1.9, 2.1], [0.9, 1.1], true),
-        2 => ([0.45, 0.55], [0.45, 0.55], [0.8, 1.0], false),
-        3 => ([1.6, 2.1], [0.8, 0.95], [0.75, 0.9], true),
-        4 => ([0.8, 1.5], [0.6, 1.0], [0.7, 0.78], false),
-        7 => ([0.8, 1.2], [0.3, 0.4], [1.5, 1.85], true),
-        9 => ([1.2, 2.2], [0.55, 0.65], [0.88, 0.92], true),
-        10 => ([1.0, 1.5], [0.6, 0.75], [0.72, 0.76], true),
-        12 => ([0.7, 0.85], [0.65, 0.75], [1.65, 1.85], true),
-        13 => ([1.0, 1.4], [0.03, 0.05], [1.8, 1.9], false),
-        14 => ([0.38, 0.45], [0.6, 0.7], [0.72, 0.8], true),
-        15 => ([0.5, 0.65], [0.45, 0.55], [0.82, 0.88], true),
-        16 => ([1.5, 1.7], [0.7, 0.8], [0.5, 0.6], true),
+        CABINET => ([0.6, 1.2], [0.4, 0.6], [0.8, 1.2], true),
+        BED => ([1.4, 1.9], [1.9, 2.1], [0.9, 1.1], true),
+        CHAIR => ([0.45, 0.55], [0.45, 0.55], [0.8, 1.0], false),
+        SOFA => ([1.6, 2.1], [0.8, 0.95], [0.75, 0.9], true),
+        TABLE => ([0.8, 1.5], [0.6, 1.0], [0.7, 0.78], false),
+        BOOKSHELF => ([0.8, 1.2], [0.3, 0.4], [1.5, 1.85], true),
+        COUNTER => ([1.2, 2.2], [0.55, 0.65], [0.88, 0.92], true),
+        DESK => ([1.0, 1.5], [0.6, 0.75], [0.72, 0.76], true),
+        REFRIGERATOR => ([0.7, 0.85], [0.65, 0.75], [1.65, 1.85], true),
+        SHOWER_CURTAIN => ([1.0, 1.4], [0.03, 0.05], [1.8, 1.9], false),
+        TOILET => ([0.38, 0.45], [0.6, 0.7], [0.72, 0.8], true),
+        SINK => ([0.5, 0.65], [0.45, 0.55], [0.82, 0.88], true),
+        BATHTUB => ([1.5, 1.7], [0.7, 0.8], [0.5, 0.6], true),
         _ => ([0.28, 0.4], [0.28, 0.4], [0.4, 0.7], false),
     }
 }
 
 /// Classes that hang on or sit in a wall.
-const WALL_CLASSES: [usize; 4] = [5, 6, 8, 11];
+const WALL_CLASSES: [usize; 4] = [DOOR, WINDOW, PICTURE, CURTAIN];
 /// Classes that stand on the floor.
-const FLOOR_CLASSES: [usize; 14] = [0, 1, 2, 3, 4, 7, 9, 10, 12, 13, 14, 15, 16, 17];
+const FLOOR_CLASSES: [usize; 14] = [
+    CABINET,
+    BED,
+    CHAIR,
+    SOFA,
+    TABLE,
+    BOOKSHELF,
+    COUNTER,
+    DESK,
+    REFRIGERATOR,
+    SHOWER_CURTAIN,
+    TOILET,
+    SINK,
+    BATHTUB,
+    GARBAGE_BIN,
+];
 
 /// Generates room number `index` of a data set with `seed`: the same (seed, index) gives the same room.
 /// Scene `index` is guaranteed a rotating subset of floor classes so that every class appears within a few
@@ -498,28 +514,28 @@ pub fn furnish(room: &mut Room, index: usize, cameras: &[Vector3<f64>], rng: &mu
     // wall objects: one door, 1-2 windows, 1-2 pictures, 0-1 curtain. Their depths from the wall follow ScanNet's
     // boxes, which include frames, sills and folds (doors, windows and curtains 0.15-0.3 m, pictures 6 cm),
     // not the few centimetres of a bare leaf or pane
-    let mut wall_list = vec![5usize, 6, 8];
+    let mut wall_list = vec![DOOR, WINDOW, PICTURE];
     if rng.uniform() < 0.5 {
-        wall_list.push(6);
+        wall_list.push(WINDOW);
     }
     if rng.uniform() < 0.6 {
-        wall_list.push(8);
+        wall_list.push(PICTURE);
     }
     if rng.uniform() < 0.7 || index % 3 == 0 {
-        wall_list.push(11);
+        wall_list.push(CURTAIN);
     }
     for &label in &wall_list {
         debug_assert!(WALL_CLASSES.contains(&label));
         for _attempt in 0..30 {
             let wall = rng.below(4);
             let (width, z0, z1, t) = match label {
-                5 => (
+                DOOR => (
                     rng.uniform_range(0.8, 0.95),
                     0.0,
                     rng.uniform_range(2.0, 2.1),
                     rng.uniform_range(0.15, 0.25),
                 ),
-                6 => {
+                WINDOW => {
                     let z0 = rng.uniform_range(0.85, 1.0);
                     (
                         rng.uniform_range(0.8, 1.4),
@@ -528,7 +544,7 @@ pub fn furnish(room: &mut Room, index: usize, cameras: &[Vector3<f64>], rng: &mu
                         rng.uniform_range(0.15, 0.25),
                     )
                 }
-                8 => {
+                PICTURE => {
                     let zc = rng.uniform_range(1.35, 1.65);
                     let hh = rng.uniform_range(0.3, 0.7) / 2.0;
                     (rng.uniform_range(0.4, 0.9), zc - hh, zc + hh, 0.06)
@@ -553,7 +569,7 @@ pub fn furnish(room: &mut Room, index: usize, cameras: &[Vector3<f64>], rng: &mu
             if fits(&part.aabb, &placed) {
                 placed.push(part.aabb);
                 let mut parts = vec![part];
-                if label == 6 {
+                if label == WINDOW {
                     // a frame strip at the sill
                     let fm = material(
                         rng,
