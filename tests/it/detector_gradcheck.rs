@@ -2,8 +2,6 @@
 //! module: backbone, FPN, PEOM offset MLP and encoder, 3D neck, head. PEOM selects a view per voxel (a discrete
 //! choice), so the loss is piecewise smooth: up to two elements that sit within eps of a switch are skipped.
 
-mod common;
-
 use go_n3rdet::autograd::gradcheck::{GradcheckOpts, gradcheck};
 use go_n3rdet::config::Config;
 use go_n3rdet::model::Detector;
@@ -14,8 +12,8 @@ use go_n3rdet::{SeededRng, Tensor};
 fn whole_tiny_detection_loss_matches_finite_differences() {
     let mut cfg = Config::load("tiny").unwrap();
     cfg.data.n_images = 3;
-    cfg.nerf = None; // the detection path alone; tests/nerf.rs checks the loss with the NeRF branch
-    let (_dir, batch) = common::tiny_scene_batch(&cfg, 4);
+    cfg.nerf = None; // the detection path alone; tests/it/nerf.rs checks the loss with the NeRF branch
+    let (_dir, batch) = crate::common::tiny_scene_batch(&cfg, 4);
     let (det, mut store) = Detector::new::<f64>(&cfg, 0);
     // move the offset MLP's output layer off zero so that gradients reach its first layer and the offsets matter
     let w2 = Tensor::<f64>::randn(

@@ -1,7 +1,6 @@
 //! Bit-for-bit determinism across thread counts and runs.
 
-mod common;
-use common::*;
+use crate::common::*;
 use go_n3rdet::Tensor;
 
 /// conv2d -> batch norm -> relu -> conv3d -> bilinear sampling -> sum, forward and backward. Returns the

@@ -1,7 +1,6 @@
 //! Finite-difference gradient properties (f64) of the elementwise ops, with broadcasting.
 
-mod common;
-use common::*;
+use crate::common::*;
 use go_n3rdet::Tensor;
 use proptest::prelude::*;
 

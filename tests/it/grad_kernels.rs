@@ -1,8 +1,7 @@
 //! Finite-difference gradient properties (f64) of the kernels: convolutions, transposed convolution, pooling,
 //! resizing, batch norm and bilinear / trilinear sampling.
 
-mod common;
-use common::*;
+use crate::common::*;
 use go_n3rdet::Tensor;
 use go_n3rdet::kernels::conv::set_thread_im2col_budget;
 use proptest::prelude::*;

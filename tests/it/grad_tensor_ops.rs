@@ -1,7 +1,6 @@
 //! Finite-difference gradient properties (f64) of reductions, shape ops, indexing, scans and matrix products.
 
-mod common;
-use common::*;
+use crate::common::*;
 use go_n3rdet::autograd::checkpoint;
 use go_n3rdet::{SeededRng, Tensor};
 use proptest::prelude::*;

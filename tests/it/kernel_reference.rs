@@ -1,8 +1,7 @@
 //! Kernels against independent references: naive direct convolutions, matrixmultiply, hand-computed sampling
 //! values, PyTorch's resize rules and brute-force pooling.
 
-mod common;
-use common::*;
+use crate::common::*;
 use go_n3rdet::Tensor;
 use go_n3rdet::kernels::conv::set_thread_im2col_budget;
 use go_n3rdet::kernels::gemm::{gemm, gemm_into_strided, gemm_matrixmultiply};

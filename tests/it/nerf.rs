@@ -4,8 +4,6 @@
 
 #![allow(clippy::needless_range_loop)]
 
-mod common;
-
 use go_n3rdet::config::Config;
 use go_n3rdet::model::Detector;
 use go_n3rdet::model::nerf::RayTargets;
@@ -251,7 +249,7 @@ fn tiny_nerf(
 ) {
     let mut cfg = Config::load("tiny").unwrap();
     cfg_edit(&mut cfg);
-    let (dir, batch) = common::tiny_scene_batch(&cfg, 4);
+    let (dir, batch) = crate::common::tiny_scene_batch(&cfg, 4);
     (cfg, dir, batch)
 }
 

@@ -11,8 +11,7 @@ use go_n3rdet::nn::{Ctx, ParamStore};
 use go_n3rdet::{Float, SeededRng, Tensor};
 use safetensors::SafeTensors;
 
-mod common;
-use common::{formula, input};
+use crate::common::{formula, input};
 
 /// The same fill rules as `fill` in make_fixtures.py.
 fn fill_store<T: Float>(store: &mut ParamStore<T>) {

@@ -3,8 +3,7 @@
 //! and raw2outputs, with the same closed-form weights and inputs on both sides. Outputs and gradients must
 //! match: f64 within 1e-10, f32 within 1e-4 relative.
 
-mod common;
-use common::{formula, input};
+use crate::common::{formula, input};
 
 use go_n3rdet::config::Config;
 use go_n3rdet::kernels::fusion::bilinear_mean_var;

@@ -189,7 +189,11 @@ fn a_checkpoint_write_killed_midway_leaves_the_previous_one_loadable() {
     let first = dir.path().join(checkpoint::file_name(1));
     checkpoint::save(&first, &cfg, &store, &opt, &state).unwrap();
     let mut child = std::process::Command::new(std::env::current_exe().unwrap())
-        .args(["--exact", "checkpoint_writer_child", "--nocapture"])
+        .args([
+            "--exact",
+            "train_run::checkpoint_writer_child",
+            "--nocapture",
+        ])
         .env("GO_N3RDET_KILL_DIR", dir.path())
         .spawn()
         .unwrap();

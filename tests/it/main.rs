@@ -1,0 +1,31 @@
+//! The integration tests, one module per area, linked into one test binary (so the suite links once).
+//! Helpers shared by the modules are in `common`.
+
+mod common;
+
+mod ablate;
+mod autograd;
+mod citations;
+mod config_weights;
+mod data_check;
+mod data_errors;
+mod data_geometry;
+mod data_pipeline;
+mod data_roundtrip;
+mod detector;
+mod detector_gradcheck;
+mod determinism;
+mod eval_map;
+mod grad_elementwise;
+mod grad_kernels;
+mod grad_tensor_ops;
+mod head;
+mod interchange_cli;
+mod kernel_reference;
+mod nerf;
+mod peom;
+mod preview_golden;
+mod torch_golden;
+mod torch_nerf;
+mod train_optim;
+mod train_run;
