@@ -277,18 +277,11 @@ pub fn train<T: Float>(
                 Err(e) => {
                     // a file that passed the screening failed now (changed on disk): keep every completed step
                     let here = ckpt_dir.join(checkpoint::file_name(state.step));
-                    let p = if last_ckpt.as_ref() == Some(&here) {
-                        here
-                    } else {
-                        save(&store, &opt, &state)?
+                    let p = match last_ckpt {
+                        Some(p) if p == here => p,
+                        _ => save(&store, &opt, &state)?,
                     };
-                    return Err(Error::msg(format!(
-                        "step {}: {e}\ntraining stopped; the {} completed step(s) are in {}: fix or remove the \
-                         file, then continue with --resume",
-                        state.step + 1,
-                        state.step,
-                        p.display()
-                    )));
+                    return Err(bad_batch_error(&e, state.step, &p));
                 }
             };
             let ts = Instant::now();
@@ -321,12 +314,7 @@ pub fn train<T: Float>(
                 state.epoch += 1;
                 state.data_rng = epoch_rng.state();
                 if !val_scenes.is_empty() {
-                    let r = validate(&det, &store, &val_scenes)?;
-                    append_line(
-                        &val_path,
-                        &serde_json::json!({"step": state.step, "epoch": state.epoch,
-                            "mAP": r.map, "mAR": r.mar}),
-                    )?;
+                    let r = validate_and_log(&det, &store, &val_scenes, &val_path, &state)?;
                     on_event(Event::Validation(state.epoch, &r));
                     last_val = Some(r);
                 }
@@ -453,6 +441,32 @@ fn initial_state<T: Float>(
             (cfg, store, opt, state)
         }
     })
+}
+
+/// Validates on `val` after an epoch and appends the result to `val.jsonl`.
+fn validate_and_log<T: Float>(
+    det: &Detector,
+    store: &ParamStore<T>,
+    val: &[Arc<Scene>],
+    val_path: &Path,
+    state: &RunState,
+) -> Result<MapResult> {
+    let r = validate(det, store, val)?;
+    append_line(
+        val_path,
+        &serde_json::json!({"step": state.step, "epoch": state.epoch, "mAP": r.map, "mAR": r.mar}),
+    )?;
+    Ok(r)
+}
+
+/// The error of a batch that failed after `done` completed steps, whose state is kept in `checkpoint`.
+fn bad_batch_error(e: &Error, done: u64, checkpoint: &Path) -> Error {
+    Error::msg(format!(
+        "step {}: {e}\ntraining stopped; the {done} completed step(s) are in {}: fix or remove the file, then \
+         continue with --resume",
+        done + 1,
+        checkpoint.display()
+    ))
 }
 
 /// One optimiser step on `batch`: forward, backward, BN buffer updates, gradient-norm clipping (`grad_clip` ≤ 0:
