@@ -4,7 +4,7 @@
 //! distance-weighted per-view opacity with its consistency loss), and the rendering of target rays with
 //! uniform or Double Importance Sampling, supervised by the photometric and depth losses.
 //!
-//! Decisions (design.md is followed; where it is silent): the multi-view mean and variance are taken over the
+//! Decisions (docs/decisions.md, "NeRF branch"): the multi-view mean and variance are taken over the
 //! valid views only (the reference lets invalid views contribute the mapping bias and, for the variance, all
 //! views); voxels sample colours and features bilinearly at the same pixel the volume used (PEOM-adjusted);
 //! rays are drawn from the target pixels with depth > 0 with the batch's seed (from every pixel of a view without
