@@ -289,6 +289,39 @@ fn sample_into<T: Float>(plane: &[T], s: &Corners<T>, out: &mut [T]) {
     }
 }
 
+/// The adjoint of [`sample_into`] for the output gradient `gf` (C values) of one sample at stencil `st` of the
+/// channel-last `map`: adds w_k · gf to the map gradient `gmap` at each corner (when given), and returns the
+/// point's gradient (d/dx, d/dy) = Σ_k (dw_k/dx, dw_k/dy) · ⟨map_k, gf⟩ (zero unless `want_point`).
+fn sample_adjoint<T: Float>(
+    st: &Corners<T>,
+    map: &[T],
+    gf: &[T],
+    mut gmap: Option<&mut [T]>,
+    want_point: bool,
+) -> (T, T) {
+    let c = gf.len();
+    let (mut dx, mut dy) = (T::zero(), T::zero());
+    for k in (0..4).filter(|k| st.valid >> k & 1 == 1) {
+        let base = st.off[k] * c;
+        if let Some(gm) = gmap.as_deref_mut() {
+            let wk = st.w[k];
+            gm[base..base + c]
+                .iter_mut()
+                .zip(gf)
+                .for_each(|(a, &b)| *a += wk * b);
+        }
+        if want_point {
+            let dot = map[base..base + c]
+                .iter()
+                .zip(gf)
+                .fold(T::zero(), |a, (&x, &y)| a + x * y);
+            dx += st.dwx[k] * dot;
+            dy += st.dwy[k] * dot;
+        }
+    }
+    (dx, dy)
+}
+
 /// ε of the masked mean and variance: both divide by (valid views + ε).
 const MEAN_VAR_EPS: f64 = 1e-8;
 
@@ -337,7 +370,6 @@ pub fn bilinear_mean_var_forward<T: Float>(
 
 /// Backward of [`bilinear_mean_var`] on raw slices, from the forward's output `out` (for the means) and counts:
 /// the samples are recomputed, nothing per view was stored.
-#[allow(clippy::too_many_arguments)]
 pub fn bilinear_mean_var_backward<T: Float>(
     s: MapsShape,
     maps: &[T],
@@ -364,23 +396,8 @@ pub fn bilinear_mean_var_backward<T: Float>(
                 gf[ch] =
                     g_mean[ch] * inv + g_var[ch] * two * inv * (f[ch] - m[ch] - eps * m[ch] * inv);
             }
-            let (mut dx, mut dy) = (T::zero(), T::zero());
-            for k in (0..4).filter(|k| st.valid >> k & 1 == 1) {
-                let base = st.off[k] * c;
-                if let Some(gm) = gmp.as_deref_mut() {
-                    let wk = st.w[k];
-                    gm[base..base + c]
-                        .iter_mut()
-                        .zip(&gf)
-                        .for_each(|(a, &b)| *a += wk * b);
-                }
-                if gpv.is_some() {
-                    let src = &maps[i * plane + base..i * plane + base + c];
-                    let dot = src.iter().zip(&gf).fold(T::zero(), |a, (&x, &y)| a + x * y);
-                    dx += st.dwx[k] * dot;
-                    dy += st.dwy[k] * dot;
-                }
-            }
+            let map = &maps[i * plane..(i + 1) * plane];
+            let (dx, dy) = sample_adjoint(&st, map, &gf, gmp.as_deref_mut(), gpv.is_some());
             if let Some(gp) = gpv.as_deref_mut() {
                 gp[2 * j] = dx;
                 gp[2 * j + 1] = dy;
@@ -462,25 +479,7 @@ pub fn bilinear_pairs_backward<T: Float>(
             let j = pairs[p].1 as usize;
             let st = s.stencil(pts, i, j);
             let gr = &g[p * c..(p + 1) * c];
-            let (mut dx, mut dy) = (T::zero(), T::zero());
-            for k in (0..4).filter(|k| st.valid >> k & 1 == 1) {
-                let base = st.off[k] * c;
-                if let Some(gm) = gmp.as_deref_mut() {
-                    let wk = st.w[k];
-                    gm[base..base + c]
-                        .iter_mut()
-                        .zip(gr)
-                        .for_each(|(a, &b)| *a += wk * b);
-                }
-                if gpv.is_some() {
-                    let dot = fv[base..base + c]
-                        .iter()
-                        .zip(gr)
-                        .fold(T::zero(), |a, (&x, &y)| a + x * y);
-                    dx += st.dwx[k] * dot;
-                    dy += st.dwy[k] * dot;
-                }
-            }
+            let (dx, dy) = sample_adjoint(&st, fv, gr, gmp.as_deref_mut(), gpv.is_some());
             if let Some(gp) = gpv.as_deref_mut() {
                 gp[2 * j] += dx;
                 gp[2 * j + 1] += dy;

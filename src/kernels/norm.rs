@@ -127,103 +127,157 @@ impl<T: Float> Tensor<T> {
         beta: &Tensor<T>,
         eps: f64,
     ) -> (Tensor<T>, BatchStats) {
-        let (n, c, s) = dims(self);
+        let dims = dims(self);
+        let (n, c, s) = dims;
         assert!(
             gamma.shape() == [c] && beta.shape() == [c],
             "batch_norm: gamma/beta must be ({c})"
         );
-        let count = n * s;
-        assert!(count > 0, "batch_norm over an empty batch");
-        let x = self.data();
-        let stats: Vec<(f64, f64)> = (0..c)
-            .into_par_iter()
-            .map(|ch| {
-                let mut sum = 0.0;
-                for b in 0..n {
-                    sum += x[(b * c + ch) * s..(b * c + ch + 1) * s]
-                        .iter()
-                        .map(|v| v.as_f64())
-                        .sum::<f64>();
-                }
-                let mean = sum / count as f64;
-                let mut sq = 0.0;
-                for b in 0..n {
-                    sq += x[(b * c + ch) * s..(b * c + ch + 1) * s]
-                        .iter()
-                        .map(|v| (v.as_f64() - mean).powi(2))
-                        .sum::<f64>();
-                }
-                (mean, sq / count as f64)
-            })
-            .collect();
-        let mean: Vec<f64> = stats.iter().map(|s| s.0).collect();
-        let var: Vec<f64> = stats.iter().map(|s| s.1).collect();
-        let inv: Vec<f64> = var.iter().map(|v| 1.0 / (v + eps).sqrt()).collect();
+        assert!(n * s > 0, "batch_norm over an empty batch");
         let (gm, bt) = (gamma.to_vec(), beta.to_vec());
-        let mut xhat = vec![T::zero(); self.numel()];
-        let mut y = vec![T::zero(); self.numel()];
-        xhat.par_chunks_mut(s)
-            .zip(y.par_chunks_mut(s))
-            .enumerate()
-            .for_each(|(pl, (xh, yo))| {
-                let ch = pl % c;
-                let (m, iv) = (mean[ch], inv[ch]);
-                for i in 0..s {
-                    let v = T::from_f64((x[pl * s + i].as_f64() - m) * iv);
-                    xh[i] = v;
-                    yo[i] = v * gm[ch] + bt[ch];
-                }
-            });
+        let fwd = batch_norm_train_forward(self.data(), dims, &gm, &bt, eps);
         let shape = self.shape().to_vec();
-        let inv2 = inv.clone();
+        let (xhat, inv) = (fwd.xhat, fwd.inv.clone());
         let out = Tensor::from_op(
-            y,
+            fwd.y,
             shape.clone(),
             "batch_norm",
             vec![self.clone(), gamma.clone(), beta.clone()],
             move |g, needs| {
-                let gd = g.data();
-                // per channel: Σ g and Σ g·x̂
-                let sums: Vec<(f64, f64)> = (0..c)
-                    .into_par_iter()
-                    .map(|ch| {
-                        let (mut sg, mut sgx) = (0.0, 0.0);
-                        for b in 0..n {
-                            let pl = b * c + ch;
-                            for i in 0..s {
-                                let gv = gd[pl * s + i].as_f64();
-                                sg += gv;
-                                sgx += gv * xhat[pl * s + i].as_f64();
-                            }
-                        }
-                        (sg, sgx)
-                    })
-                    .collect();
-                let gx = needs[0].then(|| {
-                    let mut gx = vec![T::zero(); gd.len()];
-                    let cnt = count as f64;
-                    gx.par_chunks_mut(s).enumerate().for_each(|(pl, r)| {
-                        let ch = pl % c;
-                        let (sg, sgx) = sums[ch];
-                        let k = gm[ch].as_f64() * inv2[ch] / cnt;
-                        for i in 0..s {
-                            let v = cnt * gd[pl * s + i].as_f64()
-                                - sg
-                                - xhat[pl * s + i].as_f64() * sgx;
-                            r[i] = T::from_f64(k * v);
-                        }
-                    });
-                    Tensor::from_vec(gx, &shape)
-                });
-                let gg = needs[1].then(|| {
-                    Tensor::from_f64s(&sums.iter().map(|s| s.1).collect::<Vec<_>>(), &[c])
-                });
-                let gb = needs[2].then(|| {
-                    Tensor::from_f64s(&sums.iter().map(|s| s.0).collect::<Vec<_>>(), &[c])
-                });
-                vec![gx, gg, gb]
+                let (gx, sums) =
+                    batch_norm_train_backward(g.data(), &xhat, &gm, &inv, dims, needs[0]);
+                let col = |k: usize| {
+                    Tensor::from_f64s(
+                        &sums.iter().map(|s| [s.0, s.1][k]).collect::<Vec<_>>(),
+                        &[c],
+                    )
+                };
+                vec![
+                    gx.map(|gx| Tensor::from_vec(gx, &shape)),
+                    needs[1].then(|| col(1)),
+                    needs[2].then(|| col(0)),
+                ]
             },
         );
-        (out, BatchStats { mean, var, count })
+        let count = n * s;
+        (
+            out,
+            BatchStats {
+                mean: fwd.mean,
+                var: fwd.var,
+                count,
+            },
+        )
     }
+}
+
+/// What the forward of training-mode batch norm computes and its backward reads.
+pub struct BatchNormForward<T> {
+    /// Output y = x̂ · γ + β.
+    pub y: Vec<T>,
+    /// Normalised input x̂ = (x − mean) / sqrt(var + ε).
+    pub xhat: Vec<T>,
+    /// Per-channel batch mean.
+    pub mean: Vec<f64>,
+    /// Per-channel biased batch variance.
+    pub var: Vec<f64>,
+    /// Per-channel 1 / sqrt(var + ε).
+    pub inv: Vec<f64>,
+}
+
+/// Forward of training-mode batch norm on a raw (N, C, S) buffer: statistics in f64 (two passes per channel,
+/// in a fixed order), then x̂ and y.
+pub fn batch_norm_train_forward<T: Float>(
+    x: &[T],
+    (n, c, s): (usize, usize, usize),
+    gamma: &[T],
+    beta: &[T],
+    eps: f64,
+) -> BatchNormForward<T> {
+    let count = (n * s) as f64;
+    let stats: Vec<(f64, f64)> = (0..c)
+        .into_par_iter()
+        .map(|ch| {
+            let plane = |b: usize| &x[(b * c + ch) * s..(b * c + ch + 1) * s];
+            let sum: f64 = (0..n)
+                .map(|b| plane(b).iter().map(|v| v.as_f64()).sum::<f64>())
+                .sum();
+            let mean = sum / count;
+            let sq: f64 = (0..n)
+                .map(|b| {
+                    plane(b)
+                        .iter()
+                        .map(|v| (v.as_f64() - mean).powi(2))
+                        .sum::<f64>()
+                })
+                .sum();
+            (mean, sq / count)
+        })
+        .collect();
+    let mean: Vec<f64> = stats.iter().map(|s| s.0).collect();
+    let var: Vec<f64> = stats.iter().map(|s| s.1).collect();
+    let inv: Vec<f64> = var.iter().map(|v| 1.0 / (v + eps).sqrt()).collect();
+    let mut xhat = vec![T::zero(); x.len()];
+    let mut y = vec![T::zero(); x.len()];
+    xhat.par_chunks_mut(s.max(1))
+        .zip(y.par_chunks_mut(s.max(1)))
+        .enumerate()
+        .for_each(|(pl, (xh, yo))| {
+            let ch = pl % c;
+            let (m, iv) = (mean[ch], inv[ch]);
+            for i in 0..s {
+                let v = T::from_f64((x[pl * s + i].as_f64() - m) * iv);
+                xh[i] = v;
+                yo[i] = v * gamma[ch] + beta[ch];
+            }
+        });
+    BatchNormForward {
+        y,
+        xhat,
+        mean,
+        var,
+        inv,
+    }
+}
+
+/// Backward of training-mode batch norm on raw buffers, given the output gradient `g`: per channel (Σ g, Σ g·x̂)
+/// (the gradients of β and γ) and, when `want_x`, dx = γ·inv/M · (M·g − Σ g − x̂ · Σ g·x̂) with M = N·S.
+pub fn batch_norm_train_backward<T: Float>(
+    g: &[T],
+    xhat: &[T],
+    gamma: &[T],
+    inv: &[f64],
+    (n, c, s): (usize, usize, usize),
+    want_x: bool,
+) -> (Option<Vec<T>>, Vec<(f64, f64)>) {
+    let sums: Vec<(f64, f64)> = (0..c)
+        .into_par_iter()
+        .map(|ch| {
+            let (mut sg, mut sgx) = (0.0, 0.0);
+            for b in 0..n {
+                let pl = b * c + ch;
+                for i in 0..s {
+                    let gv = g[pl * s + i].as_f64();
+                    sg += gv;
+                    sgx += gv * xhat[pl * s + i].as_f64();
+                }
+            }
+            (sg, sgx)
+        })
+        .collect();
+    let gx = want_x.then(|| {
+        let mut gx = vec![T::zero(); g.len()];
+        let cnt = (n * s) as f64;
+        gx.par_chunks_mut(s.max(1)).enumerate().for_each(|(pl, r)| {
+            let ch = pl % c;
+            let (sg, sgx) = sums[ch];
+            let k = gamma[ch].as_f64() * inv[ch] / cnt;
+            for i in 0..s {
+                let v = cnt * g[pl * s + i].as_f64() - sg - xhat[pl * s + i].as_f64() * sgx;
+                r[i] = T::from_f64(k * v);
+            }
+        });
+        gx
+    });
+    (gx, sums)
 }
