@@ -13,6 +13,7 @@
 use crate::config::{PeomEncoding, PeomPool, VolumeConfig};
 use crate::geometry::Camera;
 use crate::kernels::fusion::{bilinear_max, bilinear_mean_var};
+use crate::model::nerf::mlp::encoded_dim;
 use crate::model::volume::{FEATURE_STRIDE, Projected, Projection, VolumeOut, positional_encoding};
 use crate::nn::layers::{Init, Linear};
 use crate::nn::{Ctx, ParamStore};
@@ -41,7 +42,7 @@ impl Peom {
         c: usize,
         cfg: &VolumeConfig,
     ) -> Self {
-        let pe = 3 + 6 * PEOM_PE_FREQS;
+        let pe = encoded_dim(PEOM_PE_FREQS);
         let h = cfg.offset_hidden;
         Self {
             off1: Linear::new(
