@@ -77,6 +77,7 @@ fn run(cmd: Cmd) -> Result<()> {
             say!("go-n3rdet {}", env!("CARGO_PKG_VERSION"));
             say!("threads: {}", rayon::current_num_threads());
             say!("simd: {}", simd_level());
+            say!("f32 gemm: {}", go_n3rdet::kernels::gemm::gemm_kernel_name());
             say!("profile: {}", build_profile());
             Ok(())
         }

@@ -1,18 +1,16 @@
-//! Convolutions as tiled im2col + faer GEMM (2D is 3D with a depth of 1), and transposed convolutions as the
-//! adjoint of the same geometry.
+//! Convolutions as im2col + GEMM (2D is 3D with a depth of 1), and transposed convolutions as the adjoint of
+//! the same geometry. See docs/architecture.md "The packed GEMM".
 //!
-//! For each batch item the output columns P = Do·Ho·Wo are processed in tiles so that the im2col workspace
-//! (K = Cin·kd·kh·kw rows × tile columns) stays below [`IM2COL_BUDGET_BYTES`]. Forward: Y[:, tile] = W · col.
-//! Backward: dW += dY[:, tile] · colᵀ (tiles and batch items accumulate in a fixed order) and
-//! dX += col2im(Wᵀ · dY[:, tile]) (col2im is parallel over input channels, which write disjoint planes).
-//! Pointwise convs (1x1x1, stride 1, no padding) skip im2col entirely.
+//! The output columns of all batch items are cut into chunks (see `chunks`): an item's positions in tiles
+//! when they are many, so that the im2col workspace (K = Cin·kd·kh·kw rows × chunk columns) stays below
+//! [`IM2COL_BUDGET_BYTES`], or several whole items side by side when they are few. Forward:
+//! Y[:, chunk] = W · col, W packed once per call, bias in the GEMM's store. Backward: dW += dY[:, chunk] · colᵀ
+//! (chunks accumulate in a fixed order) and dX += col2im(Wᵀ · dY[:, chunk]) (col2im is parallel over input
+//! planes, which are disjoint). Pointwise convs (1x1x1, stride 1, no padding) of one item skip im2col.
 
-use faer::Accum;
-use faer::linalg::matmul::matmul;
-use faer::mat::{MatMut, MatRef};
 use rayon::prelude::*;
 
-use crate::kernels::gemm::gemm_par;
+use crate::kernels::gemm::{Lhs, Operand, gemm_par, gemm_strided};
 use crate::tensor::{Float, Tensor};
 
 /// Upper bound on one im2col (or col2im) tile buffer, in bytes. Kept below glibc's largest mmap threshold
@@ -195,60 +193,86 @@ fn kernel_offsets(g: &ConvGeom, rem: usize) -> (usize, usize, usize) {
     (rem / (k1 * k2), (rem / k2) % k1, rem % k2)
 }
 
-/// Fills `col` (kdim × cols) with the im2col columns p0..p0+cols of one batch item `x` (cin × p_in).
-fn im2col<T: Float>(x: &[T], g: &ConvGeom, p0: usize, cols: usize, col: &mut [T]) {
-    let kk = g.kk();
-    let pin = g.p_in();
-    let rs = runs(g, p0, cols);
-    let sx = g.stride[2];
-    col.par_chunks_mut(cols).enumerate().for_each(|(r, row)| {
-        let (c, rem) = (r / kk, r % kk);
-        let (kz, ky, kx) = kernel_offsets(g, rem);
-        let xc = &x[c * pin..(c + 1) * pin];
-        for run in &rs {
-            let seg = &mut row[run.j..run.j + run.run];
-            match run_span(g, run, kz, ky, kx) {
-                None => seg.fill(T::zero()),
-                Some((base, ix0, lo, hi)) => {
-                    seg[..lo].fill(T::zero());
-                    seg[hi..].fill(T::zero());
-                    let start = (base as isize + ix0 + (lo * sx) as isize) as usize;
-                    if sx == 1 {
-                        seg[lo..hi].copy_from_slice(&xc[start..start + (hi - lo)]);
-                    } else {
-                        for (k, v) in seg[lo..hi].iter_mut().enumerate() {
-                            *v = xc[start + k * sx];
-                        }
-                    }
-                }
-            }
-        }
-    });
+/// Output positions p0..p0+cols of batch item `b`, at column `off` of a chunk.
+struct Seg {
+    b: usize,
+    p0: usize,
+    cols: usize,
+    off: usize,
 }
 
-/// Adds the columns `dcol` (kdim × cols) back into the input gradient `dx` (cin × p_in) of one batch item.
-fn col2im_add<T: Float>(dcol: &[T], g: &ConvGeom, p0: usize, cols: usize, dx: &mut [T]) {
+/// The column chunks one convolution is computed in, each at most `tile` columns wide: an item's positions
+/// in tiles when they are many, or several whole items side by side when they are few (deep layers with few
+/// positions per view then still make one wide product, parallel across views). The plan depends only on
+/// the geometry and the budget, not on the thread count.
+fn chunks(g: &ConvGeom, tile: usize) -> Vec<(usize, Vec<Seg>)> {
+    let p = g.p_out();
+    let mut out = Vec::new();
+    if p == 0 {
+        return out;
+    }
+    if 2 * p <= tile {
+        let per = tile / p;
+        for b0 in (0..g.n).step_by(per) {
+            let items = per.min(g.n - b0);
+            let segs = (0..items)
+                .map(|i| Seg {
+                    b: b0 + i,
+                    p0: 0,
+                    cols: p,
+                    off: i * p,
+                })
+                .collect();
+            out.push((items * p, segs));
+        }
+    } else {
+        for b in 0..g.n {
+            for p0 in (0..p).step_by(tile) {
+                let cols = tile.min(p - p0);
+                out.push((
+                    cols,
+                    vec![Seg {
+                        b,
+                        p0,
+                        cols,
+                        off: 0,
+                    }],
+                ));
+            }
+        }
+    }
+    out
+}
+
+/// Fills `col` (kdim × width) with the im2col columns of the chunk's segments of `x` (n × cin × p_in).
+fn im2col<T: Float>(x: &[T], g: &ConvGeom, segs: &[Seg], width: usize, col: &mut [T]) {
     let kk = g.kk();
-    let rs = runs(g, p0, cols);
+    let pin = g.p_in();
+    let seg_runs: Vec<Vec<Run>> = segs.iter().map(|s| runs(g, s.p0, s.cols)).collect();
     let sx = g.stride[2];
-    dx.par_chunks_mut(g.p_in())
+    col[..g.kdim() * width]
+        .par_chunks_mut(width)
         .enumerate()
-        .for_each(|(c, dxc)| {
-            for rem in 0..kk {
-                let row = &dcol[(c * kk + rem) * cols..(c * kk + rem + 1) * cols];
-                let (kz, ky, kx) = kernel_offsets(g, rem);
-                for run in &rs {
-                    if let Some((base, ix0, lo, hi)) = run_span(g, run, kz, ky, kx) {
-                        let start = (base as isize + ix0 + (lo * sx) as isize) as usize;
-                        let seg = &row[run.j + lo..run.j + hi];
-                        if sx == 1 {
-                            dxc[start..start + seg.len()]
-                                .iter_mut()
-                                .zip(seg)
-                                .for_each(|(d, &v)| *d += v);
-                        } else {
-                            for (k, &v) in seg.iter().enumerate() {
-                                dxc[start + k * sx] += v;
+        .for_each(|(r, row)| {
+            let (c, rem) = (r / kk, r % kk);
+            let (kz, ky, kx) = kernel_offsets(g, rem);
+            for (seg, rs) in segs.iter().zip(&seg_runs) {
+                let xc = &x[(seg.b * g.cin + c) * pin..(seg.b * g.cin + c + 1) * pin];
+                let row = &mut row[seg.off..seg.off + seg.cols];
+                for run in rs {
+                    let out = &mut row[run.j..run.j + run.run];
+                    match run_span(g, run, kz, ky, kx) {
+                        None => out.fill(T::zero()),
+                        Some((base, ix0, lo, hi)) => {
+                            out[..lo].fill(T::zero());
+                            out[hi..].fill(T::zero());
+                            let start = (base as isize + ix0 + (lo * sx) as isize) as usize;
+                            if sx == 1 {
+                                out[lo..hi].copy_from_slice(&xc[start..start + (hi - lo)]);
+                            } else {
+                                for (k, v) in out[lo..hi].iter_mut().enumerate() {
+                                    *v = xc[start + k * sx];
+                                }
                             }
                         }
                     }
@@ -257,20 +281,89 @@ fn col2im_add<T: Float>(dcol: &[T], g: &ConvGeom, p0: usize, cols: usize, dx: &m
         });
 }
 
-fn rm<T: Float>(s: &[T], rows: usize, cols: usize, ld: usize) -> MatRef<'_, T> {
-    MatRef::from_row_major_slice_with_stride(
-        &s[..if rows == 0 { 0 } else { (rows - 1) * ld + cols }],
-        rows,
-        cols,
-        ld,
-    )
+/// Adds the columns `dcol` (kdim × width) of the chunk's segments back into the input gradient `dx`
+/// (n × cin × p_in).
+fn col2im_add<T: Float>(dcol: &[T], g: &ConvGeom, segs: &[Seg], width: usize, dx: &mut [T]) {
+    let kk = g.kk();
+    let seg_runs: Vec<Vec<Run>> = segs.iter().map(|s| runs(g, s.p0, s.cols)).collect();
+    let sx = g.stride[2];
+    let (b0, b1) = (segs[0].b, segs[segs.len() - 1].b + 1);
+    dx[b0 * g.cin * g.p_in()..b1 * g.cin * g.p_in()]
+        .par_chunks_mut(g.p_in())
+        .enumerate()
+        .for_each(|(q, dxc)| {
+            let (b, c) = (b0 + q / g.cin, q % g.cin);
+            for (seg, rs) in segs.iter().zip(&seg_runs).filter(|(s, _)| s.b == b) {
+                for rem in 0..kk {
+                    let r = c * kk + rem;
+                    let row = &dcol[r * width + seg.off..r * width + seg.off + seg.cols];
+                    let (kz, ky, kx) = kernel_offsets(g, rem);
+                    for run in rs {
+                        if let Some((base, ix0, lo, hi)) = run_span(g, run, kz, ky, kx) {
+                            let start = (base as isize + ix0 + (lo * sx) as isize) as usize;
+                            let part = &row[run.j + lo..run.j + hi];
+                            if sx == 1 {
+                                dxc[start..start + part.len()]
+                                    .iter_mut()
+                                    .zip(part)
+                                    .for_each(|(d, &v)| *d += v);
+                            } else {
+                                for (k, &v) in part.iter().enumerate() {
+                                    dxc[start + k * sx] += v;
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        });
 }
 
-fn rm_mut<T: Float>(s: &mut [T], rows: usize, cols: usize, ld: usize) -> MatMut<'_, T> {
-    crate::kernels::gemm::row_major_mut(s, rows, cols, ld)
+/// Copies the segments' columns of `t` ((n × rows × p), e.g. y or dy) into `buf` (rows × width), or back.
+fn gather_segments<T: Float>(
+    t: &[T],
+    rows: usize,
+    p: usize,
+    segs: &[Seg],
+    width: usize,
+    buf: &mut [T],
+) {
+    buf[..rows * width]
+        .par_chunks_mut(width)
+        .enumerate()
+        .for_each(|(r, row)| {
+            for s in segs {
+                let src = (s.b * rows + r) * p + s.p0;
+                row[s.off..s.off + s.cols].copy_from_slice(&t[src..src + s.cols]);
+            }
+        });
+}
+
+/// The inverse of [`gather_segments`]: writes `buf`'s columns back into `t`.
+fn scatter_segments<T: Float>(
+    buf: &[T],
+    rows: usize,
+    p: usize,
+    segs: &[Seg],
+    width: usize,
+    t: &mut [T],
+) {
+    for s in segs {
+        let item = &mut t[s.b * rows * p..(s.b + 1) * rows * p];
+        item.par_chunks_mut(p).enumerate().for_each(|(r, out)| {
+            out[s.p0..s.p0 + s.cols]
+                .copy_from_slice(&buf[r * width + s.off..r * width + s.off + s.cols]);
+        });
+    }
+}
+
+/// The chunk's one segment when it is a plain column range of one item.
+fn single(segs: &[Seg]) -> Option<&Seg> {
+    (segs.len() == 1).then(|| &segs[0])
 }
 
 /// Forward convolution: x (n, cin, p_in), w (cout, kdim), optional bias (cout) -> y (n, cout, p_out).
+/// Y[:, chunk] = W · col(x) per column chunk, W packed once for all chunks, the bias added in the GEMM's store.
 pub fn conv_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom) -> Vec<T> {
     let (p, pin, kd) = (g.p_out(), g.p_in(), g.kdim());
     assert_eq!(x.len(), g.n * g.cin * pin, "conv input size");
@@ -278,131 +371,129 @@ pub fn conv_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom
     let mut y = vec![T::zero(); g.n * g.cout * p];
     let par = gemm_par();
     let tile = g.tile_cols::<T>();
-    let mut col = if g.pointwise() {
-        Vec::new()
+    let plan = chunks(g, tile);
+    let wide = plan.iter().map(|(w, _)| *w).max().unwrap_or(0);
+    let mut col = vec![T::zero(); kd * wide];
+    let mut out = if plan.iter().any(|(_, s)| s.len() > 1) {
+        vec![T::zero(); g.cout * wide]
     } else {
-        vec![T::zero(); kd * tile]
+        Vec::new()
     };
-    let wm = rm(w, g.cout, kd, kd);
-    for b in 0..g.n {
-        let xb = &x[b * g.cin * pin..(b + 1) * g.cin * pin];
-        let yb = &mut y[b * g.cout * p..(b + 1) * g.cout * p];
-        if g.pointwise() {
-            matmul(
-                rm_mut(yb, g.cout, p, p),
-                Accum::Replace,
-                wm,
-                rm(xb, kd, p, p),
-                T::one(),
-                par,
-            );
-        } else {
-            for p0 in (0..p).step_by(tile) {
-                let cols = tile.min(p - p0);
-                let cb = &mut col[..kd * cols];
-                im2col(xb, g, p0, cols, cb);
-                matmul(
-                    rm_mut(&mut yb[p0..], g.cout, cols, p),
-                    Accum::Replace,
-                    wm,
-                    rm(cb, kd, cols, cols),
-                    T::one(),
+    let lhs = Lhs::new(Operand::rows(w, kd), g.cout, kd);
+    for (width, segs) in &plan {
+        let width = *width;
+        match single(segs) {
+            Some(s) => {
+                let yb = &mut y[s.b * g.cout * p + s.p0..(s.b + 1) * g.cout * p];
+                if g.pointwise() {
+                    let xb = &x[s.b * g.cin * pin + s.p0..(s.b + 1) * g.cin * pin];
+                    lhs.mul(width, Operand::rows(xb, p), yb, p, false, bias, par);
+                } else {
+                    im2col(x, g, segs, width, &mut col);
+                    lhs.mul(width, Operand::rows(&col, width), yb, p, false, bias, par);
+                }
+            }
+            None => {
+                im2col(x, g, segs, width, &mut col);
+                lhs.mul(
+                    width,
+                    Operand::rows(&col, width),
+                    &mut out,
+                    width,
+                    false,
+                    bias,
                     par,
                 );
+                scatter_segments(&out, g.cout, p, segs, width, &mut y);
             }
-        }
-        if let Some(bias) = bias {
-            yb.par_chunks_mut(p)
-                .zip(bias.par_iter())
-                .for_each(|(r, &bv)| r.iter_mut().for_each(|v| *v += bv));
         }
     }
     y
 }
 
 /// Input gradient of a convolution (also the forward of a transposed convolution): dy (n, cout, p_out) ->
-/// dx (n, cin, p_in).
+/// dx (n, cin, p_in). dcol = Wᵀ · dY[:, chunk], added back by col2im; Wᵀ packed once.
 pub fn conv_backward_data<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Vec<T> {
     let (p, pin, kd) = (g.p_out(), g.p_in(), g.kdim());
     assert_eq!(dy.len(), g.n * g.cout * p, "conv output-gradient size");
     let mut dx = vec![T::zero(); g.n * g.cin * pin];
     let par = gemm_par();
     let tile = g.tile_cols::<T>();
-    let mut dcol = if g.pointwise() {
-        Vec::new()
+    let plan = chunks(g, tile);
+    let wide = plan.iter().map(|(w, _)| *w).max().unwrap_or(0);
+    let mut dcol = vec![T::zero(); kd * wide];
+    let mut gathered = if plan.iter().any(|(_, s)| s.len() > 1) {
+        vec![T::zero(); g.cout * wide]
     } else {
-        vec![T::zero(); kd * tile]
+        Vec::new()
     };
-    let wt = rm(w, g.cout, kd, kd).transpose();
-    for b in 0..g.n {
-        let dyb = &dy[b * g.cout * p..(b + 1) * g.cout * p];
-        let dxb = &mut dx[b * g.cin * pin..(b + 1) * g.cin * pin];
-        if g.pointwise() {
-            matmul(
-                rm_mut(dxb, kd, p, p),
-                Accum::Replace,
-                wt,
-                rm(dyb, g.cout, p, p),
-                T::one(),
-                par,
-            );
-        } else {
-            for p0 in (0..p).step_by(tile) {
-                let cols = tile.min(p - p0);
-                let cb = &mut dcol[..kd * cols];
-                matmul(
-                    rm_mut(cb, kd, cols, cols),
-                    Accum::Replace,
-                    wt,
-                    rm(&dyb[p0..], g.cout, cols, p),
-                    T::one(),
-                    par,
-                );
-                col2im_add(cb, g, p0, cols, dxb);
+    let lhs = Lhs::new(Operand::transposed(w, kd), kd, g.cout);
+    for (width, segs) in &plan {
+        let width = *width;
+        let rhs = match single(segs) {
+            Some(s) => {
+                let dyb = &dy[s.b * g.cout * p + s.p0..(s.b + 1) * g.cout * p];
+                if g.pointwise() {
+                    // each input position is written by exactly one output column: no col2im
+                    let dxb = &mut dx[s.b * g.cin * pin + s.p0..(s.b + 1) * g.cin * pin];
+                    lhs.mul(width, Operand::rows(dyb, p), dxb, p, false, None, par);
+                    continue;
+                }
+                Operand::rows(dyb, p)
             }
-        }
+            None => {
+                gather_segments(dy, g.cout, p, segs, width, &mut gathered);
+                Operand::rows(&gathered, width)
+            }
+        };
+        lhs.mul(width, rhs, &mut dcol, width, false, None, par);
+        col2im_add(&dcol, g, segs, width, &mut dx);
     }
     dx
 }
 
-/// Weight gradient of a convolution: dW (cout, kdim) = Σ_b Σ_tiles dY[:, tile] · col(x)ᵀ, in a fixed order.
+/// Weight gradient of a convolution: dW (cout, kdim) = Σ_chunks dY[:, chunk] · col(x)ᵀ, in a fixed order.
 pub fn conv_backward_weight<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Vec<T> {
     let (p, pin, kd) = (g.p_out(), g.p_in(), g.kdim());
     let mut dw = vec![T::zero(); g.cout * kd];
     let par = gemm_par();
     let tile = g.tile_cols::<T>();
-    let mut col = if g.pointwise() {
-        Vec::new()
+    let plan = chunks(g, tile);
+    let wide = plan.iter().map(|(w, _)| *w).max().unwrap_or(0);
+    let mut col = vec![T::zero(); kd * wide];
+    let mut gathered = if plan.iter().any(|(_, s)| s.len() > 1) {
+        vec![T::zero(); g.cout * wide]
     } else {
-        vec![T::zero(); kd * tile]
+        Vec::new()
     };
-    for b in 0..g.n {
-        let xb = &x[b * g.cin * pin..(b + 1) * g.cin * pin];
-        let dyb = &dy[b * g.cout * p..(b + 1) * g.cout * p];
-        if g.pointwise() {
-            matmul(
-                rm_mut(&mut dw, g.cout, kd, kd),
-                Accum::Add,
-                rm(dyb, g.cout, p, p),
-                rm(xb, kd, p, p).transpose(),
-                T::one(),
-                par,
-            );
-        } else {
-            for p0 in (0..p).step_by(tile) {
-                let cols = tile.min(p - p0);
-                let cb = &mut col[..kd * cols];
-                im2col(xb, g, p0, cols, cb);
-                matmul(
-                    rm_mut(&mut dw, g.cout, kd, kd),
-                    Accum::Add,
-                    rm(&dyb[p0..], g.cout, cols, p),
-                    rm(cb, kd, cols, cols).transpose(),
-                    T::one(),
-                    par,
-                );
+    for (width, segs) in &plan {
+        let width = *width;
+        let (lhs, rhs) = match single(segs) {
+            Some(s) => {
+                let dyb = Operand::rows(&dy[s.b * g.cout * p + s.p0..(s.b + 1) * g.cout * p], p);
+                if g.pointwise() {
+                    (
+                        dyb,
+                        Operand::transposed(
+                            &x[s.b * g.cin * pin + s.p0..(s.b + 1) * g.cin * pin],
+                            p,
+                        ),
+                    )
+                } else {
+                    im2col(x, g, segs, width, &mut col);
+                    (dyb, Operand::transposed(&col, width))
+                }
             }
-        }
+            None => {
+                gather_segments(dy, g.cout, p, segs, width, &mut gathered);
+                im2col(x, g, segs, width, &mut col);
+                (
+                    Operand::rows(&gathered, width),
+                    Operand::transposed(&col, width),
+                )
+            }
+        };
+        gemm_strided(g.cout, kd, width, lhs, rhs, &mut dw, kd, true, None, par);
     }
     dw
 }

@@ -1,13 +1,37 @@
-//! GEMM on faer for row-major buffers: `C = alpha * op(A) * op(B) (+ C)`.
+//! GEMM for row-major buffers: `C = alpha * op(A) * op(B) (+ C)`.
 //!
-//! faer never splits the reduction dimension k across threads, so the result is bit-identical for
-//! `Par::Seq` and `Par::rayon(n)` (guarded by a test).
+//! f32 products run on our packed microkernel ([`crate::kernels::packed`]) when the CPU has AVX-512 or
+//! AVX2 + FMA; f64 products, and f32 on other CPUs (or with `GO_N3RDET_GEMM=faer`), run on faer. Neither
+//! splits the reduction dimension k by thread count, so the result is bit-identical for 1 and N threads
+//! (guarded by a test).
 
 use faer::linalg::matmul::matmul;
 use faer::mat::{MatMut, MatRef};
 use faer::{Accum, Par};
 
+use crate::kernels::packed::{Epilogue, Kernel, PackedA, View, gemm_packed, gemm_prepacked};
 use crate::tensor::Float;
+
+/// The f32 GEMM in use, for `go-n3rdet info`: the packed kernel's name, or faer.
+pub fn gemm_kernel_name() -> &'static str {
+    Kernel::detected().map_or("faer (no AVX2+FMA, or GO_N3RDET_GEMM=faer)", Kernel::name)
+}
+
+/// `s` as f32 when T is f32.
+pub(crate) fn as_f32<T: Float>(s: &[T]) -> Option<&[f32]> {
+    (std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>()).then(|| {
+        // SAFETY: T is f32 (same TypeId), so the cast is the identity on the same memory and length.
+        unsafe { std::slice::from_raw_parts(s.as_ptr() as *const f32, s.len()) }
+    })
+}
+
+/// `s` as mutable f32 when T is f32.
+pub(crate) fn as_f32_mut<T: Float>(s: &mut [T]) -> Option<&mut [f32]> {
+    (std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>()).then(|| {
+        // SAFETY: as in `as_f32`; the exclusive borrow of `s` is moved into the result.
+        unsafe { std::slice::from_raw_parts_mut(s.as_mut_ptr() as *mut f32, s.len()) }
+    })
+}
 
 /// The parallelism to give faer: the current rayon pool's threads, or sequential when there is one.
 pub fn gemm_par() -> Par {
@@ -41,6 +65,30 @@ pub fn gemm<T: Float>(
         if !acc {
             c.iter_mut().for_each(|v| *v = T::zero());
         }
+        return;
+    }
+    if let (Some(kernel), Some(a32), Some(b32)) = (Kernel::detected(), as_f32(a), as_f32(b)) {
+        let c32 = as_f32_mut(c).expect("T is f32");
+        let alpha = alpha.as_f64() as f32;
+        let (av, bv) = (
+            View::row_major(a32, m, k, ta),
+            View::row_major(b32, k, n, tb),
+        );
+        let parallel = !matches!(par, Par::Seq);
+        gemm_packed(
+            kernel,
+            m,
+            n,
+            k,
+            alpha,
+            av,
+            bv,
+            c32,
+            n,
+            acc,
+            Epilogue::default(),
+            parallel,
+        );
         return;
     }
     let am = if ta {
@@ -146,6 +194,29 @@ pub fn gemm_into_strided<T: Float>(
     } else {
         MatRef::from_row_major_slice(b, k, n)
     };
+    if let (Some(kernel), Some(a32), Some(b32)) = (Kernel::detected(), as_f32(a), as_f32(b)) {
+        let c32 = as_f32_mut(c).expect("T is f32");
+        let (av, bv) = (
+            View::row_major(a32, m, k, ta),
+            View::row_major(b32, k, n, tb),
+        );
+        let parallel = !matches!(par, Par::Seq);
+        gemm_packed(
+            kernel,
+            m,
+            n,
+            k,
+            1.0,
+            av,
+            bv,
+            c32,
+            ldc,
+            acc,
+            Epilogue::default(),
+            parallel,
+        );
+        return;
+    }
     let cm = row_major_mut(c, m, n, ldc);
     matmul(
         cm,
@@ -219,4 +290,149 @@ pub fn gemm_matrixmultiply<T: Float>(m: usize, n: usize, k: usize, a: &[T], b: &
         }
     }
     c
+}
+
+/// A strided operand: element (i, j) is `data[i * rs + j * cs]`, with `rs == 1` or `cs == 1`.
+#[derive(Clone, Copy)]
+pub struct Operand<'a, T> {
+    /// The elements.
+    pub data: &'a [T],
+    /// Row stride.
+    pub rs: usize,
+    /// Column stride.
+    pub cs: usize,
+}
+
+impl<'a, T: Float> Operand<'a, T> {
+    /// A row-major (rows x cols) block with row stride `ld`.
+    pub fn rows(data: &'a [T], ld: usize) -> Self {
+        Operand {
+            data,
+            rs: ld,
+            cs: 1,
+        }
+    }
+
+    /// The transpose of a row-major block with row stride `ld`.
+    pub fn transposed(data: &'a [T], ld: usize) -> Self {
+        Operand {
+            data,
+            rs: 1,
+            cs: ld,
+        }
+    }
+
+    fn faer(&self, rows: usize, cols: usize) -> MatRef<'a, T> {
+        let need = |ld: usize, r: usize, c: usize| {
+            if r == 0 || c == 0 {
+                0
+            } else {
+                (r - 1) * ld + c
+            }
+        };
+        if self.cs == 1 {
+            MatRef::from_row_major_slice_with_stride(
+                &self.data[..need(self.rs, rows, cols)],
+                rows,
+                cols,
+                self.rs,
+            )
+        } else {
+            assert_eq!(self.rs, 1, "gemm operand: one stride must be 1");
+            MatRef::from_row_major_slice_with_stride(
+                &self.data[..need(self.cs, cols, rows)],
+                cols,
+                rows,
+                self.cs,
+            )
+            .transpose()
+        }
+    }
+
+    fn view32(&self) -> Option<View<'a>> {
+        as_f32(self.data).map(|data| View {
+            data,
+            rs: self.rs,
+            cs: self.cs,
+        })
+    }
+}
+
+/// `C (+)= A·B + bias[row]` for strided operands, C (m x n) with row stride `ldc`: the packed kernel for f32
+/// (bias fused in its store), faer otherwise.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_strided<T: Float>(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: Operand<T>,
+    b: Operand<T>,
+    c: &mut [T],
+    ldc: usize,
+    acc: bool,
+    bias: Option<&[T]>,
+    par: Par,
+) {
+    Lhs::new(a, m, k).mul(n, b, c, ldc, acc, bias, par);
+}
+
+/// A left operand prepared for several products (a convolution's weights over its batch items and tiles):
+/// packed once for the f32 kernel.
+pub struct Lhs<'a, T> {
+    a: Operand<'a, T>,
+    m: usize,
+    k: usize,
+    packed: Option<PackedA>,
+}
+
+impl<'a, T: Float> Lhs<'a, T> {
+    /// Prepares A (m x k).
+    pub fn new(a: Operand<'a, T>, m: usize, k: usize) -> Self {
+        let packed = match (Kernel::detected(), a.view32()) {
+            (Some(kernel), Some(v)) if m > 0 => Some(PackedA::new(kernel, m, k, 1.0, v)),
+            _ => None,
+        };
+        Lhs { a, m, k, packed }
+    }
+
+    /// `C (+)= A·B + bias[row]`, B (k x n), C (m x n) with row stride `ldc`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn mul(
+        &self,
+        n: usize,
+        b: Operand<T>,
+        c: &mut [T],
+        ldc: usize,
+        acc: bool,
+        bias: Option<&[T]>,
+        par: Par,
+    ) {
+        let (m, k) = (self.m, self.k);
+        if m == 0 || n == 0 {
+            return;
+        }
+        if let (Some(pa), Some(bv)) = (&self.packed, b.view32()) {
+            let c32 = as_f32_mut(c).expect("T is f32");
+            let epi = Epilogue {
+                bias: bias.map(|x| as_f32(x).expect("T is f32")),
+                relu: false,
+            };
+            gemm_prepacked(pa, n, bv, c32, ldc, acc, epi, !matches!(par, Par::Seq));
+            return;
+        }
+        let (am, bm) = (self.a.faer(m, k), b.faer(k, n));
+        let accum = if acc { Accum::Add } else { Accum::Replace };
+        if k == 0 && !acc {
+            for i in 0..m {
+                c[i * ldc..i * ldc + n].fill(T::zero());
+            }
+        } else if k > 0 {
+            matmul(row_major_mut(c, m, n, ldc), accum, am, bm, T::one(), par);
+        }
+        if let Some(bias) = bias {
+            for (i, &bv) in bias.iter().enumerate() {
+                c[i * ldc..i * ldc + n].iter_mut().for_each(|v| *v += bv);
+            }
+        }
+    }
 }

@@ -7,5 +7,6 @@ pub mod conv;
 pub mod fusion;
 pub mod gemm;
 pub mod norm;
+pub mod packed;
 pub mod pool;
 pub mod sample;

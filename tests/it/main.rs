@@ -23,6 +23,7 @@ mod head;
 mod interchange_cli;
 mod kernel_reference;
 mod nerf;
+mod packed_gemm;
 mod peom;
 mod preview_golden;
 mod torch_golden;

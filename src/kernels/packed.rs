@@ -1,0 +1,739 @@
+//! Our own packed f32 GEMM: `C (+)= alpha · A · B` with a register-blocked FMA microkernel (AVX-512 or
+//! AVX2 + FMA, chosen at run time), cache blocking for the shapes our convolutions produce, and a fused
+//! epilogue (per-row bias, ReLU) applied in the microkernel's store. See docs/architecture.md "The packed
+//! GEMM".
+//!
+//! Layout (BLIS's loop nest with the roles of A and B swapped, because our C is row-major and its long
+//! dimension is n, the spatial positions):
+//! - A (m x k) is packed once per call into panels of [`MR`] rows: for each k block of [`KC`], each panel is
+//!   `kc x MR` contiguous (alpha folded in), zero-padded past m. A panel (≤ 18 KB) stays in L1.
+//! - B (k x n) is packed per task into a `kc x nc` block of `NR`-column panels (≤ 720 KB, in L2).
+//! - The microkernel sums one k block of an `MR x NR` tile of C in registers from zero, then adds it to C
+//!   (prefetched during the loop) or stores it.
+//!
+//! Determinism: every element of C is `((C0 + S_0) + S_1) + …`, where S_b is block b's sum of
+//! `alpha·a_ip·b_pj`, accumulated by FMA in increasing p from zero, and the k blocks sit at fixed multiples of
+//! [`KC`]. Neither the thread count nor the tile an element falls in
+//! changes that sequence, so the result is bit-identical at any thread count, and the AVX-512 and AVX2
+//! kernels give the same bits as each other.
+
+use rayon::prelude::*;
+use std::sync::OnceLock;
+
+/// Depth of one k block: the packed A panel (`KC x MR`) fits L1, the packed B block (`KC x NC`) fits L2.
+pub const KC: usize = 256;
+/// Columns of C one task covers per B block (a multiple of both kernels' NR).
+const NC: usize = 480;
+
+/// The microkernel in use.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kernel {
+    /// 12 x 32 tile, 24 zmm accumulators.
+    Avx512,
+    /// 6 x 16 tile, 12 ymm accumulators.
+    Avx2,
+}
+
+impl Kernel {
+    /// The best kernel this CPU runs, or None (then GEMM falls back to faer). `GO_N3RDET_GEMM=faer|avx2|avx512`
+    /// overrides the choice (an unsupported request falls back to the detected one).
+    pub fn detected() -> Option<Kernel> {
+        static CHOICE: OnceLock<Option<Kernel>> = OnceLock::new();
+        *CHOICE.get_or_init(|| {
+            let best = Self::supported().into_iter().next();
+            match std::env::var("GO_N3RDET_GEMM").as_deref() {
+                Ok("faer") => None,
+                Ok("avx2") if Self::Avx2.is_supported() => Some(Self::Avx2),
+                _ => best,
+            }
+        })
+    }
+
+    /// Kernels this CPU can run, best first.
+    pub fn supported() -> Vec<Kernel> {
+        [Kernel::Avx512, Kernel::Avx2]
+            .into_iter()
+            .filter(|k| k.is_supported())
+            .collect()
+    }
+
+    fn is_supported(self) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            match self {
+                Kernel::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+                Kernel::Avx2 => {
+                    std::arch::is_x86_feature_detected!("avx2")
+                        && std::arch::is_x86_feature_detected!("fma")
+                }
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let _ = self;
+            false
+        }
+    }
+
+    /// Tile rows.
+    pub fn mr(self) -> usize {
+        match self {
+            Kernel::Avx512 => 12,
+            Kernel::Avx2 => 6,
+        }
+    }
+
+    /// Tile columns.
+    pub fn nr(self) -> usize {
+        match self {
+            Kernel::Avx512 => 32,
+            Kernel::Avx2 => 16,
+        }
+    }
+
+    /// A short name for `go-n3rdet info`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Kernel::Avx512 => "AVX-512 12x32",
+            Kernel::Avx2 => "AVX2+FMA 6x16",
+        }
+    }
+
+    /// Runs the microkernel on one tile. See [`Tile`].
+    ///
+    /// # Safety
+    /// `t` must satisfy the contract documented on [`Tile`], and the CPU must support `self`.
+    unsafe fn run(self, t: &Tile) {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: forwarded from this function's contract.
+        unsafe {
+            match self {
+                Kernel::Avx512 => x86::tile_avx512(t),
+                Kernel::Avx2 => x86::tile_avx2(t),
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let _ = t;
+            unreachable!("no packed kernel on this architecture")
+        }
+    }
+}
+
+/// A strided read-only matrix: element (i, j) is `data[i * rs + j * cs]`.
+#[derive(Clone, Copy)]
+pub struct View<'a> {
+    /// The elements.
+    pub data: &'a [f32],
+    /// Row stride.
+    pub rs: usize,
+    /// Column stride.
+    pub cs: usize,
+}
+
+impl<'a> View<'a> {
+    /// A (rows x cols) operand stored row-major, or stored as its transpose (cols x rows, row-major) when `t`.
+    pub fn row_major(data: &'a [f32], rows: usize, cols: usize, t: bool) -> Self {
+        if t {
+            View {
+                data,
+                rs: 1,
+                cs: rows,
+            }
+        } else {
+            View {
+                data,
+                rs: cols,
+                cs: 1,
+            }
+        }
+    }
+}
+
+/// What the store of the last k block applies: `relu(c + bias[row])`.
+#[derive(Clone, Copy, Default)]
+pub struct Epilogue<'a> {
+    /// Per-row (per output channel) bias, length m.
+    pub bias: Option<&'a [f32]>,
+    /// Clamp at zero after the bias.
+    pub relu: bool,
+}
+
+/// One microkernel call: `c[i*ldc + j] (= or +=) Σ_p a[p*MR + i] · b[p*NR + j]` over the full `MR x NR` tile,
+/// then the epilogue if `bias` is non-null or `relu`.
+///
+/// Contract: `a` points to `kc * MR` readable floats, `b` to `kc * NR`, `c` to an `MR x NR` block with row
+/// stride `ldc` that is writable and not accessed by anyone else during the call; `bias` is null or points to
+/// MR readable floats.
+struct Tile {
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    c: *mut f32,
+    ldc: usize,
+    load: bool,
+    bias: *const f32,
+    relu: bool,
+}
+
+/// A raw pointer to C shared by the tasks of one call; each task writes a disjoint rectangle of C.
+#[derive(Clone, Copy)]
+struct SharedC(*mut f32);
+// SAFETY: the pointer is only dereferenced inside `gemm_packed`'s tasks, whose (row, column) rectangles of C
+// are disjoint (a fixed grid of MC x NC blocks), and the borrow of C outlives the parallel loop.
+unsafe impl Send for SharedC {}
+unsafe impl Sync for SharedC {}
+
+/// `C = alpha·A·B (+ C0 if acc)` with A (m x k) and B (k x n) strided, C (m x n) row-major with row stride
+/// `ldc`, then `epi` on every element. `parallel` spreads blocks of C over the rayon pool.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_packed(
+    kernel: Kernel,
+    m: usize,
+    n: usize,
+    k: usize,
+    alpha: f32,
+    a: View,
+    b: View,
+    c: &mut [f32],
+    ldc: usize,
+    acc: bool,
+    epi: Epilogue,
+    parallel: bool,
+) {
+    if n < kernel.nr() && m > n && m > 0 {
+        return gemm_narrow(kernel, m, n, k, alpha, a, b, c, ldc, acc, epi, parallel);
+    }
+    let pa = PackedA::new(kernel, m, k, alpha, a);
+    gemm_prepacked(&pa, n, b, c, ldc, acc, epi, parallel);
+}
+
+/// A product with fewer columns than a tile (e.g. 512 channels x 20 positions) computed as its transpose,
+/// `Cᵀ = Bᵀ·Aᵀ`, so that the vector lanes run along m; then `C (+)= Cᵀᵀ` and the epilogue.
+#[allow(clippy::too_many_arguments)]
+fn gemm_narrow(
+    kernel: Kernel,
+    m: usize,
+    n: usize,
+    k: usize,
+    alpha: f32,
+    a: View,
+    b: View,
+    c: &mut [f32],
+    ldc: usize,
+    acc: bool,
+    epi: Epilogue,
+    parallel: bool,
+) {
+    assert!(c.len() >= (m - 1) * ldc + n, "gemm_packed: C too small");
+    let (at, bt) = (
+        View {
+            data: a.data,
+            rs: a.cs,
+            cs: a.rs,
+        },
+        View {
+            data: b.data,
+            rs: b.cs,
+            cs: b.rs,
+        },
+    );
+    let mut t = vec![0.0f32; n * m];
+    let pb = PackedA::new(kernel, n, k, alpha, bt);
+    gemm_prepacked(&pb, m, at, &mut t, m, false, Epilogue::default(), parallel);
+    for i in 0..m {
+        let bv = epi.bias.map_or(0.0, |bias| bias[i]);
+        for (j, v) in c[i * ldc..i * ldc + n].iter_mut().enumerate() {
+            let mut x = t[j * m + i];
+            if acc {
+                x += *v;
+            }
+            x += bv;
+            *v = if epi.relu { x.max(0.0) } else { x };
+        }
+    }
+}
+
+/// The left operand packed into microkernel panels, reusable across products with the same A (a
+/// convolution's weights across its batch items and im2col tiles).
+pub struct PackedA {
+    kernel: Kernel,
+    m: usize,
+    k: usize,
+    data: Vec<f32>,
+}
+
+impl PackedA {
+    /// Packs alpha·A (m x k) for `kernel`: `[k block][MR panel]`, each panel `kc x MR` (row i of the panel at
+    /// offset i), zero past row m.
+    pub fn new(kernel: Kernel, m: usize, k: usize, alpha: f32, a: View) -> Self {
+        assert!(
+            kernel.is_supported(),
+            "packed GEMM: {kernel:?} not supported by this CPU"
+        );
+        check_view(&a, m, k, "A");
+        let data = match kernel {
+            Kernel::Avx512 => pack_a_panels::<12>(m, k, alpha, &a),
+            Kernel::Avx2 => pack_a_panels::<6>(m, k, alpha, &a),
+        };
+        PackedA { kernel, m, k, data }
+    }
+
+    /// Rows of A.
+    pub fn rows(&self) -> usize {
+        self.m
+    }
+
+    /// Columns of A (the reduction length).
+    pub fn depth(&self) -> usize {
+        self.k
+    }
+}
+
+/// [`gemm_packed`] with A already packed.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_prepacked(
+    pa: &PackedA,
+    n: usize,
+    b: View,
+    c: &mut [f32],
+    ldc: usize,
+    acc: bool,
+    epi: Epilogue,
+    parallel: bool,
+) {
+    let (m, k, kernel) = (pa.m, pa.k, pa.kernel);
+    if m == 0 || n == 0 {
+        return;
+    }
+    assert!(c.len() >= (m - 1) * ldc + n, "gemm_packed: C too small");
+    assert!(ldc >= n, "gemm_packed: ldc < n");
+    check_view(&b, k, n, "B");
+    if let Some(bias) = epi.bias {
+        assert_eq!(bias.len(), m, "gemm_packed: bias length");
+    }
+    if k == 0 {
+        // no product: C0 (or 0) through the epilogue
+        for i in 0..m {
+            let row = &mut c[i * ldc..i * ldc + n];
+            if !acc {
+                row.fill(0.0);
+            }
+            let bv = epi.bias.map_or(0.0, |b| b[i]);
+            for v in row.iter_mut() {
+                *v += bv;
+                if epi.relu {
+                    *v = v.max(0.0);
+                }
+            }
+        }
+        return;
+    }
+    // the grid of blocks: column chunks of NC, and row blocks only when there are too few chunks to give
+    // every thread two (each row block packs its own copy of B, so fewer is cheaper)
+    let threads = if parallel {
+        rayon::current_num_threads()
+    } else {
+        1
+    };
+    let nb = n.div_ceil(NC);
+    let panels = m.div_ceil(kernel.mr());
+    let row_splits = if threads == 1 {
+        1
+    } else {
+        (2 * threads).div_ceil(nb).clamp(1, panels)
+    };
+    let mc = panels.div_ceil(row_splits) * kernel.mr();
+    let mb = m.div_ceil(mc);
+    let shared = SharedC(c.as_mut_ptr());
+    let task = |t: usize| {
+        let (i0, j0) = ((t / nb) * mc, (t % nb) * NC);
+        let block = Block {
+            kernel,
+            m,
+            k,
+            rows: i0..(i0 + mc).min(m),
+            cols: j0..(j0 + NC).min(n),
+            pa: &pa.data,
+            b: &b,
+            ldc,
+            acc,
+            epi,
+        };
+        // SAFETY: task t writes only rows i0..i0+mc and columns j0..j0+NC of C, which no other task touches
+        // (see SharedC); C holds (m - 1)·ldc + n elements (asserted above).
+        unsafe { block.run(shared) };
+    };
+    if threads > 1 && mb * nb > 1 {
+        (0..mb * nb).into_par_iter().for_each(task);
+    } else {
+        (0..mb * nb).for_each(task);
+    }
+}
+
+fn check_view(v: &View, rows: usize, cols: usize, name: &str) {
+    if rows > 0 && cols > 0 {
+        let last = (rows - 1) * v.rs + (cols - 1) * v.cs;
+        assert!(
+            last < v.data.len(),
+            "gemm_packed: {name} view out of bounds"
+        );
+    }
+}
+
+/// [`PackedA::new`] for a compile-time panel height.
+fn pack_a_panels<const MR: usize>(m: usize, k: usize, alpha: f32, a: &View) -> Vec<f32> {
+    let panels = m.div_ceil(MR);
+    let mut out = vec![0.0f32; panels * MR * k];
+    // block pc starts at pc·panels·MR (blocks are kc·panels·MR long, kc = KC except the last)
+    let mut off = 0;
+    for pc in (0..k).step_by(KC) {
+        let kc = KC.min(k - pc);
+        for (ip, dst) in out[off..off + kc * panels * MR]
+            .chunks_exact_mut(kc * MR)
+            .enumerate()
+        {
+            let h = MR.min(m - ip * MR);
+            if a.cs == 1 {
+                // row-major A: MR rows read side by side, each contiguously
+                let rows: Vec<&[f32]> = (0..h)
+                    .map(|i| &a.data[(ip * MR + i) * a.rs + pc..][..kc])
+                    .collect();
+                for (p, d) in dst.chunks_exact_mut(MR).enumerate() {
+                    for (dv, row) in d.iter_mut().zip(&rows) {
+                        *dv = alpha * row[p];
+                    }
+                }
+            } else {
+                for p in 0..kc {
+                    let col = (pc + p) * a.cs;
+                    for i in 0..h {
+                        dst[p * MR + i] = alpha * a.data[(ip * MR + i) * a.rs + col];
+                    }
+                }
+            }
+        }
+        off += kc * panels * MR;
+    }
+    out
+}
+
+/// Packs rows pc..pc+kc and columns cols of B into NR-column panels, `kc x NR` each, zero past column n.
+fn pack_b<'b>(
+    kernel: Kernel,
+    b: &View,
+    pc: usize,
+    kc: usize,
+    cols: &std::ops::Range<usize>,
+    buf: &'b mut Vec<f32>,
+) -> &'b [f32] {
+    let panels = cols.len().div_ceil(kernel.nr());
+    let out = aligned(buf, panels * kc * kernel.nr());
+    match kernel {
+        Kernel::Avx512 => pack_b_panels::<32>(b, pc, kc, cols, out),
+        Kernel::Avx2 => pack_b_panels::<16>(b, pc, kc, cols, out),
+    }
+    out
+}
+
+/// [`pack_b`] for a compile-time panel width (so that a full row of a panel is copied as a fixed-size array,
+/// not through a `memmove` call).
+fn pack_b_panels<const NR: usize>(
+    b: &View,
+    pc: usize,
+    kc: usize,
+    cols: &std::ops::Range<usize>,
+    out: &mut [f32],
+) {
+    for (jp, dst) in out.chunks_exact_mut(kc * NR).enumerate() {
+        let j0 = cols.start + jp * NR;
+        let w = NR.min(cols.end - j0);
+        if b.cs == 1 && w == NR {
+            for (p, d) in dst.chunks_exact_mut(NR).enumerate() {
+                let s = (pc + p) * b.rs + j0;
+                let src: &[f32; NR] = b.data[s..s + NR].try_into().unwrap();
+                let d: &mut [f32; NR] = d.try_into().unwrap();
+                *d = *src;
+            }
+        } else if b.cs == 1 {
+            for (p, d) in dst.chunks_exact_mut(NR).enumerate() {
+                let s = (pc + p) * b.rs + j0;
+                d[..w].copy_from_slice(&b.data[s..s + w]);
+                d[w..].fill(0.0);
+            }
+        } else {
+            // transposed source: walk each column of B along its own storage (rs = 1 in the common case)
+            for j in 0..w {
+                let base = (j0 + j) * b.cs + pc * b.rs;
+                for p in 0..kc {
+                    dst[p * NR + j] = b.data[base + p * b.rs];
+                }
+            }
+            dst.chunks_exact_mut(NR).for_each(|r| r[w..].fill(0.0));
+        }
+    }
+}
+
+/// A `len`-float window of `buf` that starts on a 64-byte boundary, so that the kernels'
+/// vector loads of packed B never straddle two cache lines. The contents are whatever `buf` held.
+fn aligned(buf: &mut Vec<f32>, len: usize) -> &mut [f32] {
+    const LANES: usize = 16;
+    if buf.len() < len + LANES {
+        buf.resize(len + LANES, 0.0);
+    }
+    let off = buf.as_ptr().align_offset(64).min(LANES);
+    &mut buf[off..off + len]
+}
+
+/// One (MC x NC) block of C computed by one task.
+struct Block<'a> {
+    kernel: Kernel,
+    m: usize,
+    k: usize,
+    rows: std::ops::Range<usize>,
+    cols: std::ops::Range<usize>,
+    pa: &'a [f32],
+    b: &'a View<'a>,
+    ldc: usize,
+    acc: bool,
+    epi: Epilogue<'a>,
+}
+
+thread_local! {
+    static PACK_B: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+impl Block<'_> {
+    /// # Safety
+    /// `c` must point to C with at least (m - 1)·ldc + n elements, and no one else may access this block's
+    /// rectangle of C during the call.
+    unsafe fn run(&self, c: SharedC) {
+        let (mr, nr) = (self.kernel.mr(), self.kernel.nr());
+        let panels_m = self.m.div_ceil(mr);
+        PACK_B.with(|buf| {
+            let mut pb = buf.borrow_mut();
+            let mut a_off = 0;
+            for pc in (0..self.k).step_by(KC) {
+                let kc = KC.min(self.k - pc);
+                let last = pc + kc == self.k;
+                let pb = pack_b(self.kernel, self.b, pc, kc, &self.cols, &mut pb);
+                let load = pc > 0 || self.acc;
+                for i0 in self.rows.clone().step_by(mr) {
+                    let h = mr.min(self.m - i0);
+                    let a = &self.pa[a_off + (i0 / mr) * kc * mr..];
+                    let bias = if last {
+                        self.epi.bias.map(|b| &b[i0..i0 + h])
+                    } else {
+                        None
+                    };
+                    for (jp, j0) in self.cols.clone().step_by(nr).enumerate() {
+                        let w = nr.min(self.cols.end - j0);
+                        let tile = TileArgs {
+                            kc,
+                            a: a.as_ptr(),
+                            b: pb[jp * kc * nr..].as_ptr(),
+                            load,
+                            bias,
+                            relu: last && self.epi.relu,
+                        };
+                        // SAFETY: the tile (i0.., j0..) of h x w lies inside this block's rectangle of C.
+                        unsafe { self.tile(tile, c.0.add(i0 * self.ldc + j0), h, w) };
+                    }
+                }
+                a_off += kc * panels_m * mr;
+            }
+        });
+    }
+
+    /// Runs the kernel on an h x w tile at `c`; edge tiles go through a full-size local buffer.
+    ///
+    /// # Safety
+    /// `c` points to an h x w block of C with row stride ldc that only this call accesses.
+    unsafe fn tile(&self, t: TileArgs, c: *mut f32, h: usize, w: usize) {
+        let (mr, nr) = (self.kernel.mr(), self.kernel.nr());
+        let mut bias_buf = [0.0f32; 12];
+        let bias = match t.bias {
+            Some(b) if h == mr => b.as_ptr(),
+            Some(b) => {
+                bias_buf[..h].copy_from_slice(b);
+                bias_buf.as_ptr()
+            }
+            None => std::ptr::null(),
+        };
+        if h == mr && w == nr {
+            let tile = Tile {
+                kc: t.kc,
+                a: t.a,
+                b: t.b,
+                c,
+                ldc: self.ldc,
+                load: t.load,
+                bias,
+                relu: t.relu,
+            };
+            // SAFETY: a full tile: a, b hold kc·MR, kc·NR packed floats; c is the caller's MR x NR block.
+            unsafe { self.kernel.run(&tile) };
+            return;
+        }
+        let mut buf = [0.0f32; 12 * 32];
+        if t.load {
+            for i in 0..h {
+                for j in 0..w {
+                    // SAFETY: (i, j) is inside the caller's h x w block.
+                    buf[i * nr + j] = unsafe { *c.add(i * self.ldc + j) };
+                }
+            }
+        }
+        let tile = Tile {
+            kc: t.kc,
+            a: t.a,
+            b: t.b,
+            c: buf.as_mut_ptr(),
+            ldc: nr,
+            load: t.load,
+            bias,
+            relu: t.relu,
+        };
+        // SAFETY: buf holds MR x NR ≤ 12 x 32 floats with row stride NR; bias_buf has 12 floats.
+        unsafe { self.kernel.run(&tile) };
+        for i in 0..h {
+            for j in 0..w {
+                // SAFETY: as above.
+                unsafe { *c.add(i * self.ldc + j) = buf[i * nr + j] };
+            }
+        }
+    }
+}
+
+/// The per-tile arguments that vary inside a block.
+struct TileArgs<'a> {
+    kc: usize,
+    a: *const f32,
+    b: *const f32,
+    load: bool,
+    bias: Option<&'a [f32]>,
+    relu: bool,
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::Tile;
+    use std::arch::x86_64::*;
+
+    /// 12 x 32 tile: 24 zmm accumulators, two B vectors and one broadcast A element per FMA pair.
+    ///
+    /// # Safety
+    /// The CPU supports AVX-512F, and `t` satisfies [`Tile`]'s contract.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn tile_avx512(t: &Tile) {
+        const MR: usize = 12;
+        // SAFETY (whole body): every pointer offset stays inside the extents Tile's contract guarantees:
+        // a + p·MR + i < kc·MR, b + p·32 + 16 + 16 ≤ kc·32, c + i·ldc + 32 ≤ the tile's rows; bias + i < MR.
+        unsafe {
+            let mut c0 = [_mm512_setzero_ps(); MR];
+            let mut c1 = [_mm512_setzero_ps(); MR];
+            // C is read only after the k loop (C + Σ), so its rows, usually far apart in memory, are fetched
+            // while the loop runs instead of stalling its start
+            if t.load {
+                for i in 0..MR {
+                    _mm_prefetch::<_MM_HINT_T0>(t.c.add(i * t.ldc) as *const i8);
+                    _mm_prefetch::<_MM_HINT_T0>(t.c.add(i * t.ldc + 16) as *const i8);
+                }
+            }
+            let (mut a, mut b) = (t.a, t.b);
+            for _ in 0..t.kc {
+                let b0 = _mm512_loadu_ps(b);
+                let b1 = _mm512_loadu_ps(b.add(16));
+                for i in 0..MR {
+                    let av = _mm512_set1_ps(*a.add(i));
+                    c0[i] = _mm512_fmadd_ps(av, b0, c0[i]);
+                    c1[i] = _mm512_fmadd_ps(av, b1, c1[i]);
+                }
+                a = a.add(MR);
+                b = b.add(32);
+            }
+            if t.load {
+                for i in 0..MR {
+                    c0[i] = _mm512_add_ps(_mm512_loadu_ps(t.c.add(i * t.ldc)), c0[i]);
+                    c1[i] = _mm512_add_ps(_mm512_loadu_ps(t.c.add(i * t.ldc + 16)), c1[i]);
+                }
+            }
+            if !t.bias.is_null() {
+                for i in 0..MR {
+                    let bv = _mm512_set1_ps(*t.bias.add(i));
+                    c0[i] = _mm512_add_ps(c0[i], bv);
+                    c1[i] = _mm512_add_ps(c1[i], bv);
+                }
+            }
+            if t.relu {
+                let z = _mm512_setzero_ps();
+                for i in 0..MR {
+                    c0[i] = _mm512_max_ps(c0[i], z);
+                    c1[i] = _mm512_max_ps(c1[i], z);
+                }
+            }
+            for i in 0..MR {
+                _mm512_storeu_ps(t.c.add(i * t.ldc), c0[i]);
+                _mm512_storeu_ps(t.c.add(i * t.ldc + 16), c1[i]);
+            }
+        }
+    }
+
+    /// 6 x 16 tile: 12 ymm accumulators.
+    ///
+    /// # Safety
+    /// The CPU supports AVX2 and FMA, and `t` satisfies [`Tile`]'s contract.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn tile_avx2(t: &Tile) {
+        const MR: usize = 6;
+        // SAFETY (whole body): as in tile_avx512 with MR = 6 and NR = 16.
+        unsafe {
+            let mut c0 = [_mm256_setzero_ps(); MR];
+            let mut c1 = [_mm256_setzero_ps(); MR];
+            // C is read only after the k loop (C + Σ), so its rows, usually far apart in memory, are fetched
+            // while the loop runs instead of stalling its start
+            if t.load {
+                for i in 0..MR {
+                    _mm_prefetch::<_MM_HINT_T0>(t.c.add(i * t.ldc) as *const i8);
+                    _mm_prefetch::<_MM_HINT_T0>(t.c.add(i * t.ldc + 8) as *const i8);
+                }
+            }
+            let (mut a, mut b) = (t.a, t.b);
+            for _ in 0..t.kc {
+                let b0 = _mm256_loadu_ps(b);
+                let b1 = _mm256_loadu_ps(b.add(8));
+                for i in 0..MR {
+                    let av = _mm256_set1_ps(*a.add(i));
+                    c0[i] = _mm256_fmadd_ps(av, b0, c0[i]);
+                    c1[i] = _mm256_fmadd_ps(av, b1, c1[i]);
+                }
+                a = a.add(MR);
+                b = b.add(16);
+            }
+            if t.load {
+                for i in 0..MR {
+                    c0[i] = _mm256_add_ps(_mm256_loadu_ps(t.c.add(i * t.ldc)), c0[i]);
+                    c1[i] = _mm256_add_ps(_mm256_loadu_ps(t.c.add(i * t.ldc + 8)), c1[i]);
+                }
+            }
+            if !t.bias.is_null() {
+                for i in 0..MR {
+                    let bv = _mm256_set1_ps(*t.bias.add(i));
+                    c0[i] = _mm256_add_ps(c0[i], bv);
+                    c1[i] = _mm256_add_ps(c1[i], bv);
+                }
+            }
+            if t.relu {
+                let z = _mm256_setzero_ps();
+                for i in 0..MR {
+                    c0[i] = _mm256_max_ps(c0[i], z);
+                    c1[i] = _mm256_max_ps(c1[i], z);
+                }
+            }
+            for i in 0..MR {
+                _mm256_storeu_ps(t.c.add(i * t.ldc), c0[i]);
+                _mm256_storeu_ps(t.c.add(i * t.ldc + 8), c1[i]);
+            }
+        }
+    }
+}

@@ -1,0 +1,255 @@
+//! The packed f32 GEMM (`kernels::packed`) at awkward shapes against an f64 naive product and faer, every
+//! transpose combination, strided output, the fused epilogue, both microkernels, and 1 vs 2 threads.
+
+use crate::common::in_pool;
+use faer::linalg::matmul::matmul;
+use faer::mat::{MatMut, MatRef};
+use faer::{Accum, Par};
+use go_n3rdet::kernels::packed::{Epilogue, KC, Kernel, View, gemm_packed};
+
+/// Deterministic values in [-1, 1).
+fn values(len: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
+    (0..len)
+        .map(|_| {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+        .collect()
+}
+
+/// op(X)(i, j) for X stored row-major as (rows x cols), or as its transpose when `t`.
+fn at(x: &[f32], rows: usize, cols: usize, t: bool, i: usize, j: usize) -> f64 {
+    if t {
+        x[j * rows + i] as f64
+    } else {
+        x[i * cols + j] as f64
+    }
+}
+
+struct Case {
+    m: usize,
+    n: usize,
+    k: usize,
+    ta: bool,
+    tb: bool,
+    ldc: usize,
+    acc: bool,
+    alpha: f32,
+}
+
+/// Runs `kernel` on a case and checks every element against the f64 product within a k-scaled tolerance;
+/// returns C.
+fn run_case(kernel: Kernel, c: &Case, epi_bias: Option<&[f32]>, relu: bool) -> Vec<f32> {
+    let a = values(c.m * c.k, 1 + c.m as u64);
+    let b = values(c.k * c.n, 2 + c.n as u64);
+    let c0 = values(c.m.saturating_sub(1) * c.ldc + c.n, 3);
+    let mut out = c0.clone();
+    gemm_packed(
+        kernel,
+        c.m,
+        c.n,
+        c.k,
+        c.alpha,
+        View::row_major(&a, c.m, c.k, c.ta),
+        View::row_major(&b, c.k, c.n, c.tb),
+        &mut out,
+        c.ldc,
+        c.acc,
+        Epilogue {
+            bias: epi_bias,
+            relu,
+        },
+        true,
+    );
+    let tol = 1e-6 * (c.k as f64 + 4.0);
+    for i in 0..c.m {
+        for j in 0..c.n {
+            let mut want: f64 = (0..c.k)
+                .map(|p| at(&a, c.m, c.k, c.ta, i, p) * at(&b, c.k, c.n, c.tb, p, j))
+                .sum::<f64>()
+                * c.alpha as f64;
+            if c.acc {
+                want += c0[i * c.ldc + j] as f64;
+            }
+            want += epi_bias.map_or(0.0, |bb| bb[i] as f64);
+            if relu {
+                want = want.max(0.0);
+            }
+            let got = out[i * c.ldc + j] as f64;
+            assert!(
+                (got - want).abs() <= tol * (1.0 + want.abs()),
+                "{kernel:?} m{} n{} k{} ta{} tb{} acc{} at ({i},{j}): {got} vs {want}",
+                c.m,
+                c.n,
+                c.k,
+                c.ta,
+                c.tb,
+                c.acc
+            );
+        }
+        // the gap between rows of a strided C is untouched
+        for j in c.n..c.ldc.min(out.len() - i * c.ldc) {
+            assert_eq!(
+                out[i * c.ldc + j].to_bits(),
+                c0[i * c.ldc + j].to_bits(),
+                "padding written"
+            );
+        }
+    }
+    out
+}
+
+const AWKWARD: [usize; 4] = [1, 7, 17, 33];
+
+#[test]
+fn packed_gemm_matches_f64_at_awkward_shapes_and_transposes() {
+    let kernels = Kernel::supported();
+    if kernels.is_empty() {
+        eprintln!("no AVX2/AVX-512 on this CPU: the packed GEMM is not used, nothing to test");
+        return;
+    }
+    for &kernel in &kernels {
+        for &m in &AWKWARD {
+            for &n in &AWKWARD {
+                for &k in &AWKWARD {
+                    for (ta, tb) in [(false, false), (true, false), (false, true), (true, true)] {
+                        let acc = (m + n + k) % 2 == 0;
+                        let ldc = n + (m % 3);
+                        let case = Case {
+                            m,
+                            n,
+                            k,
+                            ta,
+                            tb,
+                            ldc,
+                            acc,
+                            alpha: 0.75,
+                        };
+                        run_case(kernel, &case, None, false);
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn packed_gemm_crosses_k_blocks_and_column_chunks_with_epilogue() {
+    for kernel in Kernel::supported() {
+        // k over two KC blocks, n over the 480-column chunk, m over several row panels, plus the narrow path
+        for (m, n, k) in [
+            (37, 517, KC + 33),
+            (100, 33, 2 * KC + 1),
+            (70, 5, 300),
+            (5, 70, 19),
+        ] {
+            let bias = values(m, 9);
+            for (ta, tb) in [(false, false), (true, true)] {
+                let case = Case {
+                    m,
+                    n,
+                    k,
+                    ta,
+                    tb,
+                    ldc: n + 3,
+                    acc: true,
+                    alpha: 1.0,
+                };
+                run_case(kernel, &case, Some(&bias), true);
+                run_case(kernel, &case, None, false);
+            }
+        }
+    }
+}
+
+#[test]
+fn packed_gemm_agrees_with_faer() {
+    for kernel in Kernel::supported() {
+        for (m, n, k) in [(33, 17, 7), (64, 300, 576), (17, 1, 33), (1, 33, 17)] {
+            let a = values(m * k, 4);
+            let b = values(k * n, 5);
+            let mut ours = vec![0.0f32; m * n];
+            gemm_packed(
+                kernel,
+                m,
+                n,
+                k,
+                1.0,
+                View::row_major(&a, m, k, false),
+                View::row_major(&b, k, n, false),
+                &mut ours,
+                n,
+                false,
+                Epilogue::default(),
+                false,
+            );
+            let mut theirs = vec![0.0f32; m * n];
+            matmul(
+                MatMut::from_row_major_slice_mut(&mut theirs, m, n),
+                Accum::Replace,
+                MatRef::from_row_major_slice(&a, m, k),
+                MatRef::from_row_major_slice(&b, k, n),
+                1.0f32,
+                Par::Seq,
+            );
+            for (x, y) in ours.iter().zip(&theirs) {
+                assert!(
+                    (x - y).abs() <= 2e-6 * k as f32,
+                    "{kernel:?} {m}x{n}x{k}: {x} vs faer {y}"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn packed_gemm_bits_independent_of_threads_and_kernel() {
+    let kernels = Kernel::supported();
+    let (m, n, k) = (150, 1100, KC + 100);
+    let a = values(m * k, 6);
+    let b = values(k * n, 7);
+    let run = |kernel: Kernel, parallel: bool| {
+        let mut c = values(m * n, 8);
+        gemm_packed(
+            kernel,
+            m,
+            n,
+            k,
+            1.0,
+            View::row_major(&a, m, k, false),
+            View::row_major(&b, k, n, true),
+            &mut c,
+            n,
+            true,
+            Epilogue::default(),
+            parallel,
+        );
+        c
+    };
+    let mut results = Vec::new();
+    for &kernel in &kernels {
+        let one = in_pool(1, || run(kernel, false));
+        let two = in_pool(2, || run(kernel, true));
+        assert!(
+            one.iter()
+                .zip(&two)
+                .all(|(x, y)| x.to_bits() == y.to_bits()),
+            "{kernel:?}: 1 vs 2 threads"
+        );
+        results.push(one);
+    }
+    // both kernels sum every element in the same order, so they agree bit for bit
+    for r in &results[1..] {
+        assert!(
+            r.iter()
+                .zip(&results[0])
+                .all(|(x, y)| x.to_bits() == y.to_bits()),
+            "AVX-512 vs AVX2 bits"
+        );
+    }
+}
