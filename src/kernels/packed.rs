@@ -180,7 +180,7 @@ struct Tile {
 #[derive(Clone, Copy)]
 struct SharedC(*mut f32);
 // SAFETY: the pointer is only dereferenced inside `gemm_packed`'s tasks, whose (row, column) rectangles of C
-// are disjoint (a fixed grid of MC x NC blocks), and the borrow of C outlives the parallel loop.
+// are disjoint (a grid of row blocks x column chunks), and the borrow of C outlives the parallel loop.
 unsafe impl Send for SharedC {}
 unsafe impl Sync for SharedC {}
 
@@ -329,14 +329,20 @@ pub fn gemm_prepacked(
         }
         return;
     }
-    // the grid of blocks: column chunks of NC, and row blocks only when there are too few chunks to give
-    // every thread two (each row block packs its own copy of B, so fewer is cheaper)
+    // the grid of blocks: column chunks of at most NC, narrower when that gives every thread two; row blocks
+    // only when even NR-wide chunks are too few (each row block packs its own copy of B)
     let threads = if parallel {
         rayon::current_num_threads()
     } else {
         1
     };
-    let nb = n.div_ceil(NC);
+    let nr = kernel.nr();
+    let nc = if threads == 1 {
+        NC
+    } else {
+        n.div_ceil(2 * threads).next_multiple_of(nr).clamp(nr, NC)
+    };
+    let nb = n.div_ceil(nc);
     let panels = m.div_ceil(kernel.mr());
     let row_splits = if threads == 1 {
         1
@@ -347,20 +353,20 @@ pub fn gemm_prepacked(
     let mb = m.div_ceil(mc);
     let shared = SharedC(c.as_mut_ptr());
     let task = |t: usize| {
-        let (i0, j0) = ((t / nb) * mc, (t % nb) * NC);
+        let (i0, j0) = ((t / nb) * mc, (t % nb) * nc);
         let block = Block {
             kernel,
             m,
             k,
             rows: i0..(i0 + mc).min(m),
-            cols: j0..(j0 + NC).min(n),
+            cols: j0..(j0 + nc).min(n),
             pa: &pa.data,
             b: &b,
             ldc,
             acc,
             epi,
         };
-        // SAFETY: task t writes only rows i0..i0+mc and columns j0..j0+NC of C, which no other task touches
+        // SAFETY: task t writes only rows i0..i0+mc and columns j0..j0+nc of C, which no other task touches
         // (see SharedC); C holds (m - 1)·ldc + n elements (asserted above).
         unsafe { block.run(shared) };
     };
@@ -465,8 +471,15 @@ fn pack_b_panels<const NR: usize>(
             // transposed source: walk each column of B along its own storage (rs = 1 in the common case)
             for j in 0..w {
                 let base = (j0 + j) * b.cs + pc * b.rs;
-                for p in 0..kc {
-                    dst[p * NR + j] = b.data[base + p * b.rs];
+                if b.rs == 1 {
+                    let src = &b.data[base..base + kc];
+                    for (d, &v) in dst.chunks_exact_mut(NR).zip(src) {
+                        d[j] = v;
+                    }
+                } else {
+                    for p in 0..kc {
+                        dst[p * NR + j] = b.data[base + p * b.rs];
+                    }
                 }
             }
             dst.chunks_exact_mut(NR).for_each(|r| r[w..].fill(0.0));
@@ -485,7 +498,7 @@ fn aligned(buf: &mut Vec<f32>, len: usize) -> &mut [f32] {
     &mut buf[off..off + len]
 }
 
-/// One (MC x NC) block of C computed by one task.
+/// One block of C (rows x columns) computed by one task.
 struct Block<'a> {
     kernel: Kernel,
     m: usize,
