@@ -17,6 +17,12 @@ pub fn gemm_kernel_name() -> &'static str {
     Kernel::detected().map_or("faer (no AVX2+FMA, or GO_N3RDET_GEMM=faer)", Kernel::name)
 }
 
+/// Tall, skinny products (an MLP layer over 262144 rows x 256 outputs) stay on faer: the packed kernel packs
+/// all of A up front, a pass over A that only n / NR tiles reuse (measured: 1.4x slower than faer there).
+fn tall(m: usize, n: usize) -> bool {
+    m > 8 * n
+}
+
 /// `s` as f32 when T is f32.
 pub(crate) fn as_f32<T: Float>(s: &[T]) -> Option<&[f32]> {
     (std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>()).then(|| {
@@ -67,7 +73,9 @@ pub fn gemm<T: Float>(
         }
         return;
     }
-    if let (Some(kernel), Some(a32), Some(b32)) = (Kernel::detected(), as_f32(a), as_f32(b)) {
+    if let (Some(kernel), Some(a32), Some(b32), false) =
+        (Kernel::detected(), as_f32(a), as_f32(b), tall(m, n))
+    {
         let c32 = as_f32_mut(c).expect("T is f32");
         let alpha = alpha.as_f64() as f32;
         let (av, bv) = (
@@ -194,7 +202,9 @@ pub fn gemm_into_strided<T: Float>(
     } else {
         MatRef::from_row_major_slice(b, k, n)
     };
-    if let (Some(kernel), Some(a32), Some(b32)) = (Kernel::detected(), as_f32(a), as_f32(b)) {
+    if let (Some(kernel), Some(a32), Some(b32), false) =
+        (Kernel::detected(), as_f32(a), as_f32(b), tall(m, n))
+    {
         let c32 = as_f32_mut(c).expect("T is f32");
         let (av, bv) = (
             View::row_major(a32, m, k, ta),

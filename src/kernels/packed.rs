@@ -22,6 +22,8 @@ use std::sync::OnceLock;
 
 /// Depth of one k block: the packed A panel (`KC x MR`) fits L1, the packed B block (`KC x NC`) fits L2.
 pub const KC: usize = 256;
+/// Operands at least this large (m·k) are packed in parallel.
+const PARALLEL_PACK: usize = 1 << 18;
 /// Columns of C one task covers per B block (a multiple of both kernels' NR).
 const NC: usize = 480;
 
@@ -395,10 +397,7 @@ fn pack_a_panels<const MR: usize>(m: usize, k: usize, alpha: f32, a: &View) -> V
     let mut off = 0;
     for pc in (0..k).step_by(KC) {
         let kc = KC.min(k - pc);
-        for (ip, dst) in out[off..off + kc * panels * MR]
-            .chunks_exact_mut(kc * MR)
-            .enumerate()
-        {
+        let pack_panel = |(ip, dst): (usize, &mut [f32])| {
             let h = MR.min(m - ip * MR);
             if a.cs == 1 {
                 // row-major A: MR rows read side by side, each contiguously
@@ -418,6 +417,20 @@ fn pack_a_panels<const MR: usize>(m: usize, k: usize, alpha: f32, a: &View) -> V
                     }
                 }
             }
+        };
+        let block = &mut out[off..off + kc * panels * MR];
+        // large operands (a tall A, a weight gradient's dY chunk) are packed by all threads; each panel is
+        // written by one task, so the result does not depend on the thread count
+        if m * k >= PARALLEL_PACK {
+            block
+                .par_chunks_exact_mut(kc * MR)
+                .enumerate()
+                .for_each(pack_panel);
+        } else {
+            block
+                .chunks_exact_mut(kc * MR)
+                .enumerate()
+                .for_each(pack_panel);
         }
         off += kc * panels * MR;
     }
