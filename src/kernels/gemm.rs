@@ -17,6 +17,52 @@ pub fn gemm_kernel_name() -> &'static str {
     Kernel::detected().map_or("faer (no AVX2+FMA, or GO_N3RDET_GEMM=faer)", Kernel::name)
 }
 
+/// `C (+)= alpha·op(A)·op(B)` on the packed kernel when it applies (f32, a kernel on this CPU, not
+/// [`tall`]); false, with C untouched, otherwise.
+#[allow(clippy::too_many_arguments)]
+fn packed<T: Float>(
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[T],
+    ta: bool,
+    b: &[T],
+    tb: bool,
+    c: &mut [T],
+    ldc: usize,
+    acc: bool,
+    alpha: T,
+    par: Par,
+) -> bool {
+    let (Some(kernel), Some(a32), Some(b32), false) =
+        (Kernel::detected(), as_f32(a), as_f32(b), tall(m, n))
+    else {
+        return false;
+    };
+    let c32 = as_f32_mut(c).expect("T is f32");
+    let (av, bv) = (
+        View::row_major(a32, m, k, ta),
+        View::row_major(b32, k, n, tb),
+    );
+    let parallel = !matches!(par, Par::Seq);
+    let alpha = alpha.as_f64() as f32;
+    gemm_packed(
+        kernel,
+        m,
+        n,
+        k,
+        alpha,
+        av,
+        bv,
+        c32,
+        ldc,
+        acc,
+        Epilogue::default(),
+        parallel,
+    );
+    true
+}
+
 /// Tall, skinny products (an MLP layer over 262144 rows x 256 outputs) stay on faer: the packed kernel packs
 /// all of A up front, a pass over A that only n / NR tiles reuse (measured: 1.4x slower than faer there).
 fn tall(m: usize, n: usize) -> bool {
@@ -73,30 +119,7 @@ pub fn gemm<T: Float>(
         }
         return;
     }
-    if let (Some(kernel), Some(a32), Some(b32), false) =
-        (Kernel::detected(), as_f32(a), as_f32(b), tall(m, n))
-    {
-        let c32 = as_f32_mut(c).expect("T is f32");
-        let alpha = alpha.as_f64() as f32;
-        let (av, bv) = (
-            View::row_major(a32, m, k, ta),
-            View::row_major(b32, k, n, tb),
-        );
-        let parallel = !matches!(par, Par::Seq);
-        gemm_packed(
-            kernel,
-            m,
-            n,
-            k,
-            alpha,
-            av,
-            bv,
-            c32,
-            n,
-            acc,
-            Epilogue::default(),
-            parallel,
-        );
+    if packed(m, n, k, a, ta, b, tb, c, n, acc, alpha, par) {
         return;
     }
     let am = if ta {
@@ -202,29 +225,7 @@ pub fn gemm_into_strided<T: Float>(
     } else {
         MatRef::from_row_major_slice(b, k, n)
     };
-    if let (Some(kernel), Some(a32), Some(b32), false) =
-        (Kernel::detected(), as_f32(a), as_f32(b), tall(m, n))
-    {
-        let c32 = as_f32_mut(c).expect("T is f32");
-        let (av, bv) = (
-            View::row_major(a32, m, k, ta),
-            View::row_major(b32, k, n, tb),
-        );
-        let parallel = !matches!(par, Par::Seq);
-        gemm_packed(
-            kernel,
-            m,
-            n,
-            k,
-            1.0,
-            av,
-            bv,
-            c32,
-            ldc,
-            acc,
-            Epilogue::default(),
-            parallel,
-        );
+    if packed(m, n, k, a, ta, b, tb, c, ldc, acc, T::one(), par) {
         return;
     }
     let cm = row_major_mut(c, m, n, ldc);

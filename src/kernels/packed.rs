@@ -646,120 +646,82 @@ mod x86 {
     use super::Tile;
     use std::arch::x86_64::*;
 
-    /// 12 x 32 tile: 24 zmm accumulators, two B vectors and one broadcast A element per FMA pair.
-    ///
-    /// # Safety
-    /// The CPU supports AVX-512F, and `t` satisfies [`Tile`]'s contract.
-    #[target_feature(enable = "avx512f")]
-    pub unsafe fn tile_avx512(t: &Tile) {
-        const MR: usize = 12;
-        // SAFETY (whole body): every pointer offset stays inside the extents Tile's contract guarantees:
-        // a + p·MR + i < kc·MR, b + p·32 + 16 + 16 ≤ kc·32, c + i·ldc + 32 ≤ the tile's rows; bias + i < MR.
-        unsafe {
-            let mut c0 = [_mm512_setzero_ps(); MR];
-            let mut c1 = [_mm512_setzero_ps(); MR];
-            // C is read only after the k loop (C + Σ), so its rows, usually far apart in memory, are fetched
-            // while the loop runs instead of stalling its start
-            if t.load {
-                for i in 0..MR {
-                    _mm_prefetch::<_MM_HINT_T0>(t.c.add(i * t.ldc) as *const i8);
-                    _mm_prefetch::<_MM_HINT_T0>(t.c.add(i * t.ldc + 16) as *const i8);
+    /// One register-tile kernel: MR rows x two vectors of LANES columns, `2·MR` accumulators, one broadcast
+    /// A element and two B vectors per FMA pair. Written once for both instruction sets.
+    macro_rules! tile_kernel {
+        ($(#[$doc:meta])* $name:ident, $feature:literal, $mr:literal, $lanes:literal, $zero:ident, $load:ident,
+         $store:ident, $set1:ident, $fma:ident, $add:ident, $max:ident) => {
+            $(#[$doc])*
+            ///
+            /// # Safety
+            /// The CPU supports the target features, and `t` satisfies [`Tile`]'s contract.
+            #[target_feature(enable = $feature)]
+            pub unsafe fn $name(t: &Tile) {
+                const MR: usize = $mr;
+                const L: usize = $lanes;
+                // SAFETY (whole body): every pointer offset stays inside the extents Tile's contract
+                // guarantees: a + p·MR + i < kc·MR, b + p·2L + 2L ≤ kc·2L, c + i·ldc + 2L ≤ the tile's rows,
+                // bias + i < MR.
+                unsafe {
+                    let mut c0 = [$zero(); MR];
+                    let mut c1 = [$zero(); MR];
+                    // C is read only after the k loop (C + Σ), so its rows, usually far apart in memory, are
+                    // fetched while the loop runs instead of stalling its start
+                    if t.load {
+                        for i in 0..MR {
+                            _mm_prefetch::<_MM_HINT_T0>(t.c.add(i * t.ldc) as *const i8);
+                            _mm_prefetch::<_MM_HINT_T0>(t.c.add(i * t.ldc + L) as *const i8);
+                        }
+                    }
+                    let (mut a, mut b) = (t.a, t.b);
+                    for _ in 0..t.kc {
+                        let b0 = $load(b);
+                        let b1 = $load(b.add(L));
+                        for i in 0..MR {
+                            let av = $set1(*a.add(i));
+                            c0[i] = $fma(av, b0, c0[i]);
+                            c1[i] = $fma(av, b1, c1[i]);
+                        }
+                        a = a.add(MR);
+                        b = b.add(2 * L);
+                    }
+                    if t.load {
+                        for i in 0..MR {
+                            c0[i] = $add($load(t.c.add(i * t.ldc)), c0[i]);
+                            c1[i] = $add($load(t.c.add(i * t.ldc + L)), c1[i]);
+                        }
+                    }
+                    if !t.bias.is_null() {
+                        for i in 0..MR {
+                            let bv = $set1(*t.bias.add(i));
+                            c0[i] = $add(c0[i], bv);
+                            c1[i] = $add(c1[i], bv);
+                        }
+                    }
+                    if t.relu {
+                        let z = $zero();
+                        for i in 0..MR {
+                            c0[i] = $max(c0[i], z);
+                            c1[i] = $max(c1[i], z);
+                        }
+                    }
+                    for i in 0..MR {
+                        $store(t.c.add(i * t.ldc), c0[i]);
+                        $store(t.c.add(i * t.ldc + L), c1[i]);
+                    }
                 }
             }
-            let (mut a, mut b) = (t.a, t.b);
-            for _ in 0..t.kc {
-                let b0 = _mm512_loadu_ps(b);
-                let b1 = _mm512_loadu_ps(b.add(16));
-                for i in 0..MR {
-                    let av = _mm512_set1_ps(*a.add(i));
-                    c0[i] = _mm512_fmadd_ps(av, b0, c0[i]);
-                    c1[i] = _mm512_fmadd_ps(av, b1, c1[i]);
-                }
-                a = a.add(MR);
-                b = b.add(32);
-            }
-            if t.load {
-                for i in 0..MR {
-                    c0[i] = _mm512_add_ps(_mm512_loadu_ps(t.c.add(i * t.ldc)), c0[i]);
-                    c1[i] = _mm512_add_ps(_mm512_loadu_ps(t.c.add(i * t.ldc + 16)), c1[i]);
-                }
-            }
-            if !t.bias.is_null() {
-                for i in 0..MR {
-                    let bv = _mm512_set1_ps(*t.bias.add(i));
-                    c0[i] = _mm512_add_ps(c0[i], bv);
-                    c1[i] = _mm512_add_ps(c1[i], bv);
-                }
-            }
-            if t.relu {
-                let z = _mm512_setzero_ps();
-                for i in 0..MR {
-                    c0[i] = _mm512_max_ps(c0[i], z);
-                    c1[i] = _mm512_max_ps(c1[i], z);
-                }
-            }
-            for i in 0..MR {
-                _mm512_storeu_ps(t.c.add(i * t.ldc), c0[i]);
-                _mm512_storeu_ps(t.c.add(i * t.ldc + 16), c1[i]);
-            }
-        }
+        };
     }
 
-    /// 6 x 16 tile: 12 ymm accumulators.
-    ///
-    /// # Safety
-    /// The CPU supports AVX2 and FMA, and `t` satisfies [`Tile`]'s contract.
-    #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn tile_avx2(t: &Tile) {
-        const MR: usize = 6;
-        // SAFETY (whole body): as in tile_avx512 with MR = 6 and NR = 16.
-        unsafe {
-            let mut c0 = [_mm256_setzero_ps(); MR];
-            let mut c1 = [_mm256_setzero_ps(); MR];
-            // C is read only after the k loop (C + Σ), so its rows, usually far apart in memory, are fetched
-            // while the loop runs instead of stalling its start
-            if t.load {
-                for i in 0..MR {
-                    _mm_prefetch::<_MM_HINT_T0>(t.c.add(i * t.ldc) as *const i8);
-                    _mm_prefetch::<_MM_HINT_T0>(t.c.add(i * t.ldc + 8) as *const i8);
-                }
-            }
-            let (mut a, mut b) = (t.a, t.b);
-            for _ in 0..t.kc {
-                let b0 = _mm256_loadu_ps(b);
-                let b1 = _mm256_loadu_ps(b.add(8));
-                for i in 0..MR {
-                    let av = _mm256_set1_ps(*a.add(i));
-                    c0[i] = _mm256_fmadd_ps(av, b0, c0[i]);
-                    c1[i] = _mm256_fmadd_ps(av, b1, c1[i]);
-                }
-                a = a.add(MR);
-                b = b.add(16);
-            }
-            if t.load {
-                for i in 0..MR {
-                    c0[i] = _mm256_add_ps(_mm256_loadu_ps(t.c.add(i * t.ldc)), c0[i]);
-                    c1[i] = _mm256_add_ps(_mm256_loadu_ps(t.c.add(i * t.ldc + 8)), c1[i]);
-                }
-            }
-            if !t.bias.is_null() {
-                for i in 0..MR {
-                    let bv = _mm256_set1_ps(*t.bias.add(i));
-                    c0[i] = _mm256_add_ps(c0[i], bv);
-                    c1[i] = _mm256_add_ps(c1[i], bv);
-                }
-            }
-            if t.relu {
-                let z = _mm256_setzero_ps();
-                for i in 0..MR {
-                    c0[i] = _mm256_max_ps(c0[i], z);
-                    c1[i] = _mm256_max_ps(c1[i], z);
-                }
-            }
-            for i in 0..MR {
-                _mm256_storeu_ps(t.c.add(i * t.ldc), c0[i]);
-                _mm256_storeu_ps(t.c.add(i * t.ldc + 8), c1[i]);
-            }
-        }
-    }
+    tile_kernel!(
+        /// 12 x 32 tile on AVX-512: 24 zmm accumulators.
+        tile_avx512, "avx512f", 12, 16, _mm512_setzero_ps, _mm512_loadu_ps, _mm512_storeu_ps,
+        _mm512_set1_ps, _mm512_fmadd_ps, _mm512_add_ps, _mm512_max_ps
+    );
+    tile_kernel!(
+        /// 6 x 16 tile on AVX2 + FMA: 12 ymm accumulators.
+        tile_avx2, "avx2,fma", 6, 8, _mm256_setzero_ps, _mm256_loadu_ps, _mm256_storeu_ps,
+        _mm256_set1_ps, _mm256_fmadd_ps, _mm256_add_ps, _mm256_max_ps
+    );
 }
