@@ -215,6 +215,9 @@ pub fn gemm_into_strided<T: Float>(
     if m == 0 || n == 0 {
         return;
     }
+    if packed(m, n, k, a, ta, b, tb, c, ldc, acc, T::one(), par) {
+        return;
+    }
     let am = if ta {
         MatRef::from_row_major_slice(a, k, m).transpose()
     } else {
@@ -225,9 +228,6 @@ pub fn gemm_into_strided<T: Float>(
     } else {
         MatRef::from_row_major_slice(b, k, n)
     };
-    if packed(m, n, k, a, ta, b, tb, c, ldc, acc, T::one(), par) {
-        return;
-    }
     let cm = row_major_mut(c, m, n, ldc);
     matmul(
         cm,

@@ -6,8 +6,8 @@
 //! Layout (BLIS's loop nest with the roles of A and B swapped, because our C is row-major and its long
 //! dimension is n, the spatial positions):
 //! - A (m x k) is packed once per call into panels of [`MR`] rows: for each k block of [`KC`], each panel is
-//!   `kc x MR` contiguous (alpha folded in), zero-padded past m. A panel (≤ 18 KB) stays in L1.
-//! - B (k x n) is packed per task into a `kc x nc` block of `NR`-column panels (≤ 720 KB, in L2).
+//!   `kc x MR` contiguous (alpha folded in), zero-padded past m. A panel (≤ 12 KB) stays in L1.
+//! - B (k x n) is packed per task into a `kc x nc` block of `NR`-column panels (≤ 480 KB, in L2).
 //! - The microkernel sums one k block of an `MR x NR` tile of C in registers from zero, then adds it to C
 //!   (prefetched during the loop) or stores it.
 //!
@@ -134,6 +134,15 @@ pub struct View<'a> {
 }
 
 impl<'a> View<'a> {
+    /// The same elements read as the transpose.
+    pub fn transpose(self) -> Self {
+        View {
+            data: self.data,
+            rs: self.cs,
+            cs: self.rs,
+        }
+    }
+
     /// A (rows x cols) operand stored row-major, or stored as its transpose (cols x rows, row-major) when `t`.
     pub fn row_major(data: &'a [f32], rows: usize, cols: usize, t: bool) -> Self {
         if t {
@@ -159,6 +168,14 @@ pub struct Epilogue<'a> {
     pub bias: Option<&'a [f32]>,
     /// Clamp at zero after the bias.
     pub relu: bool,
+}
+
+impl Epilogue<'_> {
+    /// The epilogue on one element of row i, outside the microkernel (the same operations in the same order).
+    fn apply(&self, i: usize, x: f32) -> f32 {
+        let x = x + self.bias.map_or(0.0, |b| b[i]);
+        if self.relu { x.max(0.0) } else { x }
+    }
 }
 
 /// One microkernel call: `c[i*ldc + j] (= or +=) Σ_p a[p*MR + i] · b[p*NR + j]` over the full `MR x NR` tile,
@@ -228,30 +245,14 @@ fn gemm_narrow(
     parallel: bool,
 ) {
     assert!(c.len() >= (m - 1) * ldc + n, "gemm_packed: C too small");
-    let (at, bt) = (
-        View {
-            data: a.data,
-            rs: a.cs,
-            cs: a.rs,
-        },
-        View {
-            data: b.data,
-            rs: b.cs,
-            cs: b.rs,
-        },
-    );
+    let (at, bt) = (a.transpose(), b.transpose());
     let mut t = vec![0.0f32; n * m];
     let pb = PackedA::new(kernel, n, k, alpha, bt);
     gemm_prepacked(&pb, m, at, &mut t, m, false, Epilogue::default(), parallel);
     for i in 0..m {
-        let bv = epi.bias.map_or(0.0, |bias| bias[i]);
         for (j, v) in c[i * ldc..i * ldc + n].iter_mut().enumerate() {
-            let mut x = t[j * m + i];
-            if acc {
-                x += *v;
-            }
-            x += bv;
-            *v = if epi.relu { x.max(0.0) } else { x };
+            let x = t[j * m + i];
+            *v = epi.apply(i, if acc { x + *v } else { x });
         }
     }
 }
@@ -321,13 +322,7 @@ pub fn gemm_prepacked(
             if !acc {
                 row.fill(0.0);
             }
-            let bv = epi.bias.map_or(0.0, |b| b[i]);
-            for v in row.iter_mut() {
-                *v += bv;
-                if epi.relu {
-                    *v = v.max(0.0);
-                }
-            }
+            row.iter_mut().for_each(|v| *v = epi.apply(i, *v));
         }
         return;
     }
