@@ -1,9 +1,11 @@
 //! Detection-path step times: `tiny` forward + backward, the `small` configuration's detection path (ResNet-18,
 //! 20 views of 160x120, 40x40x16 grid) forward + backward, and its pieces (ResNet-18 on 20x3x120x160, a 64-channel
-//! IndoorImVoxelNeck at 40x40x16) to compare with PyTorch (`benches/pytorch_baseline.py`).
+//! IndoorImVoxelNeck at 40x40x16) and the paper presets' pieces (ResNet-50 on 8x3x360x480, a 256 -> 128 neck at
+//! 40x40x16), to compare with PyTorch (`benches/pytorch_baseline.py --compare` prints the table).
 //!
-//! Run: `cargo bench --bench detector`
+//! Run: `cargo bench --bench detector`, or one piece: `cargo bench --bench detector -- resnet50`
 
+use std::cell::OnceCell;
 use std::time::Duration;
 
 use criterion::{Criterion, criterion_group, criterion_main};
@@ -34,61 +36,98 @@ fn bench_steps(c: &mut Criterion) {
         ("small", 160, 120, 30),
         ("small_no_oom", 160, 120, 30),
     ] {
-        let mut cfg = Config::load(name.trim_end_matches("_no_oom")).unwrap();
-        if name.ends_with("_no_oom") {
-            cfg.nerf.as_mut().unwrap().oom = false;
-        }
-        let (_d, batch) = batch_for(&cfg, w, h, views);
-        let (det, store) = Detector::new::<f32>(&cfg, 0);
+        let setup = OnceCell::new();
         g.bench_function(format!("{name}_fwd_bwd"), |b| {
+            let (_d, batch, det, store) = setup.get_or_init(|| {
+                let mut cfg = Config::load(name.trim_end_matches("_no_oom")).unwrap();
+                if name.ends_with("_no_oom") {
+                    cfg.nerf.as_mut().unwrap().oom = false;
+                }
+                let (d, batch) = batch_for(&cfg, w, h, views);
+                let (det, store) = Detector::new::<f32>(&cfg, 0);
+                (d, batch, det, store)
+            });
             b.iter(|| {
-                let ctx = Ctx::new(&store, true);
-                det.forward(&ctx, &batch).total_loss().backward();
+                let ctx = Ctx::new(store, true);
+                det.forward(&ctx, batch).total_loss().backward();
                 store.zero_grad();
             })
         });
     }
-    // the pieces PyTorch was timed on
-    let mut store = ParamStore::<f32>::new();
-    let mut rng = SeededRng::new(0);
-    let r18 = ResNet::new(
-        &mut store,
-        &mut rng,
-        "backbone",
-        &BackboneConfig {
-            depth: 18,
-            width: 1.0,
-            frozen_stages: 1,
-            norm_eval: true,
-            recompute: false,
-        },
-    );
-    let neck = Neck3d::new(&mut store, &mut rng, "neck_3d", 64, 64);
-    let imgs = Tensor::<f32>::rand_uniform(&[20, 3, 120, 160], -1.0, 1.0, &mut rng);
-    g.bench_function("resnet18_fwd_bwd_20x3x120x160", |b| {
+    g.finish();
+}
+
+/// ResNet forward + backward on `imgs` with the presets' settings (stem and layer1 frozen, BN in eval mode), the
+/// loss being the sum of the four stage outputs' means, as in `benches/pytorch_baseline.py`.
+fn bench_resnet(c: &mut Criterion, name: &str, depth: usize, imgs: [usize; 4]) {
+    let setup = OnceCell::new();
+    piece_group(c).bench_function(name, |b| {
+        let (net, store, imgs) = setup.get_or_init(|| {
+            let mut store = ParamStore::<f32>::new();
+            let mut rng = SeededRng::new(0);
+            let cfg = BackboneConfig {
+                depth,
+                width: 1.0,
+                frozen_stages: 1,
+                norm_eval: true,
+                recompute: false,
+            };
+            let net = ResNet::new(&mut store, &mut rng, "backbone", &cfg);
+            let imgs = Tensor::<f32>::rand_uniform(&imgs, -1.0, 1.0, &mut rng);
+            (net, store, imgs)
+        });
         b.iter(|| {
-            let ctx = Ctx::new(&store, true);
-            let f = r18.forward(&ctx, &imgs);
-            f.iter()
-                .fold(Tensor::zeros(&[]), |a: Tensor<f32>, t| a.add(&t.mean_all()))
-                .backward();
+            let ctx = Ctx::new(store, true);
+            sum_of_means(&net.forward(&ctx, imgs)).backward();
             store.zero_grad();
         })
     });
-    let vol = Tensor::<f32>::rand_uniform(&[1, 64, 40, 40, 16], -1.0, 1.0, &mut rng).with_grad();
-    g.bench_function("neck3d_64ch_fwd_bwd_40x40x16", |b| {
+}
+
+/// IndoorImVoxelNeck forward + backward (train-mode BN) on a `cin` x 40x40x16 volume, loss as above.
+fn bench_neck(c: &mut Criterion, name: &str, cin: usize, cout: usize) {
+    let setup = OnceCell::new();
+    piece_group(c).bench_function(name, |b| {
+        let (neck, store, vol) = setup.get_or_init(|| {
+            let mut store = ParamStore::<f32>::new();
+            let mut rng = SeededRng::new(0);
+            let neck = Neck3d::new(&mut store, &mut rng, "neck_3d", cin, cout);
+            let vol =
+                Tensor::<f32>::rand_uniform(&[1, cin, 40, 40, 16], -1.0, 1.0, &mut rng).with_grad();
+            (neck, store, vol)
+        });
         b.iter(|| {
-            let ctx = Ctx::new(&store, true);
-            let o = neck.forward(&ctx, &vol);
-            o.iter()
-                .fold(Tensor::zeros(&[]), |a: Tensor<f32>, t| a.add(&t.mean_all()))
-                .backward();
+            let ctx = Ctx::new(store, true);
+            sum_of_means(&neck.forward(&ctx, vol)).backward();
             store.zero_grad();
             vol.zero_grad();
         })
     });
-    g.finish();
 }
 
-criterion_group!(benches, bench_steps);
+fn sum_of_means(outs: &[Tensor<f32>]) -> Tensor<f32> {
+    outs.iter()
+        .fold(Tensor::zeros(&[]), |a: Tensor<f32>, t| a.add(&t.mean_all()))
+}
+
+/// The pieces `benches/pytorch_baseline.py` times in PyTorch. They share the `detector` group so that the names
+/// (and criterion's `target/criterion/detector/<name>` folders) stay those of earlier notes.
+fn piece_group(
+    c: &mut Criterion,
+) -> criterion::BenchmarkGroup<'_, criterion::measurement::WallTime> {
+    let mut g = c.benchmark_group("detector");
+    g.sample_size(10)
+        .warm_up_time(Duration::from_secs(2))
+        .measurement_time(Duration::from_secs(10));
+    g
+}
+
+fn bench_pieces(c: &mut Criterion) {
+    bench_resnet(c, "resnet18_fwd_bwd_20x3x120x160", 18, [20, 3, 120, 160]);
+    bench_neck(c, "neck3d_64ch_fwd_bwd_40x40x16", 64, 64);
+    bench_resnet(c, "resnet50_fwd_bwd_8x3x360x480", 50, [8, 3, 360, 480]);
+    bench_neck(c, "neck3d_256to128_fwd_bwd_40x40x16", 256, 128);
+}
+
+criterion_group!(benches, bench_steps, bench_pieces);
 criterion_main!(benches);
