@@ -169,16 +169,18 @@ fn run_span(
     let base = (iz as usize * hi + iy as usize) * wi;
     let sx = g.stride[2] as isize;
     let ix0 = (r.ox * g.stride[2] + kx) as isize - g.pad[2] as isize;
-    // t_lo = first t with ix0 + t sx >= 0; t_hi = first t with ix0 + t sx >= wi
-    let t_lo = if ix0 >= 0 {
-        0
+    // t_lo = first t with ix0 + t sx >= 0; t_hi = first t with ix0 + t sx >= wi. Stride 1 (most convs) needs
+    // no division: this runs once per im2col row and output row, and the two divisions showed in profiles.
+    let (t_lo, t_hi) = if sx == 1 {
+        ((-ix0).max(0) as usize, (wi as isize - ix0).max(0) as usize)
     } else {
-        ((-ix0 + sx - 1) / sx) as usize
-    };
-    let t_hi = if ix0 >= wi as isize {
-        0
-    } else {
-        ((wi as isize - ix0 + sx - 1) / sx) as usize
+        let lo = if ix0 >= 0 { 0 } else { (-ix0 + sx - 1) / sx };
+        let hi = if ix0 >= wi as isize {
+            0
+        } else {
+            (wi as isize - ix0 + sx - 1) / sx
+        };
+        (lo as usize, hi as usize)
     };
     Some((
         base,

@@ -444,20 +444,22 @@ fn pack_b<'b>(
     let panels = cols.len().div_ceil(kernel.nr());
     let out = aligned(buf, panels * kc * kernel.nr());
     match kernel {
-        Kernel::Avx512 => pack_b_panels::<32>(b, pc, kc, cols, out),
-        Kernel::Avx2 => pack_b_panels::<16>(b, pc, kc, cols, out),
+        Kernel::Avx512 => pack_b_panels::<32>(b, pc, kc, cols, out, true),
+        Kernel::Avx2 => pack_b_panels::<16>(b, pc, kc, cols, out, false),
     }
     out
 }
 
 /// [`pack_b`] for a compile-time panel width (so that a full row of a panel is copied as a fixed-size array,
-/// not through a `memmove` call).
+/// not through a `memmove` call). `avx512` (only passed when the CPU has it) packs full panels of a transposed
+/// source (the colᵀ of a conv's weight gradient) by 16 x 16 register transposes.
 fn pack_b_panels<const NR: usize>(
     b: &View,
     pc: usize,
     kc: usize,
     cols: &std::ops::Range<usize>,
     out: &mut [f32],
+    avx512: bool,
 ) {
     for (jp, dst) in out.chunks_exact_mut(kc * NR).enumerate() {
         let j0 = cols.start + jp * NR;
@@ -474,6 +476,33 @@ fn pack_b_panels<const NR: usize>(
                 let s = (pc + p) * b.rs + j0;
                 d[..w].copy_from_slice(&b.data[s..s + w]);
                 d[w..].fill(0.0);
+            }
+        } else if cfg!(target_arch = "x86_64") && avx512 && b.rs == 1 && w == NR && NR % 16 == 0 {
+            let k16 = kc - kc % 16;
+            for p in (0..k16).step_by(16) {
+                for h in (0..NR).step_by(16) {
+                    let s = (j0 + h) * b.cs + pc + p;
+                    // the block's 16 source rows are B's columns j0 + h.., each 16 contiguous floats from s
+                    assert!(s + 15 * b.cs + 16 <= b.data.len());
+                    #[cfg(target_arch = "x86_64")]
+                    // SAFETY: avx512 is only passed when the CPU has AVX-512F; the source rows are in bounds
+                    // (asserted), the destination rows p..p + 16 at columns h..h + 16 lie inside this panel
+                    // (p + 16 ≤ kc, h + 16 ≤ NR), and `out` is not `b`.
+                    unsafe {
+                        x86::transpose16(
+                            b.data.as_ptr().add(s),
+                            b.cs,
+                            dst[p * NR + h..].as_mut_ptr(),
+                            NR,
+                        )
+                    };
+                }
+            }
+            for j in 0..w {
+                let base = (j0 + j) * b.cs + pc;
+                for p in k16..kc {
+                    dst[p * NR + j] = b.data[base + p];
+                }
             }
         } else {
             // transposed source: walk each column of B along its own storage (rs = 1 in the common case)
@@ -719,4 +748,63 @@ mod x86 {
         tile_avx2, "avx2,fma", 6, 8, _mm256_setzero_ps, _mm256_loadu_ps, _mm256_storeu_ps,
         _mm256_set1_ps, _mm256_fmadd_ps, _mm256_add_ps, _mm256_max_ps
     );
+
+    /// Writes the transpose of a 16 x 16 block: source row j is the 16 floats at `src + j·ld_src`, and
+    /// destination row q (the source's column q) goes to the 16 floats at `dst + q·ld_dst`. Three shuffle stages
+    /// (32-bit, 64-bit and 128-bit interleaves) instead of 256 scalar stores.
+    ///
+    /// # Safety
+    /// The CPU supports AVX-512F; `src + j·ld_src .. + 16` is readable and `dst + q·ld_dst .. + 16` writable for
+    /// j, q < 16, and the two do not overlap.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn transpose16(src: *const f32, ld_src: usize, dst: *mut f32, ld_dst: usize) {
+        // SAFETY (whole body): every load and store is one of the 16-float rows the contract names.
+        unsafe {
+            let mut r = [_mm512_setzero_ps(); 16];
+            for (j, r) in r.iter_mut().enumerate() {
+                *r = _mm512_loadu_ps(src.add(j * ld_src));
+            }
+            // per 128-bit lane: t[2i] = (a0 b0 a1 b1), t[2i + 1] = (a2 b2 a3 b3) of rows a = 2i, b = 2i + 1
+            let mut t = [_mm512_setzero_ps(); 16];
+            for i in 0..8 {
+                t[2 * i] = _mm512_unpacklo_ps(r[2 * i], r[2 * i + 1]);
+                t[2 * i + 1] = _mm512_unpackhi_ps(r[2 * i], r[2 * i + 1]);
+            }
+            // u[4g + c], lane l: rows 4g..4g + 4 at column 4l + c
+            let mut u = [_mm512_setzero_ps(); 16];
+            let lo = |a: __m512, b: __m512| {
+                _mm512_castpd_ps(_mm512_unpacklo_pd(_mm512_castps_pd(a), _mm512_castps_pd(b)))
+            };
+            let hi = |a: __m512, b: __m512| {
+                _mm512_castpd_ps(_mm512_unpackhi_pd(_mm512_castps_pd(a), _mm512_castps_pd(b)))
+            };
+            for g in 0..4 {
+                let (t0, t1, t2, t3) = (t[4 * g], t[4 * g + 1], t[4 * g + 2], t[4 * g + 3]);
+                u[4 * g] = lo(t0, t2);
+                u[4 * g + 1] = hi(t0, t2);
+                u[4 * g + 2] = lo(t1, t3);
+                u[4 * g + 3] = hi(t1, t3);
+            }
+            // 0x88 takes 128-bit lanes (a0, a2, b0, b2), 0xdd takes (a1, a3, b1, b3)
+            for c in 0..4 {
+                let v0 = _mm512_shuffle_f32x4::<0x88>(u[c], u[4 + c]);
+                let v1 = _mm512_shuffle_f32x4::<0xdd>(u[c], u[4 + c]);
+                let w0 = _mm512_shuffle_f32x4::<0x88>(u[8 + c], u[12 + c]);
+                let w1 = _mm512_shuffle_f32x4::<0xdd>(u[8 + c], u[12 + c]);
+                _mm512_storeu_ps(dst.add(c * ld_dst), _mm512_shuffle_f32x4::<0x88>(v0, w0));
+                _mm512_storeu_ps(
+                    dst.add((c + 8) * ld_dst),
+                    _mm512_shuffle_f32x4::<0xdd>(v0, w0),
+                );
+                _mm512_storeu_ps(
+                    dst.add((c + 4) * ld_dst),
+                    _mm512_shuffle_f32x4::<0x88>(v1, w1),
+                );
+                _mm512_storeu_ps(
+                    dst.add((c + 12) * ld_dst),
+                    _mm512_shuffle_f32x4::<0xdd>(v1, w1),
+                );
+            }
+        }
+    }
 }
