@@ -26,10 +26,7 @@ fn batch_for(cfg: &Config, w: usize, h: usize, views: usize) -> (tempfile::TempD
 }
 
 fn bench_steps(c: &mut Criterion) {
-    let mut g = c.benchmark_group("detector");
-    g.sample_size(10)
-        .warm_up_time(Duration::from_secs(2))
-        .measurement_time(Duration::from_secs(10));
+    let mut g = group(c);
     // `small_no_oom`: the same step with OOM off, so OOM's share of a step is the difference
     for (name, w, h, views) in [
         ("tiny", 64, 48, 8),
@@ -61,7 +58,7 @@ fn bench_steps(c: &mut Criterion) {
 /// loss being the sum of the four stage outputs' means, as in `benches/pytorch_baseline.py`.
 fn bench_resnet(c: &mut Criterion, name: &str, depth: usize, imgs: [usize; 4]) {
     let setup = OnceCell::new();
-    piece_group(c).bench_function(name, |b| {
+    group(c).bench_function(name, |b| {
         let (net, store, imgs) = setup.get_or_init(|| {
             let mut store = ParamStore::<f32>::new();
             let mut rng = SeededRng::new(0);
@@ -87,7 +84,7 @@ fn bench_resnet(c: &mut Criterion, name: &str, depth: usize, imgs: [usize; 4]) {
 /// IndoorImVoxelNeck forward + backward (train-mode BN) on a `cin` x 40x40x16 volume, loss as above.
 fn bench_neck(c: &mut Criterion, name: &str, cin: usize, cout: usize) {
     let setup = OnceCell::new();
-    piece_group(c).bench_function(name, |b| {
+    group(c).bench_function(name, |b| {
         let (neck, store, vol) = setup.get_or_init(|| {
             let mut store = ParamStore::<f32>::new();
             let mut rng = SeededRng::new(0);
@@ -110,11 +107,10 @@ fn sum_of_means(outs: &[Tensor<f32>]) -> Tensor<f32> {
         .fold(Tensor::zeros(&[]), |a: Tensor<f32>, t| a.add(&t.mean_all()))
 }
 
-/// The pieces `benches/pytorch_baseline.py` times in PyTorch. They share the `detector` group so that the names
-/// (and criterion's `target/criterion/detector/<name>` folders) stay those of earlier notes.
-fn piece_group(
-    c: &mut Criterion,
-) -> criterion::BenchmarkGroup<'_, criterion::measurement::WallTime> {
+/// The one criterion group of this bench, `detector`, with its sampling settings. The pieces that
+/// `benches/pytorch_baseline.py` times in PyTorch are in it too, so that their names (and criterion's
+/// `target/criterion/detector/<name>` folders, which the script reads) stay those of earlier notes.
+fn group(c: &mut Criterion) -> criterion::BenchmarkGroup<'_, criterion::measurement::WallTime> {
     let mut g = c.benchmark_group("detector");
     g.sample_size(10)
         .warm_up_time(Duration::from_secs(2))

@@ -477,17 +477,24 @@ fn pack_b_panels<const NR: usize>(
                 d[..w].copy_from_slice(&b.data[s..s + w]);
                 d[w..].fill(0.0);
             }
-        } else if cfg!(target_arch = "x86_64") && avx512 && b.rs == 1 && w == NR && NR % 16 == 0 {
-            let k16 = kc - kc % 16;
-            for p in (0..k16).step_by(16) {
+        } else {
+            // transposed source: the rows 0..p0 of a full panel by 16 x 16 register transposes on AVX-512, the
+            // rest by walking each column of B along its own storage (rs = 1 in the common case)
+            let simd =
+                cfg!(target_arch = "x86_64") && avx512 && b.rs == 1 && w == NR && NR % 16 == 0;
+            let p0 = if simd { kc - kc % 16 } else { 0 };
+            if p0 > 0 {
+                // the last block's last source row: column j0 + NR - 1 of B, rows pc + p0 - 16 .. pc + p0
+                assert!((j0 + NR - 1) * b.cs + pc + p0 <= b.data.len());
+            }
+            for p in (0..p0).step_by(16) {
                 for h in (0..NR).step_by(16) {
-                    let s = (j0 + h) * b.cs + pc + p;
                     // the block's 16 source rows are B's columns j0 + h.., each 16 contiguous floats from s
-                    assert!(s + 15 * b.cs + 16 <= b.data.len());
+                    let s = (j0 + h) * b.cs + pc + p;
                     #[cfg(target_arch = "x86_64")]
                     // SAFETY: avx512 is only passed when the CPU has AVX-512F; the source rows are in bounds
-                    // (asserted), the destination rows p..p + 16 at columns h..h + 16 lie inside this panel
-                    // (p + 16 ≤ kc, h + 16 ≤ NR), and `out` is not `b`.
+                    // (asserted above for the panel's last block), the destination rows p..p + 16 at columns
+                    // h..h + 16 lie inside this panel (p + 16 ≤ kc, h + 16 ≤ NR), and `out` is not `b`.
                     unsafe {
                         x86::transpose16(
                             b.data.as_ptr().add(s),
@@ -499,18 +506,10 @@ fn pack_b_panels<const NR: usize>(
                 }
             }
             for j in 0..w {
-                let base = (j0 + j) * b.cs + pc;
-                for p in k16..kc {
-                    dst[p * NR + j] = b.data[base + p];
-                }
-            }
-        } else {
-            // transposed source: walk each column of B along its own storage (rs = 1 in the common case)
-            for j in 0..w {
                 let base = (j0 + j) * b.cs + pc * b.rs;
                 if b.rs == 1 {
-                    let src = &b.data[base..base + kc];
-                    for (d, &v) in dst.chunks_exact_mut(NR).zip(src) {
+                    let src = &b.data[base + p0..base + kc];
+                    for (d, &v) in dst[p0 * NR..].chunks_exact_mut(NR).zip(src) {
                         d[j] = v;
                     }
                 } else {
