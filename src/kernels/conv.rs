@@ -6,11 +6,14 @@
 //! [`IM2COL_BUDGET_BYTES`], or several whole items side by side when they are few. Forward:
 //! Y[:, chunk] = W · col, W packed once per call, bias in the GEMM's store. Backward: dW += dY[:, chunk] · colᵀ
 //! (chunks accumulate in a fixed order) and dX += col2im(Wᵀ · dY[:, chunk]) (col2im is parallel over input
-//! planes, which are disjoint). Pointwise convs (1x1x1, stride 1, no padding) of one item skip im2col.
+//! planes, which are disjoint). Pointwise convs (1x1x1, stride 1, no padding) of one item skip im2col. In f32
+//! on the packed kernel the im2col matrix is not stored: its rows are written straight into the GEMM's B
+//! panels (docs/architecture.md "The packed GEMM", implicit im2col).
 
 use rayon::prelude::*;
 
-use crate::kernels::gemm::{Lhs, Operand, gemm_par, gemm_strided};
+use crate::kernels::gemm::{Lhs, Operand, as_f32, gemm_par, gemm_strided};
+use crate::kernels::packed::{Rhs, RowSource};
 use crate::tensor::{Float, Tensor};
 
 /// Upper bound on one im2col (or col2im) tile buffer, in bytes. Kept below glibc's largest mmap threshold
@@ -103,6 +106,11 @@ impl ConvGeom {
     /// Output positions per channel.
     pub fn p_out(&self) -> usize {
         self.outs.iter().product()
+    }
+    /// Stride 1 and an output of the input's size (a 3x3 conv with padding 1): output position q reads input
+    /// position q + a fixed delta per kernel offset (see `same_size_span`).
+    fn same_size(&self) -> bool {
+        self.stride == [1, 1, 1] && self.ins == self.outs
     }
     fn pointwise(&self) -> bool {
         self.k == [1, 1, 1] && self.stride == [1, 1, 1] && self.pad == [0, 0, 0]
@@ -246,47 +254,167 @@ fn chunks(g: &ConvGeom, tile: usize) -> Vec<(usize, Vec<Seg>)> {
     out
 }
 
-/// Fills `col` (kdim × width) with the im2col columns of the chunk's segments of `x` (n × cin × p_in).
-fn im2col<T: Float>(x: &[T], g: &ConvGeom, segs: &[Seg], width: usize, col: &mut [T]) {
-    let kk = g.kk();
-    let pin = g.p_in();
-    let seg_runs: Vec<Vec<Run>> = segs.iter().map(|s| runs(g, s.p0, s.cols)).collect();
-    let sx = g.stride[2];
-    col[..g.kdim() * width]
-        .par_chunks_mut(width)
-        .enumerate()
-        .for_each(|(r, row)| {
-            let (c, rem) = (r / kk, r % kk);
-            let (kz, ky, kx) = kernel_offsets(g, rem);
-            for (seg, rs) in segs.iter().zip(&seg_runs) {
-                let xc = &x[(seg.b * g.cin + c) * pin..(seg.b * g.cin + c + 1) * pin];
-                let row = &mut row[seg.off..seg.off + seg.cols];
-                for run in rs {
-                    let out = &mut row[run.j..run.j + run.run];
-                    match run_span(g, run, kz, ky, kx) {
-                        None => out.fill(T::zero()),
-                        Some((base, ix0, lo, hi)) => {
-                            out[..lo].fill(T::zero());
-                            out[hi..].fill(T::zero());
-                            let start = (base as isize + ix0 + (lo * sx) as isize) as usize;
-                            if sx == 1 {
-                                out[lo..hi].copy_from_slice(&xc[start..start + (hi - lo)]);
-                            } else {
-                                for (k, v) in out[lo..hi].iter_mut().enumerate() {
-                                    *v = xc[start + k * sx];
-                                }
+/// The im2col matrix of one chunk (kdim × width) over `x` (n × cin × p_in): row r is input channel and kernel
+/// offset (c, kz, ky, kx), column j an output position of one of the chunk's segments. Its rows are produced
+/// on demand, whole (the stored im2col of f64 and the faer fallback) or in pieces straight into the packed
+/// GEMM's B panels (f32: no kdim × width buffer is written and read back).
+struct Im2col<'a, T> {
+    x: &'a [T],
+    g: &'a ConvGeom,
+    segs: &'a [Seg],
+    /// Each segment's runs along output rows, in increasing column order.
+    runs: Vec<Vec<Run>>,
+}
+
+/// For a stride-1 conv whose output has the input's size, output position q reads input position q + delta,
+/// with a fixed delta per kernel offset `k`. For output positions q0..q0+len: the input channel's range
+/// `c0..c0 + (i1 - i0)` that corresponds to positions `q0 + i0..q0 + i1` (the rest falls before or after the
+/// channel). Positions inside the range may still read the padding; [`zero_padding`] clears those.
+fn same_size_span(g: &ConvGeom, q0: usize, len: usize, k: [usize; 3]) -> (usize, usize, usize) {
+    let [d, h, w] = g.ins.map(|v| v as isize);
+    let [dz, dy, dx] = [0, 1, 2].map(|i| k[i] as isize - g.pad[i] as isize);
+    let start = q0 as isize + (dz * h + dy) * w + dx;
+    let (len, vol) = (len as isize, d * h * w);
+    let (c0, c1) = (start.clamp(0, vol), (start + len).clamp(0, vol));
+    let i0 = (c0 - start).clamp(0, len);
+    (
+        c0 as usize,
+        i0 as usize,
+        (c1 - start).clamp(i0, len) as usize,
+    )
+}
+
+/// Zeroes the entries of `dst` (output positions `q0..`) whose input position for kernel offset `k` lies in
+/// the padding, for a conv as in [`same_size_span`]: whole planes, the first or last rows of each plane, the
+/// first or last columns of each row.
+fn zero_padding<T: Float>(g: &ConvGeom, q0: usize, k: [usize; 3], dst: &mut [T]) {
+    let [d, h, w] = g.ins;
+    let q1 = q0 + dst.len();
+    let mut zero = |lo: usize, hi: usize| {
+        let (lo, hi) = (lo.max(q0), hi.min(q1));
+        if lo < hi {
+            dst[lo - q0..hi - q0].fill(T::zero());
+        }
+    };
+    // along axis i of size n, output indices [max(-o, 0), min(n - o, n)) read inside the input, o = k - pad
+    let valid = |i: usize, n: usize| {
+        let (n, o) = (n as isize, k[i] as isize - g.pad[i] as isize);
+        ((-o).clamp(0, n) as usize, (n - o).clamp(0, n) as usize)
+    };
+    let ((z0, z1), (y0, y1), (x0, x1)) = (valid(0, d), valid(1, h), valid(2, w));
+    let plane = h * w;
+    zero(0, z0 * plane);
+    zero(z1 * plane, d * plane);
+    if q1 == q0 {
+        return;
+    }
+    if y0 > 0 || y1 < h {
+        for p in (q0 / plane..=(q1 - 1) / plane).map(|oz| oz * plane) {
+            zero(p, p + y0 * w);
+            zero(p + y1 * w, p + plane);
+        }
+    }
+    if x0 > 0 || x1 < w {
+        for r in (q0 / w..=(q1 - 1) / w).map(|row| row * w) {
+            zero(r, r + x0);
+            zero(r + x1, r + w);
+        }
+    }
+}
+
+impl<'a, T: Float> Im2col<'a, T> {
+    fn new(x: &'a [T], g: &'a ConvGeom, segs: &'a [Seg]) -> Self {
+        let runs = segs.iter().map(|s| runs(g, s.p0, s.cols)).collect();
+        Im2col { x, g, segs, runs }
+    }
+
+    /// Writes columns `cols` of row `r` into `dst` (zero where the kernel reaches into the padding).
+    fn fill_row(&self, r: usize, cols: std::ops::Range<usize>, dst: &mut [T]) {
+        let g = self.g;
+        let (kk, pin, sx) = (g.kk(), g.p_in(), g.stride[2]);
+        let (c, rem) = (r / kk, r % kk);
+        let (kz, ky, kx) = kernel_offsets(g, rem);
+        for (seg, rs) in self.segs.iter().zip(&self.runs) {
+            // the part of cols in this segment, in the segment's own columns
+            let (a, b) = (
+                cols.start.max(seg.off) - seg.off,
+                cols.end.min(seg.off + seg.cols).saturating_sub(seg.off),
+            );
+            if a >= b {
+                continue;
+            }
+            let xc = &self.x[(seg.b * g.cin + c) * pin..(seg.b * g.cin + c + 1) * pin];
+            let dst = &mut dst[seg.off + a - cols.start..seg.off + b - cols.start];
+            if g.same_size() {
+                // one contiguous copy, then the padding cleared
+                let (c0, i0, i1) = same_size_span(g, seg.p0 + a, dst.len(), [kz, ky, kx]);
+                dst[..i0].fill(T::zero());
+                dst[i0..i1].copy_from_slice(&xc[c0..c0 + (i1 - i0)]);
+                dst[i1..].fill(T::zero());
+                zero_padding(g, seg.p0 + a, [kz, ky, kx], dst);
+                continue;
+            }
+            let first = rs.partition_point(|run| run.j + run.run <= a);
+            for run in rs[first..].iter().take_while(|run| run.j < b) {
+                // positions t in [ta, tb) of the run fall in cols
+                let (ta, tb) = (a.max(run.j) - run.j, b.min(run.j + run.run) - run.j);
+                let out = &mut dst[run.j + ta - a..run.j + tb - a];
+                match run_span(g, run, kz, ky, kx) {
+                    None => out.fill(T::zero()),
+                    Some((base, ix0, lo, hi)) => {
+                        let (lo, hi) = (lo.clamp(ta, tb), hi.clamp(ta, tb));
+                        out[..lo - ta].fill(T::zero());
+                        out[hi - ta..].fill(T::zero());
+                        let start = (base as isize + ix0 + (lo * sx) as isize) as usize;
+                        let out = &mut out[lo - ta..hi - ta];
+                        if sx == 1 {
+                            out.copy_from_slice(&xc[start..start + (hi - lo)]);
+                        } else {
+                            for (k, v) in out.iter_mut().enumerate() {
+                                *v = xc[start + k * sx];
                             }
                         }
                     }
                 }
             }
-        });
+        }
+    }
+
+    /// Stores the whole matrix in `col` (kdim × width, row-major).
+    fn store(&self, width: usize, col: &mut [T]) {
+        col[..self.g.kdim() * width]
+            .par_chunks_mut(width)
+            .enumerate()
+            .for_each(|(r, row)| self.fill_row(r, 0..width, row));
+    }
+}
+
+impl RowSource for Im2col<'_, f32> {
+    fn row(&self, r: usize, cols: std::ops::Range<usize>, dst: &mut [f32]) {
+        self.fill_row(r, cols, dst)
+    }
 }
 
 /// Adds the columns `dcol` (kdim × width) of the chunk's segments back into the input gradient `dx`
 /// (n × cin × p_in).
-fn col2im_add<T: Float>(dcol: &[T], g: &ConvGeom, segs: &[Seg], width: usize, dx: &mut [T]) {
+///
+/// For a conv as in [`same_size_span`], the entries of `dcol` that belong to the padding are first zeroed in
+/// place (they are not needed), so that each row adds into dx as one contiguous shifted range.
+fn col2im_add<T: Float>(dcol: &mut [T], g: &ConvGeom, segs: &[Seg], width: usize, dx: &mut [T]) {
     let kk = g.kk();
+    if g.same_size() {
+        dcol[..g.kdim() * width]
+            .par_chunks_mut(width)
+            .enumerate()
+            .for_each(|(r, row)| {
+                let (kz, ky, kx) = kernel_offsets(g, r % kk);
+                for seg in segs {
+                    let part = &mut row[seg.off..seg.off + seg.cols];
+                    zero_padding(g, seg.p0, [kz, ky, kx], part);
+                }
+            });
+    }
+    let dcol = &*dcol;
     let seg_runs: Vec<Vec<Run>> = segs.iter().map(|s| runs(g, s.p0, s.cols)).collect();
     let sx = g.stride[2];
     let (b0, b1) = (segs[0].b, segs[segs.len() - 1].b + 1);
@@ -300,6 +428,14 @@ fn col2im_add<T: Float>(dcol: &[T], g: &ConvGeom, segs: &[Seg], width: usize, dx
                     let r = c * kk + rem;
                     let row = &dcol[r * width + seg.off..r * width + seg.off + seg.cols];
                     let (kz, ky, kx) = kernel_offsets(g, rem);
+                    if g.same_size() {
+                        let (c0, i0, i1) = same_size_span(g, seg.p0, seg.cols, [kz, ky, kx]);
+                        dxc[c0..c0 + (i1 - i0)]
+                            .iter_mut()
+                            .zip(&row[i0..i1])
+                            .for_each(|(d, &v)| *d += v);
+                        continue;
+                    }
                     for run in rs {
                         if let Some((base, ix0, lo, hi)) = run_span(g, run, kz, ky, kx) {
                             let start = (base as isize + ix0 + (lo * sx) as isize) as usize;
@@ -364,6 +500,45 @@ fn single(segs: &[Seg]) -> Option<&Seg> {
     (segs.len() == 1).then(|| &segs[0])
 }
 
+/// `C (+)= A · col` (or `A · colᵀ` when `transposed`) for the chunk's im2col matrix `col` of `x`, the bias
+/// added in the store. For f32 on the packed kernel the im2col rows go straight into the GEMM's B panels;
+/// otherwise `col` is stored in `buf` first. Both give the same bits.
+#[allow(clippy::too_many_arguments)]
+fn mul_im2col<T: Float>(
+    lhs: &Lhs<T>,
+    x: &[T],
+    g: &ConvGeom,
+    segs: &[Seg],
+    width: usize,
+    transposed: bool,
+    buf: &mut Vec<T>,
+    c: &mut [T],
+    ldc: usize,
+    acc: bool,
+    bias: Option<&[T]>,
+) {
+    let par = gemm_par();
+    let n = if transposed { g.kdim() } else { width };
+    if let (true, Some(x32)) = (lhs.is_packed(), as_f32(x)) {
+        let src = Im2col::new(x32, g, segs);
+        let rhs = if transposed {
+            Rhs::RowsTransposed(&src)
+        } else {
+            Rhs::Rows(&src)
+        };
+        lhs.mul_generated(n, rhs, c, ldc, acc, bias, par);
+    } else {
+        buf.resize(g.kdim() * width, T::zero());
+        Im2col::new(x, g, segs).store(width, buf);
+        let rhs = if transposed {
+            Operand::transposed(buf, width)
+        } else {
+            Operand::rows(buf, width)
+        };
+        lhs.mul(n, rhs, c, ldc, acc, bias, par);
+    }
+}
+
 /// Forward convolution: x (n, cin, p_in), w (cout, kdim), optional bias (cout) -> y (n, cout, p_out).
 /// Y[:, chunk] = W · col(x) per column chunk, W packed once for all chunks, the bias added in the GEMM's store.
 pub fn conv_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom) -> Vec<T> {
@@ -375,7 +550,7 @@ pub fn conv_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom
     let tile = g.tile_cols::<T>();
     let plan = chunks(g, tile);
     let wide = plan.iter().map(|(w, _)| *w).max().unwrap_or(0);
-    let mut col = vec![T::zero(); kd * wide];
+    let mut col = Vec::new();
     let mut out = if plan.iter().any(|(_, s)| s.len() > 1) {
         vec![T::zero(); g.cout * wide]
     } else {
@@ -391,20 +566,13 @@ pub fn conv_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom
                     let xb = &x[s.b * g.cin * pin + s.p0..(s.b + 1) * g.cin * pin];
                     lhs.mul(width, Operand::rows(xb, p), yb, p, false, bias, par);
                 } else {
-                    im2col(x, g, segs, width, &mut col);
-                    lhs.mul(width, Operand::rows(&col, width), yb, p, false, bias, par);
+                    mul_im2col(&lhs, x, g, segs, width, false, &mut col, yb, p, false, bias);
                 }
             }
             None => {
-                im2col(x, g, segs, width, &mut col);
-                lhs.mul(
-                    width,
-                    Operand::rows(&col, width),
-                    &mut out,
-                    width,
-                    false,
-                    bias,
-                    par,
+                let c = &mut out;
+                mul_im2col(
+                    &lhs, x, g, segs, width, false, &mut col, c, width, false, bias,
                 );
                 scatter_segments(&out, g.cout, p, segs, width, &mut y);
             }
@@ -449,7 +617,7 @@ pub fn conv_backward_data<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Vec<T> {
             }
         };
         lhs.mul(width, rhs, &mut dcol, width, false, None, par);
-        col2im_add(&dcol, g, segs, width, &mut dx);
+        col2im_add(&mut dcol, g, segs, width, &mut dx);
     }
     dx
 }
@@ -462,7 +630,7 @@ pub fn conv_backward_weight<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Vec<T>
     let tile = g.tile_cols::<T>();
     let plan = chunks(g, tile);
     let wide = plan.iter().map(|(w, _)| *w).max().unwrap_or(0);
-    let mut col = vec![T::zero(); kd * wide];
+    let mut col = Vec::new();
     let mut gathered = if plan.iter().any(|(_, s)| s.len() > 1) {
         vec![T::zero(); g.cout * wide]
     } else {
@@ -470,32 +638,26 @@ pub fn conv_backward_weight<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Vec<T>
     };
     for (width, segs) in &plan {
         let width = *width;
-        let (lhs, rhs) = match single(segs) {
+        let dyc = match single(segs) {
             Some(s) => {
-                let dyb = Operand::rows(&dy[s.b * g.cout * p + s.p0..(s.b + 1) * g.cout * p], p);
+                let dyb = &dy[s.b * g.cout * p + s.p0..(s.b + 1) * g.cout * p];
                 if g.pointwise() {
-                    (
-                        dyb,
-                        Operand::transposed(
-                            &x[s.b * g.cin * pin + s.p0..(s.b + 1) * g.cin * pin],
-                            p,
-                        ),
-                    )
-                } else {
-                    im2col(x, g, segs, width, &mut col);
-                    (dyb, Operand::transposed(&col, width))
+                    let xb = &x[s.b * g.cin * pin + s.p0..(s.b + 1) * g.cin * pin];
+                    let (a, b) = (Operand::rows(dyb, p), Operand::transposed(xb, p));
+                    gemm_strided(g.cout, kd, width, a, b, &mut dw, kd, true, None, par);
+                    continue;
                 }
+                Operand::rows(dyb, p)
             }
             None => {
                 gather_segments(dy, g.cout, p, segs, width, &mut gathered);
-                im2col(x, g, segs, width, &mut col);
-                (
-                    Operand::rows(&gathered, width),
-                    Operand::transposed(&col, width),
-                )
+                Operand::rows(&gathered, width)
             }
         };
-        gemm_strided(g.cout, kd, width, lhs, rhs, &mut dw, kd, true, None, par);
+        let lhs = Lhs::new(dyc, g.cout, width);
+        mul_im2col(
+            &lhs, x, g, segs, width, true, &mut col, &mut dw, kd, true, None,
+        );
     }
     dw
 }

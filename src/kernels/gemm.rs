@@ -9,7 +9,7 @@ use faer::linalg::matmul::matmul;
 use faer::mat::{MatMut, MatRef};
 use faer::{Accum, Par};
 
-use crate::kernels::packed::{Epilogue, Kernel, PackedA, View, gemm_packed, gemm_prepacked};
+use crate::kernels::packed::{Epilogue, Kernel, PackedA, Rhs, View, gemm_packed, gemm_prepacked};
 use crate::tensor::Float;
 
 /// The f32 GEMM in use, for `go-n3rdet info`: the packed kernel's name, or faer.
@@ -406,6 +406,42 @@ impl<'a, T: Float> Lhs<'a, T> {
         Lhs { a, m, k, packed }
     }
 
+    /// Whether A is packed for the f32 kernel (then [`Lhs::mul_generated`] applies).
+    pub fn is_packed(&self) -> bool {
+        self.packed.is_some()
+    }
+
+    /// `C (+)= A·B + bias[row]` on the packed kernel, with B stored or generated on the fly (an im2col
+    /// matrix that is never stored whole).
+    ///
+    /// # Panics
+    /// If A is not packed (see [`Lhs::is_packed`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn mul_generated(
+        &self,
+        n: usize,
+        b: Rhs,
+        c: &mut [T],
+        ldc: usize,
+        acc: bool,
+        bias: Option<&[T]>,
+        par: Par,
+    ) {
+        let pa = self
+            .packed
+            .as_ref()
+            .expect("mul_generated: A is not packed");
+        if self.m == 0 || n == 0 {
+            return;
+        }
+        let c32 = as_f32_mut(c).expect("T is f32");
+        let epi = Epilogue {
+            bias: bias.map(|x| as_f32(x).expect("T is f32")),
+            relu: false,
+        };
+        gemm_prepacked(pa, n, b, c32, ldc, acc, epi, !matches!(par, Par::Seq));
+    }
+
     /// `C (+)= A·B + bias[row]`, B (k x n), C (m x n) with row stride `ldc`.
     #[allow(clippy::too_many_arguments)]
     pub fn mul(
@@ -422,13 +458,8 @@ impl<'a, T: Float> Lhs<'a, T> {
         if m == 0 || n == 0 {
             return;
         }
-        if let (Some(pa), Some(bv)) = (&self.packed, b.view32()) {
-            let c32 = as_f32_mut(c).expect("T is f32");
-            let epi = Epilogue {
-                bias: bias.map(|x| as_f32(x).expect("T is f32")),
-                relu: false,
-            };
-            gemm_prepacked(pa, n, bv, c32, ldc, acc, epi, !matches!(par, Par::Seq));
+        if let (true, Some(bv)) = (self.is_packed(), b.view32()) {
+            self.mul_generated(n, Rhs::View(bv), c, ldc, acc, bias, par);
             return;
         }
         let (am, bm) = (self.a.faer(m, k), b.faer(k, n));

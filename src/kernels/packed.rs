@@ -161,6 +161,27 @@ impl<'a> View<'a> {
     }
 }
 
+/// Rows of a matrix produced on demand: an im2col matrix that is never stored whole (see
+/// docs/architecture.md "The packed GEMM").
+pub trait RowSource: Sync {
+    /// Writes elements `cols` of row `r` into `dst` (`dst.len() == cols.len()`).
+    fn row(&self, r: usize, cols: std::ops::Range<usize>, dst: &mut [f32]);
+}
+
+/// The right operand B (k x n) of a packed product.
+#[derive(Clone, Copy)]
+pub enum Rhs<'a> {
+    /// A stored strided matrix.
+    View(View<'a>),
+    /// B's rows come from the source: `B[p, j] = S[p, j]` (a convolution's im2col matrix).
+    Rows(&'a dyn RowSource),
+    /// B is the transpose of the source: `B[p, j] = S[j, p]` (colᵀ in a weight gradient).
+    RowsTransposed(&'a dyn RowSource),
+}
+
+/// Rows of B generated at a time by [`Rhs::Rows`] before they are packed (a 16 x 480 block stays in L1).
+const GEN_ROWS: usize = 16;
+
 /// What the store of the last k block applies: `relu(c + bias[row])`.
 #[derive(Clone, Copy, Default)]
 pub struct Epilogue<'a> {
@@ -224,7 +245,7 @@ pub fn gemm_packed(
         return gemm_narrow(kernel, m, n, k, alpha, a, b, c, ldc, acc, epi, parallel);
     }
     let pa = PackedA::new(kernel, m, k, alpha, a);
-    gemm_prepacked(&pa, n, b, c, ldc, acc, epi, parallel);
+    gemm_prepacked(&pa, n, Rhs::View(b), c, ldc, acc, epi, parallel);
 }
 
 /// A product with fewer columns than a tile (e.g. 512 channels x 20 positions) computed as its transpose,
@@ -248,7 +269,16 @@ fn gemm_narrow(
     let (at, bt) = (a.transpose(), b.transpose());
     let mut t = vec![0.0f32; n * m];
     let pb = PackedA::new(kernel, n, k, alpha, bt);
-    gemm_prepacked(&pb, m, at, &mut t, m, false, Epilogue::default(), parallel);
+    gemm_prepacked(
+        &pb,
+        m,
+        Rhs::View(at),
+        &mut t,
+        m,
+        false,
+        Epilogue::default(),
+        parallel,
+    );
     for i in 0..m {
         for (j, v) in c[i * ldc..i * ldc + n].iter_mut().enumerate() {
             let x = t[j * m + i];
@@ -293,12 +323,12 @@ impl PackedA {
     }
 }
 
-/// [`gemm_packed`] with A already packed.
+/// [`gemm_packed`] with A already packed, and B stored or generated.
 #[allow(clippy::too_many_arguments)]
 pub fn gemm_prepacked(
     pa: &PackedA,
     n: usize,
-    b: View,
+    b: Rhs,
     c: &mut [f32],
     ldc: usize,
     acc: bool,
@@ -311,7 +341,9 @@ pub fn gemm_prepacked(
     }
     assert!(c.len() >= (m - 1) * ldc + n, "gemm_packed: C too small");
     assert!(ldc >= n, "gemm_packed: ldc < n");
-    check_view(&b, k, n, "B");
+    if let Rhs::View(v) = &b {
+        check_view(v, k, n, "B");
+    }
     if let Some(bias) = epi.bias {
         assert_eq!(bias.len(), m, "gemm_packed: bias length");
     }
@@ -433,35 +465,80 @@ fn pack_a_panels<const MR: usize>(m: usize, k: usize, alpha: f32, a: &View) -> V
 }
 
 /// Packs rows pc..pc+kc and columns cols of B into NR-column panels, `kc x NR` each, zero past column n.
+/// A generated B is first written into `tmp` a few rows (or, transposed, one panel) at a time, then packed
+/// from there like a stored one, so both give the same bits.
 fn pack_b<'b>(
     kernel: Kernel,
-    b: &View,
+    b: &Rhs,
     pc: usize,
     kc: usize,
     cols: &std::ops::Range<usize>,
     buf: &'b mut Vec<f32>,
+    tmp: &mut Vec<f32>,
 ) -> &'b [f32] {
-    let panels = cols.len().div_ceil(kernel.nr());
-    let out = aligned(buf, panels * kc * kernel.nr());
-    match kernel {
-        Kernel::Avx512 => pack_b_panels::<32>(b, pc, kc, cols, out, true),
-        Kernel::Avx2 => pack_b_panels::<16>(b, pc, kc, cols, out, false),
+    let nr = kernel.nr();
+    let panels = cols.len().div_ceil(nr);
+    let out = aligned(buf, panels * kc * nr);
+    // every panel of the block is kc·NR long, also when only some of its rows are packed at a time
+    let stride = kc * nr;
+    let pack = |v: &View, pc: usize, kc: usize, cols: std::ops::Range<usize>, out: &mut [f32]| {
+        match kernel {
+            Kernel::Avx512 => pack_b_panels::<32>(v, pc, kc, &cols, out, stride, true),
+            Kernel::Avx2 => pack_b_panels::<16>(v, pc, kc, &cols, out, stride, false),
+        }
+    };
+    match b {
+        Rhs::View(v) => pack(v, pc, kc, cols.clone(), out),
+        Rhs::Rows(s) => {
+            let w = cols.len();
+            tmp.resize(GEN_ROWS * w, 0.0);
+            for p0 in (0..kc).step_by(GEN_ROWS) {
+                let h = GEN_ROWS.min(kc - p0);
+                for (i, row) in tmp.chunks_exact_mut(w).take(h).enumerate() {
+                    s.row(pc + p0 + i, cols.clone(), row);
+                }
+                let v = View {
+                    data: &tmp[..h * w],
+                    rs: w,
+                    cs: 1,
+                };
+                pack(&v, 0, h, 0..w, &mut out[p0 * nr..]);
+            }
+        }
+        Rhs::RowsTransposed(s) => {
+            tmp.resize(nr * kc, 0.0);
+            for (jp, j0) in cols.clone().step_by(nr).enumerate() {
+                let w = nr.min(cols.end - j0);
+                for (j, row) in tmp.chunks_exact_mut(kc).take(w).enumerate() {
+                    s.row(j0 + j, pc..pc + kc, row);
+                }
+                let v = View {
+                    data: &tmp[..w * kc],
+                    rs: 1,
+                    cs: kc,
+                };
+                pack(&v, 0, kc, 0..w, &mut out[jp * kc * nr..(jp + 1) * kc * nr]);
+            }
+        }
     }
     out
 }
 
 /// [`pack_b`] for a compile-time panel width (so that a full row of a panel is copied as a fixed-size array,
-/// not through a `memmove` call). `avx512` (only passed when the CPU has it) packs full panels of a transposed
-/// source (the colᵀ of a conv's weight gradient) by 16 x 16 register transposes.
+/// not through a `memmove` call): rows pc..pc+kc of panel jp go to `out[jp·stride..]`. `avx512` (only passed
+/// when the CPU has it) packs full panels of a transposed source (the colᵀ of a conv's weight gradient) by
+/// 16 x 16 register transposes.
 fn pack_b_panels<const NR: usize>(
     b: &View,
     pc: usize,
     kc: usize,
     cols: &std::ops::Range<usize>,
     out: &mut [f32],
+    stride: usize,
     avx512: bool,
 ) {
-    for (jp, dst) in out.chunks_exact_mut(kc * NR).enumerate() {
+    for jp in 0..cols.len().div_ceil(NR) {
+        let dst = &mut out[jp * stride..jp * stride + kc * NR];
         let j0 = cols.start + jp * NR;
         let w = NR.min(cols.end - j0);
         if b.cs == 1 && w == NR {
@@ -542,14 +619,16 @@ struct Block<'a> {
     rows: std::ops::Range<usize>,
     cols: std::ops::Range<usize>,
     pa: &'a [f32],
-    b: &'a View<'a>,
+    b: &'a Rhs<'a>,
     ldc: usize,
     acc: bool,
     epi: Epilogue<'a>,
 }
 
 thread_local! {
-    static PACK_B: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    /// The packed B block, and the rows of a generated B before packing.
+    static PACK_B: std::cell::RefCell<(Vec<f32>, Vec<f32>)> =
+        const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
 }
 
 impl Block<'_> {
@@ -560,12 +639,12 @@ impl Block<'_> {
         let (mr, nr) = (self.kernel.mr(), self.kernel.nr());
         let panels_m = self.m.div_ceil(mr);
         PACK_B.with(|buf| {
-            let mut pb = buf.borrow_mut();
+            let (pb, tmp) = &mut *buf.borrow_mut();
             let mut a_off = 0;
             for pc in (0..self.k).step_by(KC) {
                 let kc = KC.min(self.k - pc);
                 let last = pc + kc == self.k;
-                let pb = pack_b(self.kernel, self.b, pc, kc, &self.cols, &mut pb);
+                let pb = pack_b(self.kernel, self.b, pc, kc, &self.cols, pb, tmp);
                 let load = pc > 0 || self.acc;
                 for i0 in self.rows.clone().step_by(mr) {
                     let h = mr.min(self.m - i0);

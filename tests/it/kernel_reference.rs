@@ -3,7 +3,9 @@
 
 use crate::common::*;
 use go_n3rdet::Tensor;
-use go_n3rdet::kernels::conv::set_thread_im2col_budget;
+use go_n3rdet::kernels::conv::{
+    ConvGeom, conv_backward_data, conv_backward_weight, conv_forward, set_thread_im2col_budget,
+};
 use go_n3rdet::kernels::gemm::{gemm, gemm_into_strided, gemm_matrixmultiply};
 
 /// Direct 3D convolution in f64 by its definition.
@@ -101,6 +103,80 @@ fn tiled_conv_matches_direct_convolution() {
             assert!(err32 < 1e-4, "case {i}: f32 error {err32}");
         }
         set_thread_im2col_budget(None);
+    }
+}
+
+/// f32 convolutions pack their im2col panels straight from the input (no stored im2col matrix); f64 stores
+/// it. At shapes whose im2col rows the packed GEMM asks for in pieces (kdim across k blocks, positions across
+/// panels, several items side by side, tiles inside one item, stride 2), both agree within f32 rounding, and
+/// the input and weight gradients are the forward's adjoints.
+#[test]
+fn implicit_im2col_matches_stored_and_gradients_are_adjoints() {
+    let cases = [
+        // (n, cin, cout, ins, k, stride, pad)
+        (2, 12, 13, [5, 9, 13], [3, 3, 3], [1, 1, 1], [1, 1, 1]),
+        (1, 7, 5, [4, 11, 37], [3, 3, 3], [2, 2, 2], [1, 1, 1]),
+        (3, 40, 9, [1, 6, 7], [1, 3, 3], [1, 1, 1], [0, 1, 1]),
+    ];
+    for (i, &(n, cin, cout, ins, k, s, p)) in cases.iter().enumerate() {
+        let g = ConvGeom::new(n, cin, cout, ins, k, s, p);
+        let x = rt(&[n * cin * g.p_in()], -1.0, 1.0, 300 + i as u64);
+        let w = rt(&[cout * g.kdim()], -1.0, 1.0, 400 + i as u64);
+        let dy = rt(&[n * cout * g.p_out()], -1.0, 1.0, 500 + i as u64);
+        let (x32, w32, dy32) = (x.cast::<f32>(), w.cast::<f32>(), dy.cast::<f32>());
+        // the default budget, and one that cuts an item's positions into tiles of 100 columns
+        for budget in [None, Some(100 * g.kdim() * 4)] {
+            set_thread_im2col_budget(budget);
+            let y = conv_forward(x.data(), w.data(), None, &g);
+            let y32 = conv_forward(x32.data(), w32.data(), None, &g);
+            let dw = conv_backward_weight(x.data(), dy.data(), &g);
+            let dw32 = conv_backward_weight(x32.data(), dy32.data(), &g);
+            set_thread_im2col_budget(None);
+            let worst = |a: &[f64], b: &[f32]| {
+                a.iter()
+                    .zip(b)
+                    .map(|(a, &b)| (a - b as f64).abs())
+                    .fold(0.0, f64::max)
+            };
+            let (ey, ew) = (worst(&y, &y32), worst(&dw, &dw32));
+            assert!(
+                ey < 1e-6 * g.kdim() as f64,
+                "case {i} {budget:?}: forward error {ey}"
+            );
+            let positions = (n * g.p_out()) as f64;
+            assert!(
+                ew < 1e-6 * positions,
+                "case {i} {budget:?}: weight-gradient error {ew}"
+            );
+            // and the values are not all zero
+            assert!(y.iter().any(|v| v.abs() > 0.5) && dw.iter().any(|v| v.abs() > 0.5));
+            // the input and weight gradients are the adjoints of the forward map (y is linear in x and in
+            // w): <y, dy> = <x, dx> = <w, dw>, in f64 and in f32
+            let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(a, b)| a * b).sum::<f64>();
+            let dot32 = |a: &[f32], b: &[f32]| {
+                a.iter()
+                    .zip(b)
+                    .map(|(&a, &b)| a as f64 * b as f64)
+                    .sum::<f64>()
+            };
+            set_thread_im2col_budget(budget);
+            let dx = conv_backward_data(dy.data(), w.data(), &g);
+            let dx32 = conv_backward_data(dy32.data(), w32.data(), &g);
+            set_thread_im2col_budget(None);
+            let want = dot(&y, dy.data());
+            let scale = dot(&y, &y).sqrt() * dot(dy.data(), dy.data()).sqrt();
+            for (what, got, tol) in [
+                ("<x, dx>", dot(x.data(), &dx), 1e-12),
+                ("<w, dw>", dot(w.data(), &dw), 1e-12),
+                ("<x, dx> f32", dot32(x32.data(), &dx32), 1e-5),
+                ("<w, dw> f32", dot32(w32.data(), &dw32), 1e-5),
+            ] {
+                assert!(
+                    (got - want).abs() < tol * scale,
+                    "case {i} {budget:?}: {what} = {got}, <y, dy> = {want}"
+                );
+            }
+        }
     }
 }
 

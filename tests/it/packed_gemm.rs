@@ -1,11 +1,14 @@
 //! The packed f32 GEMM (`kernels::packed`) at awkward shapes against an f64 naive product and faer, every
-//! transpose combination, strided output, the fused epilogue, both microkernels, and 1 vs 2 threads.
+//! transpose combination, strided output, the fused epilogue, both microkernels, 1 vs 2 threads, and a B whose
+//! rows are generated on the fly.
 
 use crate::common::in_pool;
 use faer::linalg::matmul::matmul;
 use faer::mat::{MatMut, MatRef};
 use faer::{Accum, Par};
-use go_n3rdet::kernels::packed::{Epilogue, KC, Kernel, View, gemm_packed};
+use go_n3rdet::kernels::packed::{
+    Epilogue, KC, Kernel, PackedA, Rhs, RowSource, View, gemm_packed, gemm_prepacked,
+};
 
 /// Deterministic values in [-1, 1).
 fn values(len: usize, seed: u64) -> Vec<f32> {
@@ -251,5 +254,73 @@ fn packed_gemm_bits_independent_of_threads_and_kernel() {
                 .all(|(x, y)| x.to_bits() == y.to_bits()),
             "AVX-512 vs AVX2 bits"
         );
+    }
+}
+
+/// A stored row-major matrix served row piece by row piece, counting the elements asked for.
+struct Served<'a> {
+    data: &'a [f32],
+    cols: usize,
+    asked: std::sync::atomic::AtomicUsize,
+}
+
+impl RowSource for Served<'_> {
+    fn row(&self, r: usize, cols: std::ops::Range<usize>, dst: &mut [f32]) {
+        self.asked
+            .fetch_add(cols.len(), std::sync::atomic::Ordering::Relaxed);
+        dst.copy_from_slice(&self.data[r * self.cols + cols.start..r * self.cols + cols.end]);
+    }
+}
+
+#[test]
+fn generated_b_gives_the_bits_of_the_stored_b() {
+    // shapes that cut the generated rows into partial ranges: k across two k blocks with a ragged
+    // generation block, n across column chunks with a partial last panel, and tiny ones
+    for (m, n, k) in [
+        (37, 1000, KC + 21),
+        (12, 33, 17),
+        (5, 7, 1),
+        (64, 481, 2 * KC),
+    ] {
+        for &kernel in &Kernel::supported() {
+            for transposed in [false, true] {
+                // B (k x n) stored row-major, or as the transpose S (n x k) of the generated matrix
+                let b = values(k * n, 11);
+                let a = values(m * k, 12);
+                let pa = PackedA::new(kernel, m, k, 1.0, View::row_major(&a, m, k, false));
+                let view = View::row_major(&b, k, n, transposed);
+                let src = Served {
+                    data: &b,
+                    cols: if transposed { k } else { n },
+                    asked: 0.into(),
+                };
+                let generated = if transposed {
+                    Rhs::RowsTransposed(&src)
+                } else {
+                    Rhs::Rows(&src)
+                };
+                for threads in [1, 2] {
+                    let run = |rhs: Rhs| {
+                        let mut c = values(m * n, 13);
+                        let epi = Epilogue::default();
+                        in_pool(threads, || {
+                            gemm_prepacked(&pa, n, rhs, &mut c, n, true, epi, threads > 1)
+                        });
+                        c
+                    };
+                    let (want, got) = (run(Rhs::View(view)), run(generated));
+                    let same = want
+                        .iter()
+                        .zip(&got)
+                        .all(|(x, y)| x.to_bits() == y.to_bits());
+                    assert!(
+                        same,
+                        "{kernel:?} {m}x{n}x{k} transposed {transposed}, {threads} threads"
+                    );
+                }
+                // every element of B was generated at least once (per row block of C)
+                assert!(src.asked.into_inner() >= k * n);
+            }
+        }
     }
 }
