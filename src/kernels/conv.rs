@@ -284,41 +284,45 @@ fn same_size_span(g: &ConvGeom, q0: usize, len: usize, k: [usize; 3]) -> (usize,
     )
 }
 
+/// Along axis i of size n, the output indices [max(-o, 0), min(n - o, n)) read inside the input, o = k - pad.
+fn valid_range(g: &ConvGeom, i: usize, n: usize, k: usize) -> (usize, usize) {
+    let (n, o) = (n as isize, k as isize - g.pad[i] as isize);
+    ((-o).clamp(0, n) as usize, (n - o).clamp(0, n) as usize)
+}
+
 /// Zeroes the entries of `dst` (output positions `q0..`) whose input position for kernel offset `k` lies in
-/// the padding, for a conv as in [`same_size_span`]: whole planes, the first or last rows of each plane, the
-/// first or last columns of each row.
+/// the padding, for a conv as in [`same_size_span`]: whole planes and the first or last rows of each plane by
+/// fills, the first or last columns of every row by one strided pass per column (a pad's width, usually one).
 fn zero_padding<T: Float>(g: &ConvGeom, q0: usize, k: [usize; 3], dst: &mut [T]) {
     let [d, h, w] = g.ins;
     let q1 = q0 + dst.len();
+    if q1 == q0 {
+        return;
+    }
     let mut zero = |lo: usize, hi: usize| {
         let (lo, hi) = (lo.max(q0), hi.min(q1));
         if lo < hi {
             dst[lo - q0..hi - q0].fill(T::zero());
         }
     };
-    // along axis i of size n, output indices [max(-o, 0), min(n - o, n)) read inside the input, o = k - pad
-    let valid = |i: usize, n: usize| {
-        let (n, o) = (n as isize, k[i] as isize - g.pad[i] as isize);
-        ((-o).clamp(0, n) as usize, (n - o).clamp(0, n) as usize)
-    };
-    let ((z0, z1), (y0, y1), (x0, x1)) = (valid(0, d), valid(1, h), valid(2, w));
+    let ((z0, z1), (y0, y1)) = (valid_range(g, 0, d, k[0]), valid_range(g, 1, h, k[1]));
     let plane = h * w;
     zero(0, z0 * plane);
     zero(z1 * plane, d * plane);
-    if q1 == q0 {
-        return;
-    }
     if y0 > 0 || y1 < h {
         for p in (q0 / plane..=(q1 - 1) / plane).map(|oz| oz * plane) {
             zero(p, p + y0 * w);
             zero(p + y1 * w, p + plane);
         }
     }
-    if x0 > 0 || x1 < w {
-        for r in (q0 / w..=(q1 - 1) / w).map(|row| row * w) {
-            zero(r, r + x0);
-            zero(r + x1, r + w);
-        }
+    let (x0, x1) = valid_range(g, 2, w, k[2]);
+    for col in (0..x0).chain(x1..w) {
+        // the first entry of dst in output column `col`
+        let first = (col + w - q0 % w) % w;
+        dst.iter_mut()
+            .skip(first)
+            .step_by(w)
+            .for_each(|v| *v = T::zero());
     }
 }
 

@@ -101,22 +101,40 @@ impl Kernel {
         }
     }
 
-    /// Runs the microkernel on one tile. See [`Tile`].
+    /// Runs the microkernel on the first `h` rows (1..=MR) of one tile. See [`Tile`].
     ///
     /// # Safety
-    /// `t` must satisfy the contract documented on [`Tile`], and the CPU must support `self`.
-    unsafe fn run(self, t: &Tile) {
+    /// `t` must satisfy the contract documented on [`Tile`] for `h` rows, and the CPU must support `self`.
+    unsafe fn run(self, t: &Tile, h: usize) {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: forwarded from this function's contract.
         unsafe {
-            match self {
-                Kernel::Avx512 => x86::tile_avx512(t),
-                Kernel::Avx2 => x86::tile_avx2(t),
+            use x86::{tile_avx2 as t2, tile_avx512 as t5};
+            match (self, h) {
+                (Kernel::Avx512, 12) => t5::<12>(t),
+                (Kernel::Avx512, 11) => t5::<11>(t),
+                (Kernel::Avx512, 10) => t5::<10>(t),
+                (Kernel::Avx512, 9) => t5::<9>(t),
+                (Kernel::Avx512, 8) => t5::<8>(t),
+                (Kernel::Avx512, 7) => t5::<7>(t),
+                (Kernel::Avx512, 6) => t5::<6>(t),
+                (Kernel::Avx512, 5) => t5::<5>(t),
+                (Kernel::Avx512, 4) => t5::<4>(t),
+                (Kernel::Avx512, 3) => t5::<3>(t),
+                (Kernel::Avx512, 2) => t5::<2>(t),
+                (Kernel::Avx512, 1) => t5::<1>(t),
+                (Kernel::Avx2, 6) => t2::<6>(t),
+                (Kernel::Avx2, 5) => t2::<5>(t),
+                (Kernel::Avx2, 4) => t2::<4>(t),
+                (Kernel::Avx2, 3) => t2::<3>(t),
+                (Kernel::Avx2, 2) => t2::<2>(t),
+                (Kernel::Avx2, 1) => t2::<1>(t),
+                _ => unreachable!("tile height {h} out of range for {self:?}"),
             }
         }
         #[cfg(not(target_arch = "x86_64"))]
         {
-            let _ = t;
+            let _ = (t, h);
             unreachable!("no packed kernel on this architecture")
         }
     }
@@ -199,12 +217,12 @@ impl Epilogue<'_> {
     }
 }
 
-/// One microkernel call: `c[i*ldc + j] (= or +=) Σ_p a[p*MR + i] · b[p*NR + j]` over the full `MR x NR` tile,
-/// then the epilogue if `bias` is non-null or `relu`.
+/// One microkernel call on the first h rows (h ≤ MR) of a tile: `c[i*ldc + j] (= or +=) Σ_p a[p*MR + i] ·
+/// b[p*NR + j]` for i < h, j < NR, then the epilogue if `bias` is non-null or `relu`.
 ///
-/// Contract: `a` points to `kc * MR` readable floats, `b` to `kc * NR`, `c` to an `MR x NR` block with row
+/// Contract: `a` points to `kc * MR` readable floats, `b` to `kc * NR`, `c` to an `h x NR` block with row
 /// stride `ldc` that is writable and not accessed by anyone else during the call; `bias` is null or points to
-/// MR readable floats.
+/// h readable floats.
 struct Tile {
     kc: usize,
     a: *const f32,
@@ -678,17 +696,10 @@ impl Block<'_> {
     /// # Safety
     /// `c` points to an h x w block of C with row stride ldc that only this call accesses.
     unsafe fn tile(&self, t: TileArgs, c: *mut f32, h: usize, w: usize) {
-        let (mr, nr) = (self.kernel.mr(), self.kernel.nr());
-        let mut bias_buf = [0.0f32; 12];
-        let bias = match t.bias {
-            Some(b) if h == mr => b.as_ptr(),
-            Some(b) => {
-                bias_buf[..h].copy_from_slice(b);
-                bias_buf.as_ptr()
-            }
-            None => std::ptr::null(),
-        };
-        if h == mr && w == nr {
+        let nr = self.kernel.nr();
+        let bias = t.bias.map_or(std::ptr::null(), |b| b.as_ptr());
+        if w == nr {
+            // full width: the kernel computes only the tile's h rows, straight into C
             let tile = Tile {
                 kc: t.kc,
                 a: t.a,
@@ -699,10 +710,11 @@ impl Block<'_> {
                 bias,
                 relu: t.relu,
             };
-            // SAFETY: a full tile: a, b hold kc·MR, kc·NR packed floats; c is the caller's MR x NR block.
-            unsafe { self.kernel.run(&tile) };
+            // SAFETY: a, b hold kc·MR, kc·NR packed floats; c is the caller's h x NR block; bias has h floats.
+            unsafe { self.kernel.run(&tile, h) };
             return;
         }
+        // a partial width goes through a full-width local buffer
         let mut buf = [0.0f32; 12 * 32];
         if t.load {
             for i in 0..h {
@@ -722,8 +734,8 @@ impl Block<'_> {
             bias,
             relu: t.relu,
         };
-        // SAFETY: buf holds MR x NR ≤ 12 x 32 floats with row stride NR; bias_buf has 12 floats.
-        unsafe { self.kernel.run(&tile) };
+        // SAFETY: buf holds h x NR ≤ 12 x 32 floats with row stride NR; bias has h floats.
+        unsafe { self.kernel.run(&tile, h) };
         for i in 0..h {
             for j in 0..w {
                 // SAFETY: as above.
@@ -748,8 +760,9 @@ mod x86 {
     use super::Tile;
     use std::arch::x86_64::*;
 
-    /// One register-tile kernel: MR rows x two vectors of LANES columns, `2·MR` accumulators, one broadcast
-    /// A element and two B vectors per FMA pair. Written once for both instruction sets.
+    /// One register-tile kernel: H ≤ MR rows (a panel's last tile may have fewer) x two vectors of LANES
+    /// columns, `2·H` accumulators, one broadcast A element and two B vectors per FMA pair. Written once for
+    /// both instruction sets.
     macro_rules! tile_kernel {
         ($(#[$doc:meta])* $name:ident, $feature:literal, $mr:literal, $lanes:literal, $zero:ident, $load:ident,
          $store:ident, $set1:ident, $fma:ident, $add:ident, $max:ident) => {
@@ -758,19 +771,20 @@ mod x86 {
             /// # Safety
             /// The CPU supports the target features, and `t` satisfies [`Tile`]'s contract.
             #[target_feature(enable = $feature)]
-            pub unsafe fn $name(t: &Tile) {
+            pub unsafe fn $name<const H: usize>(t: &Tile) {
                 const MR: usize = $mr;
+                const { assert!(H >= 1 && H <= MR) };
                 const L: usize = $lanes;
                 // SAFETY (whole body): every pointer offset stays inside the extents Tile's contract
-                // guarantees: a + p·MR + i < kc·MR, b + p·2L + 2L ≤ kc·2L, c + i·ldc + 2L ≤ the tile's rows,
-                // bias + i < MR.
+                // guarantees: a + p·MR + i < kc·MR (i < H ≤ MR), b + p·2L + 2L ≤ kc·2L, c + i·ldc + 2L ≤ the
+                // tile's H rows, bias + i < H.
                 unsafe {
-                    let mut c0 = [$zero(); MR];
-                    let mut c1 = [$zero(); MR];
+                    let mut c0 = [$zero(); H];
+                    let mut c1 = [$zero(); H];
                     // C is read only after the k loop (C + Σ), so its rows, usually far apart in memory, are
                     // fetched while the loop runs instead of stalling its start
                     if t.load {
-                        for i in 0..MR {
+                        for i in 0..H {
                             _mm_prefetch::<_MM_HINT_T0>(t.c.add(i * t.ldc) as *const i8);
                             _mm_prefetch::<_MM_HINT_T0>(t.c.add(i * t.ldc + L) as *const i8);
                         }
@@ -779,7 +793,7 @@ mod x86 {
                     for _ in 0..t.kc {
                         let b0 = $load(b);
                         let b1 = $load(b.add(L));
-                        for i in 0..MR {
+                        for i in 0..H {
                             let av = $set1(*a.add(i));
                             c0[i] = $fma(av, b0, c0[i]);
                             c1[i] = $fma(av, b1, c1[i]);
@@ -788,13 +802,13 @@ mod x86 {
                         b = b.add(2 * L);
                     }
                     if t.load {
-                        for i in 0..MR {
+                        for i in 0..H {
                             c0[i] = $add($load(t.c.add(i * t.ldc)), c0[i]);
                             c1[i] = $add($load(t.c.add(i * t.ldc + L)), c1[i]);
                         }
                     }
                     if !t.bias.is_null() {
-                        for i in 0..MR {
+                        for i in 0..H {
                             let bv = $set1(*t.bias.add(i));
                             c0[i] = $add(c0[i], bv);
                             c1[i] = $add(c1[i], bv);
@@ -802,12 +816,12 @@ mod x86 {
                     }
                     if t.relu {
                         let z = $zero();
-                        for i in 0..MR {
+                        for i in 0..H {
                             c0[i] = $max(c0[i], z);
                             c1[i] = $max(c1[i], z);
                         }
                     }
-                    for i in 0..MR {
+                    for i in 0..H {
                         $store(t.c.add(i * t.ldc), c0[i]);
                         $store(t.c.add(i * t.ldc + L), c1[i]);
                     }
