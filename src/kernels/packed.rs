@@ -691,7 +691,8 @@ impl Block<'_> {
         });
     }
 
-    /// Runs the kernel on an h x w tile at `c`; edge tiles go through a full-size local buffer.
+    /// Runs the kernel on an h x w tile at `c`: a tile of full width straight into C (any h), a partial width
+    /// through a full-size local buffer.
     ///
     /// # Safety
     /// `c` points to an h x w block of C with row stride ldc that only this call accesses.
