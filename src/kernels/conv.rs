@@ -505,8 +505,8 @@ fn single(segs: &[Seg]) -> Option<&Seg> {
 }
 
 /// `C (+)= A · col` (or `A · colᵀ` when `transposed`) for the chunk's im2col matrix `col` of `x`, the bias
-/// added in the store. For f32 on the packed kernel the im2col rows go straight into the GEMM's B panels;
-/// otherwise `col` is stored in `buf` first. Both give the same bits.
+/// added in the store. For f32 on the packed kernel and a chunk of one item, the im2col rows go straight into
+/// the GEMM's B panels; otherwise `col` is stored in `buf` first. Both give the same bits.
 #[allow(clippy::too_many_arguments)]
 fn mul_im2col<T: Float>(
     lhs: &Lhs<T>,
@@ -523,7 +523,9 @@ fn mul_im2col<T: Float>(
 ) {
     let par = gemm_par();
     let n = if transposed { g.kdim() } else { width };
-    if let (true, Some(x32)) = (lhs.is_packed(), as_f32(x)) {
+    // generated only for a chunk of one item's positions: chunks of many small items side by side (a
+    // ResNet's deep layers) measured 1.4x slower generated than stored, the per-piece overhead dominating
+    if let (true, Some(x32), 1) = (lhs.is_packed(), as_f32(x), segs.len()) {
         let src = Im2col::new(x32, g, segs);
         let rhs = if transposed {
             Rhs::RowsTransposed(&src)
