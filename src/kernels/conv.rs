@@ -434,10 +434,7 @@ fn col2im_add<T: Float>(dcol: &mut [T], g: &ConvGeom, segs: &[Seg], width: usize
                     let (kz, ky, kx) = kernel_offsets(g, rem);
                     if g.same_size() {
                         let (c0, i0, i1) = same_size_span(g, seg.p0, seg.cols, [kz, ky, kx]);
-                        dxc[c0..c0 + (i1 - i0)]
-                            .iter_mut()
-                            .zip(&row[i0..i1])
-                            .for_each(|(d, &v)| *d += v);
+                        add_into(&mut dxc[c0..c0 + (i1 - i0)], &row[i0..i1]);
                         continue;
                     }
                     for run in rs {
@@ -445,10 +442,7 @@ fn col2im_add<T: Float>(dcol: &mut [T], g: &ConvGeom, segs: &[Seg], width: usize
                             let start = (base as isize + ix0 + (lo * sx) as isize) as usize;
                             let part = &row[run.j + lo..run.j + hi];
                             if sx == 1 {
-                                dxc[start..start + part.len()]
-                                    .iter_mut()
-                                    .zip(part)
-                                    .for_each(|(d, &v)| *d += v);
+                                add_into(&mut dxc[start..start + part.len()], part);
                             } else {
                                 for (k, &v) in part.iter().enumerate() {
                                     dxc[start + k * sx] += v;
@@ -459,6 +453,11 @@ fn col2im_add<T: Float>(dcol: &mut [T], g: &ConvGeom, segs: &[Seg], width: usize
                 }
             }
         });
+}
+
+/// `dst += src`, element by element.
+fn add_into<T: Float>(dst: &mut [T], src: &[T]) {
+    dst.iter_mut().zip(src).for_each(|(d, &v)| *d += v);
 }
 
 /// Copies the segments' columns of `t` ((n × rows × p), e.g. y or dy) into `buf` (rows × width), or back.
@@ -576,9 +575,9 @@ pub fn conv_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom
                 }
             }
             None => {
-                let c = &mut out;
+                let (c, ldc) = (&mut out[..], width);
                 mul_im2col(
-                    &lhs, x, g, segs, width, false, &mut col, c, width, false, bias,
+                    &lhs, x, g, segs, width, false, &mut col, c, ldc, false, bias,
                 );
                 scatter_segments(&out, g.cout, p, segs, width, &mut y);
             }
