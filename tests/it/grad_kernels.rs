@@ -77,10 +77,19 @@ proptest! {
             (r.uniform_range(-1.0, size + 1.0)).floor() + r.uniform_range(0.05, 0.95)
         }).collect();
         check(|t| t[0].trilinear_sample(&t[1]), vec![vol, Tensor::from_vec(pts3, &[n, p, 3])]);
-        // grid_sample in normalised coordinates, both conventions
-        let grid = rt(&[n, 2, 3, 2], -1.1, 1.1, seed ^ 5);
+        // grid_sample in normalised coordinates, both conventions: pixel positions away from the kinks,
+        // mapped back through each convention's x = a g + b (a uniform grid could land within eps of one)
+        let pix: Vec<f64> = (0..n * 6 * 2).map(|i| {
+            let size = if i % 2 == 0 { w } else { h } as f64;
+            (r.uniform_range(-1.0, size + 1.0)).floor() + r.uniform_range(0.05, 0.95)
+        }).collect();
         for ac in [true, false] {
-            check(|t| t[0].grid_sample(&t[1], ac), vec![map.clone(), grid.clone()]);
+            let g: Vec<f64> = pix.iter().enumerate().map(|(i, &x)| {
+                let size = if i % 2 == 0 { w } else { h } as f64;
+                let a = if ac { (size - 1.0) / 2.0 } else { size / 2.0 };
+                (x - (size - 1.0) / 2.0) / a
+            }).collect();
+            check(|t| t[0].grid_sample(&t[1], ac), vec![map.clone(), Tensor::from_vec(g, &[n, 2, 3, 2])]);
         }
     }
 
