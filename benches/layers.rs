@@ -1,0 +1,297 @@
+//! Per-layer throughput: every distinct convolution of the ResNet-18 piece (20x3x120x160) and of the 64-channel
+//! IndoorImVoxelNeck piece (40x40x16) of `benches/detector.rs`, timed alone in its three GEMM passes (forward,
+//! input gradient dX, weight gradient dW) on the threads rayon has, against the packed GEMM's own throughput at
+//! a large conv-shaped product measured in the same run. Prints the README's markdown table.
+//!
+//! Run: `cargo bench --bench layers` (about two minutes; `-- resnet18` or `-- neck` for one piece).
+//! Each figure is the median of at least 3 calls and 0.5 s, after one warm-up call.
+
+use std::hint::black_box;
+use std::time::Instant;
+
+use go_n3rdet::kernels::conv::{ConvGeom, conv_backward_data, conv_backward_weight, conv_forward};
+use go_n3rdet::kernels::gemm::{gemm, gemm_par};
+use go_n3rdet::kernels::packed::Kernel;
+use go_n3rdet::{SeededRng, Tensor};
+
+/// One conv of a piece: its name, how often the piece runs it, and its geometry (input size, kernel, stride);
+/// `frozen` convs (ResNet stem and layer1) run forward only.
+struct Layer {
+    name: &'static str,
+    count: usize,
+    n: usize,
+    cin: usize,
+    cout: usize,
+    ins: [usize; 3],
+    k: usize,
+    stride: usize,
+    frozen: bool,
+}
+
+fn layer(
+    name: &'static str,
+    count: usize,
+    (n, cin, cout): (usize, usize, usize),
+    ins: [usize; 3],
+    (k, stride): (usize, usize),
+    frozen: bool,
+) -> Layer {
+    Layer {
+        name,
+        count,
+        n,
+        cin,
+        cout,
+        ins,
+        k,
+        stride,
+        frozen,
+    }
+}
+
+/// ResNet-18 on 20 images of 120x160, stem and layer1 frozen (as the piece and the presets).
+fn resnet18() -> Vec<Layer> {
+    let l = |name, count, c: (usize, usize), hw: [usize; 2], ks, frozen| {
+        layer(name, count, (20, c.0, c.1), [1, hw[0], hw[1]], ks, frozen)
+    };
+    vec![
+        l("conv1 (stem) 7x7/2", 1, (3, 64), [120, 160], (7, 2), true),
+        l("layer1 3x3", 4, (64, 64), [30, 40], (3, 1), true),
+        l(
+            "layer2.0.conv1 3x3/2",
+            1,
+            (64, 128),
+            [30, 40],
+            (3, 2),
+            false,
+        ),
+        l("layer2 3x3", 3, (128, 128), [15, 20], (3, 1), false),
+        l(
+            "layer2 downsample 1x1/2",
+            1,
+            (64, 128),
+            [30, 40],
+            (1, 2),
+            false,
+        ),
+        l(
+            "layer3.0.conv1 3x3/2",
+            1,
+            (128, 256),
+            [15, 20],
+            (3, 2),
+            false,
+        ),
+        l("layer3 3x3", 3, (256, 256), [8, 10], (3, 1), false),
+        l(
+            "layer3 downsample 1x1/2",
+            1,
+            (128, 256),
+            [15, 20],
+            (1, 2),
+            false,
+        ),
+        l(
+            "layer4.0.conv1 3x3/2",
+            1,
+            (256, 512),
+            [8, 10],
+            (3, 2),
+            false,
+        ),
+        l("layer4 3x3", 3, (512, 512), [4, 5], (3, 1), false),
+        l(
+            "layer4 downsample 1x1/2",
+            1,
+            (256, 512),
+            [8, 10],
+            (1, 2),
+            false,
+        ),
+    ]
+}
+
+/// The 64 -> 64 IndoorImVoxelNeck on one 40x40x16 volume (its transposed convs are not listed: each is the
+/// input-gradient pass of a 2x2x2 / 2 conv).
+fn neck64() -> Vec<Layer> {
+    let l =
+        |name, count, c: (usize, usize), ins, ks| layer(name, count, (1, c.0, c.1), ins, ks, false);
+    vec![
+        l(
+            "64→64 3³ (down0, up0, out0)",
+            4,
+            (64, 64),
+            [40, 40, 16],
+            (3, 1),
+        ),
+        l(
+            "down1.conv0 64→128 3³/2",
+            1,
+            (64, 128),
+            [40, 40, 16],
+            (3, 2),
+        ),
+        l(
+            "down1 downsample 64→128 1³/2",
+            1,
+            (64, 128),
+            [40, 40, 16],
+            (1, 2),
+        ),
+        l(
+            "128→128 3³ (down1, up1)",
+            2,
+            (128, 128),
+            [20, 20, 8],
+            (3, 1),
+        ),
+        l("out1 128→64 3³", 1, (128, 64), [20, 20, 8], (3, 1)),
+        l(
+            "down2.conv0 128→256 3³/2",
+            1,
+            (128, 256),
+            [20, 20, 8],
+            (3, 2),
+        ),
+        l(
+            "down2 downsample 128→256 1³/2",
+            1,
+            (128, 256),
+            [20, 20, 8],
+            (1, 2),
+        ),
+        l("down2.conv1 256→256 3³", 1, (256, 256), [10, 10, 4], (3, 1)),
+        l("out2 256→64 3³", 1, (256, 64), [10, 10, 4], (3, 1)),
+    ]
+}
+
+/// Median seconds of `f` (one warm-up call, then at least 3 calls and 0.5 s).
+fn time(mut f: impl FnMut()) -> f64 {
+    f();
+    let (mut ts, start) = (Vec::new(), Instant::now());
+    while ts.len() < 3 || start.elapsed().as_secs_f64() < 0.5 {
+        let t = Instant::now();
+        f();
+        ts.push(t.elapsed().as_secs_f64());
+    }
+    ts.sort_by(f64::total_cmp);
+    ts[ts.len() / 2]
+}
+
+fn rand(len: usize, seed: u64) -> Vec<f32> {
+    Tensor::<f32>::rand_uniform(&[len], -1.0, 1.0, &mut SeededRng::new(seed)).to_vec()
+}
+
+/// GFLOP/s of the packed GEMM at m 256, n 10800, k 2304 (a 256-channel 3x3 conv over 90x120 positions).
+fn gemm_reference() -> f64 {
+    let (m, n, k) = (256, 10800, 2304);
+    let (a, b) = (rand(m * k, 1), rand(k * n, 2));
+    let mut c = vec![0.0f32; m * n];
+    let s = time(|| {
+        gemm(
+            m,
+            n,
+            k,
+            &a,
+            false,
+            &b,
+            false,
+            &mut c,
+            false,
+            1.0,
+            gemm_par(),
+        )
+    });
+    2.0 * (m * n * k) as f64 / s / 1e9
+}
+
+/// Prints one piece's table; returns its total GFLOP and seconds (each conv times its count).
+fn piece(title: &str, layers: &[Layer], peak: f64) -> (f64, f64) {
+    println!("\n{title}\n");
+    println!("| conv | × | m x n x k | GFLOP (fwd) | fwd GFLOP/s | dX GFLOP/s | dW GFLOP/s |");
+    println!("|---|---|---|---|---|---|---|");
+    let (mut flop, mut secs) = (0.0, 0.0);
+    for l in layers {
+        let p = l.k / 2;
+        let (k3, s3, p3) = if l.ins[0] == 1 {
+            ([1, l.k, l.k], [1, l.stride, l.stride], [0, p, p])
+        } else {
+            ([l.k; 3], [l.stride; 3], [p; 3])
+        };
+        let g = ConvGeom::new(l.n, l.cin, l.cout, l.ins, k3, s3, p3);
+        let x = rand(l.n * l.cin * g.p_in(), 3);
+        let w = rand(l.cout * g.kdim(), 4);
+        let dy = rand(l.n * l.cout * g.p_out(), 5);
+        let f = g.flops();
+        let fwd = time(|| {
+            black_box(conv_forward(&x, &w, None, &g));
+        });
+        let (dx, dw) = if l.frozen {
+            (None, None)
+        } else {
+            (
+                Some(time(|| {
+                    black_box(conv_backward_data(&dy, &w, &g));
+                })),
+                Some(time(|| {
+                    black_box(conv_backward_weight(&x, &dy, &g));
+                })),
+            )
+        };
+        let rate = |s: Option<f64>| match s {
+            Some(s) => format!("{:.0} ({:.0}%)", f / s / 1e9, 100.0 * f / s / 1e9 / peak),
+            None => "— (frozen)".to_string(),
+        };
+        println!(
+            "| {} | {} | {} x {} x {} | {:.2} | {} | {} | {} |",
+            l.name,
+            l.count,
+            l.cout,
+            l.n * g.p_out(),
+            g.kdim(),
+            f / 1e9,
+            rate(Some(fwd)),
+            rate(dx),
+            rate(dw)
+        );
+        let passes = if l.frozen { 1.0 } else { 3.0 };
+        flop += l.count as f64 * passes * f;
+        secs += l.count as f64 * (fwd + dx.unwrap_or(0.0) + dw.unwrap_or(0.0));
+    }
+    println!(
+        "\nAll its convs, forward + backward: {:.1} GFLOP in {:.3} s, {:.0} GFLOP/s.",
+        flop / 1e9,
+        secs,
+        flop / secs / 1e9
+    );
+    (flop, secs)
+}
+
+fn main() {
+    let filter: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| !a.starts_with("--"))
+        .collect();
+    let wants = |name: &str| filter.is_empty() || filter.iter().any(|f| name.contains(f.as_str()));
+    let kernel = Kernel::detected().map_or("faer (no packed kernel on this CPU)", |k| k.name());
+    let peak = gemm_reference();
+    println!(
+        "kernel {kernel}, {} threads; packed GEMM at m 256, n 10800, k 2304: {peak:.0} GFLOP/s \
+         (the percentages below are of this figure)",
+        rayon::current_num_threads()
+    );
+    if wants("resnet18") {
+        piece(
+            "ResNet-18, 20 images of 120x160 (m = Cout, n = output positions of all images, k = Cin·k²)",
+            &resnet18(),
+            peak,
+        );
+    }
+    if wants("neck") {
+        piece(
+            "IndoorImVoxelNeck 64 → 64, one 40x40x16 volume (m = Cout, n = output voxels, k = Cin·k³)",
+            &neck64(),
+            peak,
+        );
+    }
+}
