@@ -118,9 +118,8 @@ impl ConvGeom {
     /// Columns per im2col tile for element type T.
     pub fn tile_cols<T>(&self) -> usize {
         let per_col = self.kdim() * std::mem::size_of::<T>();
-        (im2col_budget() / per_col.max(1))
-            .max(1)
-            .min(self.p_out().max(1))
+        // not capped at one item's positions: a budget of several items batches them side by side
+        (im2col_budget() / per_col.max(1)).max(1)
     }
     /// Multiply-adds ×2 of the forward pass.
     pub fn flops(&self) -> f64 {
@@ -264,6 +263,41 @@ struct Im2col<'a, T> {
     segs: &'a [Seg],
     /// Each segment's runs along output rows, in increasing column order.
     runs: Vec<Vec<Run>>,
+    /// For a chunk of whole small items ([`GATHER_MAX_POSITIONS`]): per kernel offset and output position,
+    /// the input position it reads in its channel, or `u32::MAX` for the padding. Each item is then one
+    /// indexed copy per row instead of runs and padding passes of a few floats each.
+    gather: Option<Vec<u32>>,
+}
+
+/// Items with at most this many output positions (a ResNet's layer3 and layer4 views) are filled through a
+/// gather table when a chunk holds several of them side by side.
+const GATHER_MAX_POSITIONS: usize = 128;
+
+/// The gather table of [`Im2col`]: `kk × p_out` input positions (`u32::MAX` where the kernel reads padding).
+fn gather_table(g: &ConvGeom) -> Vec<u32> {
+    let [od, oh, ow] = g.outs;
+    let [d, h, w] = g.ins;
+    let at = |o: usize, k: usize, axis: usize, n: usize| {
+        (o * g.stride[axis] + k)
+            .checked_sub(g.pad[axis])
+            .filter(|&i| i < n)
+    };
+    let mut t = Vec::with_capacity(g.kk() * g.p_out());
+    for rem in 0..g.kk() {
+        let (kz, ky, kx) = kernel_offsets(g, rem);
+        for oz in 0..od {
+            for oy in 0..oh {
+                for ox in 0..ow {
+                    let i = match (at(oz, kz, 0, d), at(oy, ky, 1, h), at(ox, kx, 2, w)) {
+                        (Some(iz), Some(iy), Some(ix)) => ((iz * h + iy) * w + ix) as u32,
+                        _ => u32::MAX,
+                    };
+                    t.push(i);
+                }
+            }
+        }
+    }
+    t
 }
 
 /// For a stride-1 conv whose output has the input's size, output position q reads input position q + delta,
@@ -328,8 +362,25 @@ fn zero_padding<T: Float>(g: &ConvGeom, q0: usize, k: [usize; 3], dst: &mut [T])
 
 impl<'a, T: Float> Im2col<'a, T> {
     fn new(x: &'a [T], g: &'a ConvGeom, segs: &'a [Seg]) -> Self {
+        let p = g.p_out();
+        let whole_items = segs.len() > 1 && segs.iter().all(|s| s.p0 == 0 && s.cols == p);
+        if whole_items && p <= GATHER_MAX_POSITIONS {
+            return Im2col {
+                x,
+                g,
+                segs,
+                runs: Vec::new(),
+                gather: Some(gather_table(g)),
+            };
+        }
         let runs = segs.iter().map(|s| runs(g, s.p0, s.cols)).collect();
-        Im2col { x, g, segs, runs }
+        Im2col {
+            x,
+            g,
+            segs,
+            runs,
+            gather: None,
+        }
     }
 
     /// Writes columns `cols` of row `r` into `dst` (zero where the kernel reaches into the padding).
@@ -338,6 +389,26 @@ impl<'a, T: Float> Im2col<'a, T> {
         let (kk, pin, sx) = (g.kk(), g.p_in(), g.stride[2]);
         let (c, rem) = (r / kk, r % kk);
         let (kz, ky, kx) = kernel_offsets(g, rem);
+        if let Some(t) = &self.gather {
+            let p = g.p_out();
+            let idx = &t[rem * p..(rem + 1) * p];
+            for seg in self.segs {
+                let (a, b) = (
+                    cols.start.max(seg.off) - seg.off,
+                    cols.end.min(seg.off + seg.cols).saturating_sub(seg.off),
+                );
+                if a >= b {
+                    continue;
+                }
+                let xc = &self.x[(seg.b * g.cin + c) * pin..(seg.b * g.cin + c + 1) * pin];
+                let dst = &mut dst[seg.off + a - cols.start..seg.off + b - cols.start];
+                for (v, &i) in dst.iter_mut().zip(&idx[a..b]) {
+                    // u32::MAX is past every channel: the padding reads as zero
+                    *v = xc.get(i as usize).copied().unwrap_or(T::zero());
+                }
+            }
+            return;
+        }
         for (seg, rs) in self.segs.iter().zip(&self.runs) {
             // the part of cols in this segment, in the segment's own columns
             let (a, b) = (
@@ -504,8 +575,8 @@ fn single(segs: &[Seg]) -> Option<&Seg> {
 }
 
 /// `C (+)= A · col` (or `A · colᵀ` when `transposed`) for the chunk's im2col matrix `col` of `x`, the bias
-/// added in the store. For f32 on the packed kernel and a chunk of one item, the im2col rows go straight into
-/// the GEMM's B panels; otherwise `col` is stored in `buf` first. Both give the same bits.
+/// added in the store. For f32 on the packed kernel the im2col rows go straight into the GEMM's B panels;
+/// otherwise `col` is stored in `buf` first. Both give the same bits.
 #[allow(clippy::too_many_arguments)]
 fn mul_im2col<T: Float>(
     lhs: &Lhs<T>,
@@ -522,9 +593,7 @@ fn mul_im2col<T: Float>(
 ) {
     let par = gemm_par();
     let n = if transposed { g.kdim() } else { width };
-    // generated only for a chunk of one item's positions: chunks of many small items side by side (a
-    // ResNet's deep layers) measured 1.4x slower generated than stored, the per-piece overhead dominating
-    if let (true, Some(x32), 1) = (lhs.is_packed(), as_f32(x), segs.len()) {
+    if let (true, Some(x32)) = (lhs.is_packed(), as_f32(x)) {
         let src = Im2col::new(x32, g, segs);
         let rhs = if transposed {
             Rhs::RowsTransposed(&src)

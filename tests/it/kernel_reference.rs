@@ -74,6 +74,8 @@ fn tiled_conv_matches_direct_convolution() {
         ([1, 3, 5, 6, 4], [2, 3, 3, 3, 3], [1, 1, 1], [1, 1, 1]),
         ([2, 2, 6, 5, 7], [3, 2, 3, 3, 3], [2, 2, 2], [1, 1, 1]),
         ([1, 4, 4, 4, 4], [2, 4, 1, 1, 1], [2, 2, 2], [0, 0, 0]),
+        // three items side by side in one chunk, each with more positions than the gather table takes
+        ([3, 2, 1, 12, 13], [3, 2, 1, 3, 3], [1, 1, 1], [0, 1, 1]),
     ];
     for (i, (xs, ws, s, p)) in cases.into_iter().enumerate() {
         let x = rt(&xs, -1.0, 1.0, i as u64);
