@@ -1,9 +1,11 @@
 //! Per-layer throughput: every distinct convolution of the ResNet-18 piece (20x3x120x160) and of the 64-channel
 //! IndoorImVoxelNeck piece (40x40x16) of `benches/detector.rs`, timed alone in its three GEMM passes (forward,
 //! input gradient dX, weight gradient dW) on the threads rayon has, against the packed GEMM's own throughput at
-//! a large conv-shaped product measured in the same run. Prints the README's markdown table.
+//! a large conv-shaped product measured in the same run, and beside each conv the GEMM of its m x n x k alone
+//! (the difference is what the conv's glue costs). Prints the README's markdown table.
 //!
-//! Run: `cargo bench --bench layers` (about two minutes; `-- resnet18` or `-- neck` for one piece).
+//! Run: `cargo bench --bench layers` (under a minute; `-- resnet18` or `-- neck` for one piece, `-- "layer4 3x3"`
+//! for the convs whose name contains it).
 //! Each figure is the median of at least 3 calls and 0.5 s, after one warm-up call.
 
 use std::hint::black_box;
@@ -182,34 +184,22 @@ fn rand(len: usize, seed: u64) -> Vec<f32> {
     Tensor::<f32>::rand_uniform(&[len], -1.0, 1.0, &mut SeededRng::new(seed)).to_vec()
 }
 
-/// GFLOP/s of the packed GEMM at m 256, n 10800, k 2304 (a 256-channel 3x3 conv over 90x120 positions).
-fn gemm_reference() -> f64 {
-    let (m, n, k) = (256, 10800, 2304);
+/// GFLOP/s of the packed GEMM alone at m x n x k (row-major A and B).
+fn gemm_rate(m: usize, n: usize, k: usize) -> f64 {
     let (a, b) = (rand(m * k, 1), rand(k * n, 2));
     let mut c = vec![0.0f32; m * n];
-    let s = time(|| {
-        gemm(
-            m,
-            n,
-            k,
-            &a,
-            false,
-            &b,
-            false,
-            &mut c,
-            false,
-            1.0,
-            gemm_par(),
-        )
-    });
+    let par = gemm_par();
+    let s = time(|| gemm(m, n, k, &a, false, &b, false, &mut c, false, 1.0, par));
     2.0 * (m * n * k) as f64 / s / 1e9
 }
 
 /// Prints one piece's table; returns its total GFLOP and seconds (each conv times its count).
-fn piece(title: &str, layers: &[Layer], peak: f64) -> (f64, f64) {
+fn piece(title: &str, layers: &[&Layer], peak: f64) -> (f64, f64) {
     println!("\n{title}\n");
-    println!("| conv | × | m x n x k | GFLOP (fwd) | fwd GFLOP/s | dX GFLOP/s | dW GFLOP/s |");
-    println!("|---|---|---|---|---|---|---|");
+    println!(
+        "| conv | × | m x n x k | GFLOP (fwd) | GEMM alone | fwd GFLOP/s | dX GFLOP/s | dW GFLOP/s |"
+    );
+    println!("|---|---|---|---|---|---|---|---|");
     let (mut flop, mut secs) = (0.0, 0.0);
     for l in layers {
         let p = l.k / 2;
@@ -242,14 +232,13 @@ fn piece(title: &str, layers: &[Layer], peak: f64) -> (f64, f64) {
             Some(s) => format!("{:.0} ({:.0}%)", f / s / 1e9, 100.0 * f / s / 1e9 / peak),
             None => "— (frozen)".to_string(),
         };
+        let (m, n, k) = (l.cout, l.n * g.p_out(), g.kdim());
         println!(
-            "| {} | {} | {} x {} x {} | {:.2} | {} | {} | {} |",
+            "| {} | {} | {m} x {n} x {k} | {:.2} | {:.0} | {} | {} | {} |",
             l.name,
             l.count,
-            l.cout,
-            l.n * g.p_out(),
-            g.kdim(),
             f / 1e9,
+            gemm_rate(m, n, k),
             rate(Some(fwd)),
             rate(dx),
             rate(dw)
@@ -274,24 +263,33 @@ fn main() {
         .collect();
     let wants = |name: &str| filter.is_empty() || filter.iter().any(|f| name.contains(f.as_str()));
     let kernel = Kernel::detected().map_or("faer (no packed kernel on this CPU)", |k| k.name());
-    let peak = gemm_reference();
+    // a 256-channel 3x3 conv over 90x120 positions as one GEMM
+    let peak = gemm_rate(256, 10800, 2304);
     println!(
         "kernel {kernel}, {} threads; packed GEMM at m 256, n 10800, k 2304: {peak:.0} GFLOP/s \
          (the percentages below are of this figure)",
         rayon::current_num_threads()
     );
-    if wants("resnet18") {
-        piece(
+    // a filter names a piece ("resnet18", "neck") or part of a conv's name ("layer4 3x3")
+    let pieces = [
+        (
+            "resnet18",
             "ResNet-18, 20 images of 120x160 (m = Cout, n = output positions of all images, k = Cin·k²)",
-            &resnet18(),
-            peak,
-        );
-    }
-    if wants("neck") {
-        piece(
+            resnet18(),
+        ),
+        (
+            "neck",
             "IndoorImVoxelNeck 64 → 64, one 40x40x16 volume (m = Cout, n = output voxels, k = Cin·k³)",
-            &neck64(),
-            peak,
-        );
+            neck64(),
+        ),
+    ];
+    for (key, title, layers) in &pieces {
+        let chosen: Vec<&Layer> = layers
+            .iter()
+            .filter(|l| wants(key) || filter.iter().any(|f| l.name.contains(f.as_str())))
+            .collect();
+        if !chosen.is_empty() {
+            piece(title, &chosen, peak);
+        }
     }
 }
