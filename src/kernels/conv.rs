@@ -389,27 +389,8 @@ impl<'a, T: Float> Im2col<'a, T> {
         let (kk, pin, sx) = (g.kk(), g.p_in(), g.stride[2]);
         let (c, rem) = (r / kk, r % kk);
         let (kz, ky, kx) = kernel_offsets(g, rem);
-        if let Some(t) = &self.gather {
-            let p = g.p_out();
-            let idx = &t[rem * p..(rem + 1) * p];
-            for seg in self.segs {
-                let (a, b) = (
-                    cols.start.max(seg.off) - seg.off,
-                    cols.end.min(seg.off + seg.cols).saturating_sub(seg.off),
-                );
-                if a >= b {
-                    continue;
-                }
-                let xc = &self.x[(seg.b * g.cin + c) * pin..(seg.b * g.cin + c + 1) * pin];
-                let dst = &mut dst[seg.off + a - cols.start..seg.off + b - cols.start];
-                for (v, &i) in dst.iter_mut().zip(&idx[a..b]) {
-                    // u32::MAX is past every channel: the padding reads as zero
-                    *v = xc.get(i as usize).copied().unwrap_or(T::zero());
-                }
-            }
-            return;
-        }
-        for (seg, rs) in self.segs.iter().zip(&self.runs) {
+        let p = g.p_out();
+        for (si, seg) in self.segs.iter().enumerate() {
             // the part of cols in this segment, in the segment's own columns
             let (a, b) = (
                 cols.start.max(seg.off) - seg.off,
@@ -420,6 +401,14 @@ impl<'a, T: Float> Im2col<'a, T> {
             }
             let xc = &self.x[(seg.b * g.cin + c) * pin..(seg.b * g.cin + c + 1) * pin];
             let dst = &mut dst[seg.off + a - cols.start..seg.off + b - cols.start];
+            if let Some(t) = &self.gather {
+                let idx = &t[rem * p + a..rem * p + b];
+                for (v, &i) in dst.iter_mut().zip(idx) {
+                    // u32::MAX is past every channel: the padding reads as zero
+                    *v = xc.get(i as usize).copied().unwrap_or(T::zero());
+                }
+                continue;
+            }
             if g.same_size() {
                 // one contiguous copy, then the padding cleared
                 let (c0, i0, i1) = same_size_span(g, seg.p0 + a, dst.len(), [kz, ky, kx]);
@@ -429,6 +418,7 @@ impl<'a, T: Float> Im2col<'a, T> {
                 zero_padding(g, seg.p0 + a, [kz, ky, kx], dst);
                 continue;
             }
+            let rs = &self.runs[si];
             let first = rs.partition_point(|run| run.j + run.run <= a);
             for run in rs[first..].iter().take_while(|run| run.j < b) {
                 // positions t in [ta, tb) of the run fall in cols
