@@ -193,8 +193,8 @@ fn gemm_rate(m: usize, n: usize, k: usize) -> f64 {
     2.0 * (m * n * k) as f64 / s / 1e9
 }
 
-/// Prints one piece's table; returns its total GFLOP and seconds (each conv times its count).
-fn piece(title: &str, layers: &[&Layer], peak: f64) -> (f64, f64) {
+/// Prints one piece's table and its convs' total GFLOP and seconds (each conv times its count).
+fn piece(title: &str, layers: &[&Layer], peak: f64) {
     println!("\n{title}\n");
     println!(
         "| conv | × | m x n x k | GFLOP (fwd) | GEMM alone | fwd GFLOP/s | dX GFLOP/s | dW GFLOP/s |"
@@ -253,7 +253,6 @@ fn piece(title: &str, layers: &[&Layer], peak: f64) -> (f64, f64) {
         secs,
         flop / secs / 1e9
     );
-    (flop, secs)
 }
 
 fn main() {

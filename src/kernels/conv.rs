@@ -364,22 +364,18 @@ impl<'a, T: Float> Im2col<'a, T> {
     fn new(x: &'a [T], g: &'a ConvGeom, segs: &'a [Seg]) -> Self {
         let p = g.p_out();
         let whole_items = segs.len() > 1 && segs.iter().all(|s| s.p0 == 0 && s.cols == p);
-        if whole_items && p <= GATHER_MAX_POSITIONS {
-            return Im2col {
-                x,
-                g,
-                segs,
-                runs: Vec::new(),
-                gather: Some(gather_table(g)),
-            };
-        }
-        let runs = segs.iter().map(|s| runs(g, s.p0, s.cols)).collect();
+        let gather = (whole_items && p <= GATHER_MAX_POSITIONS).then(|| gather_table(g));
+        // the runs are only read when there is no gather table
+        let runs = match gather {
+            Some(_) => Vec::new(),
+            None => segs.iter().map(|s| runs(g, s.p0, s.cols)).collect(),
+        };
         Im2col {
             x,
             g,
             segs,
             runs,
-            gather: None,
+            gather,
         }
     }
 
@@ -910,5 +906,34 @@ impl<T: Float> Tensor<T> {
             }
             r
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// ResNet-18's layer4 at 20 views of 4x5 positions: the default budget puts all 20 views side by side in
+    /// one chunk of 400 columns (not 20 chunks of 20, as when the tile was capped at one view's positions).
+    #[test]
+    fn small_views_share_one_chunk() {
+        let g = ConvGeom::new(20, 512, 512, [1, 4, 5], [1, 3, 3], [1, 1, 1], [0, 1, 1]);
+        let plan = chunks(&g, g.tile_cols::<f32>());
+        assert_eq!(plan.len(), 1);
+        let (width, segs) = &plan[0];
+        assert_eq!(*width, 400);
+        assert_eq!(segs.len(), 20);
+        assert!(
+            segs.iter()
+                .enumerate()
+                .all(|(i, s)| s.b == i && s.off == 20 * i && s.cols == 20)
+        );
+        // a view with more positions than the budget's tile is cut into tiles of that view alone
+        let big = ConvGeom::new(2, 64, 64, [40, 40, 16], [3, 3, 3], [1, 1, 1], [1, 1, 1]);
+        let tile = big.tile_cols::<f32>();
+        assert!(tile < big.p_out());
+        let plan = chunks(&big, tile);
+        assert_eq!(plan.len(), 2 * big.p_out().div_ceil(tile));
+        assert!(plan.iter().all(|(w, segs)| segs.len() == 1 && *w <= tile));
     }
 }
