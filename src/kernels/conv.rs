@@ -642,10 +642,16 @@ pub fn conv_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom
 }
 
 /// Input gradient of a convolution (also the forward of a transposed convolution): dy (n, cout, p_out) ->
-/// dx (n, cin, p_in). dcol = Wᵀ · dY[:, chunk], added back by col2im; Wᵀ packed once.
+/// dx (n, cin, p_in). dcol = Wᵀ · dY[:, chunk], added back by col2im; Wᵀ packed once. A stride-1 conv whose
+/// output has its input's size is its own adjoint's shape: dX is then the forward conv of dY with the weights
+/// transposed and flipped ([`flipped_transposed`]), with no col2im pass and no kdim-row column buffer.
 pub fn conv_backward_data<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Vec<T> {
     let (p, pin, kd) = (g.p_out(), g.p_in(), g.kdim());
     assert_eq!(dy.len(), g.n * g.cout * p, "conv output-gradient size");
+    if g.same_size() && !g.pointwise() {
+        let adjoint = ConvGeom::new(g.n, g.cout, g.cin, g.ins, g.k, g.stride, g.pad);
+        return conv_forward(dy, &flipped_transposed(w, g), None, &adjoint);
+    }
     let mut dx = vec![T::zero(); g.n * g.cin * pin];
     let par = gemm_par();
     let tile = g.tile_cols::<T>();
@@ -680,6 +686,25 @@ pub fn conv_backward_data<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Vec<T> {
         col2im_add(&mut dcol, g, segs, width, &mut dx);
     }
     dx
+}
+
+/// The weights of a same-size, stride-1 conv's adjoint: `v[c][o][kk - 1 - r] = w[o][c][r]` (input and output
+/// channels swapped, every spatial axis flipped; reversing the flat kernel offset r flips all three). With
+/// padding p = (k - 1) / 2 on every axis, dX[c, i] = Σ_o Σ_r w[o, c, r] · dY[o, i - r + p] is the forward conv
+/// of dY with v and the same padding.
+fn flipped_transposed<T: Float>(w: &[T], g: &ConvGeom) -> Vec<T> {
+    let kk = g.kk();
+    let mut v = vec![T::zero(); w.len()];
+    for o in 0..g.cout {
+        for c in 0..g.cin {
+            let src = &w[(o * g.cin + c) * kk..][..kk];
+            let dst = &mut v[(c * g.cout + o) * kk..][..kk];
+            dst.iter_mut()
+                .zip(src.iter().rev())
+                .for_each(|(d, &s)| *d = s);
+        }
+    }
+    v
 }
 
 /// Weight gradient of a convolution: dW (cout, kdim) = Σ_chunks dY[:, chunk] · col(x)ᵀ, in a fixed order.

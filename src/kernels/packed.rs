@@ -664,20 +664,22 @@ impl Block<'_> {
                 let last = pc + kc == self.k;
                 let pb = pack_b(self.kernel, self.b, pc, kc, &self.cols, pb, tmp);
                 let load = pc > 0 || self.acc;
-                for i0 in self.rows.clone().step_by(mr) {
-                    let h = mr.min(self.m - i0);
-                    let a = &self.pa[a_off + (i0 / mr) * kc * mr..];
-                    let bias = if last {
-                        self.epi.bias.map(|b| &b[i0..i0 + h])
-                    } else {
-                        None
-                    };
-                    for (jp, j0) in self.cols.clone().step_by(nr).enumerate() {
-                        let w = nr.min(self.cols.end - j0);
+                // B's NR-column panel (kc x NR, 16 KB on AVX2) stays in L1 while the A panels of all the
+                // block's rows stream past it from L2
+                for (jp, j0) in self.cols.clone().step_by(nr).enumerate() {
+                    let w = nr.min(self.cols.end - j0);
+                    let b = pb[jp * kc * nr..].as_ptr();
+                    for i0 in self.rows.clone().step_by(mr) {
+                        let h = mr.min(self.m - i0);
+                        let bias = if last {
+                            self.epi.bias.map(|b| &b[i0..i0 + h])
+                        } else {
+                            None
+                        };
                         let tile = TileArgs {
                             kc,
-                            a: a.as_ptr(),
-                            b: pb[jp * kc * nr..].as_ptr(),
+                            a: self.pa[a_off + (i0 / mr) * kc * mr..].as_ptr(),
+                            b,
                             load,
                             bias,
                             relu: last && self.epi.relu,
