@@ -501,8 +501,9 @@ fn pack_b<'b>(
     let stride = kc * nr;
     let pack = |v: &View, pc: usize, kc: usize, cols: std::ops::Range<usize>, out: &mut [f32]| {
         match kernel {
+            // a Kernel is only run where the CPU supports it (PackedA::new asserts it)
             Kernel::Avx512 => pack_b_panels::<32>(v, pc, kc, &cols, out, stride, true),
-            Kernel::Avx2 => pack_b_panels::<16>(v, pc, kc, &cols, out, stride, false),
+            Kernel::Avx2 => pack_b_panels::<16>(v, pc, kc, &cols, out, stride, true),
         }
     };
     match b {
@@ -543,9 +544,9 @@ fn pack_b<'b>(
 }
 
 /// [`pack_b`] for a compile-time panel width (so that a full row of a panel is copied as a fixed-size array,
-/// not through a `memmove` call): rows pc..pc+kc of panel jp go to `out[jp·stride..]`. `avx512` (only passed
-/// when the CPU has it) packs full panels of a transposed source (the colᵀ of a conv's weight gradient) by
-/// 16 x 16 register transposes.
+/// not through a `memmove` call): rows pc..pc+kc of panel jp go to `out[jp·stride..]`. `simd` (only passed
+/// when the CPU has the instruction set of the kernel that NR belongs to) packs full panels of a transposed
+/// source (the colᵀ of a conv's weight gradient) by register transposes.
 fn pack_b_panels<const NR: usize>(
     b: &View,
     pc: usize,
@@ -553,7 +554,7 @@ fn pack_b_panels<const NR: usize>(
     cols: &std::ops::Range<usize>,
     out: &mut [f32],
     stride: usize,
-    avx512: bool,
+    simd: bool,
 ) {
     for jp in 0..cols.len().div_ceil(NR) {
         let dst = &mut out[jp * stride..jp * stride + kc * NR];
@@ -573,31 +574,37 @@ fn pack_b_panels<const NR: usize>(
                 d[w..].fill(0.0);
             }
         } else {
-            // transposed source: the rows 0..p0 of a full panel by 16 x 16 register transposes on AVX-512, the
-            // rest by walking each column of B along its own storage (rs = 1 in the common case)
-            let simd =
-                cfg!(target_arch = "x86_64") && avx512 && b.rs == 1 && w == NR && NR % 16 == 0;
-            let p0 = if simd { kc - kc % 16 } else { 0 };
+            // transposed source: the rows 0..p0 of a full panel by register transposes (16 x 16 on AVX-512,
+            // 8 x 8 on AVX2), the rest by walking each column of B along its own storage (rs = 1 in the
+            // common case)
+            let t = if NR == 32 { 16 } else { 8 };
+            let simd = cfg!(target_arch = "x86_64") && simd && b.rs == 1 && w == NR;
+            let p0 = if simd { kc - kc % t } else { 0 };
             if p0 > 0 {
-                // the last block's last source row: column j0 + NR - 1 of B, rows pc + p0 - 16 .. pc + p0
+                // the last block's last source row: column j0 + NR - 1 of B, rows pc + p0 - t .. pc + p0
                 assert!((j0 + NR - 1) * b.cs + pc + p0 <= b.data.len());
             }
-            for p in (0..p0).step_by(16) {
-                for h in (0..NR).step_by(16) {
-                    // the block's 16 source rows are B's columns j0 + h.., each 16 contiguous floats from s
-                    let s = (j0 + h) * b.cs + pc + p;
+            for p in (0..p0).step_by(t) {
+                for h in (0..NR).step_by(t) {
+                    // the block's t source rows are B's columns j0 + h.., each t contiguous floats from s
+                    let (s, d) = (
+                        b.data[(j0 + h) * b.cs + pc + p..].as_ptr(),
+                        dst[p * NR + h..].as_mut_ptr(),
+                    );
                     #[cfg(target_arch = "x86_64")]
-                    // SAFETY: avx512 is only passed when the CPU has AVX-512F; the source rows are in bounds
-                    // (asserted above for the panel's last block), the destination rows p..p + 16 at columns
-                    // h..h + 16 lie inside this panel (p + 16 ≤ kc, h + 16 ≤ NR), and `out` is not `b`.
+                    // SAFETY: `simd` is only passed when the CPU has the kernel's instruction set (AVX-512F for
+                    // NR = 32, AVX2 for NR = 16); the source rows are in bounds (asserted above for the panel's
+                    // last block), the destination rows p..p + t at columns h..h + t lie inside this panel
+                    // (p + t ≤ kc, h + t ≤ NR), and `out` is not `b`.
                     unsafe {
-                        x86::transpose16(
-                            b.data.as_ptr().add(s),
-                            b.cs,
-                            dst[p * NR + h..].as_mut_ptr(),
-                            NR,
-                        )
+                        if t == 16 {
+                            x86::transpose16(s, b.cs, d, NR)
+                        } else {
+                            x86::transpose8(s, b.cs, d, NR)
+                        }
                     };
+                    #[cfg(not(target_arch = "x86_64"))]
+                    let _ = (s, d);
                 }
             }
             for j in 0..w {
@@ -843,6 +850,50 @@ mod x86 {
         tile_avx2, "avx2,fma", 6, 8, _mm256_setzero_ps, _mm256_loadu_ps, _mm256_storeu_ps,
         _mm256_set1_ps, _mm256_fmadd_ps, _mm256_add_ps, _mm256_max_ps
     );
+
+    /// Writes the transpose of an 8 x 8 block: source row j is the 8 floats at `src + j·ld_src`, and destination
+    /// row q (the source's column q) goes to the 8 floats at `dst + q·ld_dst`. Three shuffle stages (32-bit and
+    /// 64-bit interleaves within 128-bit lanes, then the lanes) instead of 64 scalar stores.
+    ///
+    /// # Safety
+    /// The CPU supports AVX; `src + j·ld_src .. + 8` is readable and `dst + q·ld_dst .. + 8` writable for
+    /// j, q < 8, and the two do not overlap.
+    #[target_feature(enable = "avx")]
+    pub unsafe fn transpose8(src: *const f32, ld_src: usize, dst: *mut f32, ld_dst: usize) {
+        // SAFETY (whole body): every load and store is one of the 8-float rows the contract names.
+        unsafe {
+            let mut r = [_mm256_setzero_ps(); 8];
+            for (j, r) in r.iter_mut().enumerate() {
+                *r = _mm256_loadu_ps(src.add(j * ld_src));
+            }
+            // per 128-bit lane, rows a = 2i, b = 2i + 1: t[2i] = (a0 b0 a1 b1), t[2i + 1] = (a2 b2 a3 b3)
+            let mut t = [_mm256_setzero_ps(); 8];
+            for i in 0..4 {
+                t[2 * i] = _mm256_unpacklo_ps(r[2 * i], r[2 * i + 1]);
+                t[2 * i + 1] = _mm256_unpackhi_ps(r[2 * i], r[2 * i + 1]);
+            }
+            // u[4g + c], per lane: rows 4g..4g + 4 at column c (lane 0) and c + 4 (lane 1)
+            let mut u = [_mm256_setzero_ps(); 8];
+            for g in 0..2 {
+                let (t0, t1, t2, t3) = (t[4 * g], t[4 * g + 1], t[4 * g + 2], t[4 * g + 3]);
+                u[4 * g] = _mm256_shuffle_ps::<0x44>(t0, t2);
+                u[4 * g + 1] = _mm256_shuffle_ps::<0xee>(t0, t2);
+                u[4 * g + 2] = _mm256_shuffle_ps::<0x44>(t1, t3);
+                u[4 * g + 3] = _mm256_shuffle_ps::<0xee>(t1, t3);
+            }
+            // 0x20 joins the low lanes of rows 0..4 and 4..8 (columns 0..4), 0x31 the high ones (columns 4..8)
+            for c in 0..4 {
+                _mm256_storeu_ps(
+                    dst.add(c * ld_dst),
+                    _mm256_permute2f128_ps::<0x20>(u[c], u[4 + c]),
+                );
+                _mm256_storeu_ps(
+                    dst.add((c + 4) * ld_dst),
+                    _mm256_permute2f128_ps::<0x31>(u[c], u[4 + c]),
+                );
+            }
+        }
+    }
 
     /// Writes the transpose of a 16 x 16 block: source row j is the 16 floats at `src + j·ld_src`, and
     /// destination row q (the source's column q) goes to the 16 floats at `dst + q·ld_dst`. Three shuffle stages
