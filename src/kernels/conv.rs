@@ -115,6 +115,15 @@ impl ConvGeom {
     fn pointwise(&self) -> bool {
         self.k == [1, 1, 1] && self.stride == [1, 1, 1] && self.pad == [0, 0, 0]
     }
+    /// A 1x1 conv with a stride > 1 and no padding (a ResNet's or the neck's downsample): the pointwise conv
+    /// of the input subsampled at the output positions ([`subsample`]), whose geometry this returns.
+    fn strided_pointwise(&self) -> Option<ConvGeom> {
+        (self.k == [1, 1, 1] && self.pad == [0, 0, 0] && self.stride != [1, 1, 1]).then(|| {
+            ConvGeom::new(
+                self.n, self.cin, self.cout, self.outs, self.k, [1; 3], self.pad,
+            )
+        })
+    }
     /// Columns per im2col tile for element type T.
     pub fn tile_cols<T>(&self) -> usize {
         let per_col = self.kdim() * std::mem::size_of::<T>();
@@ -555,6 +564,39 @@ fn scatter_segments<T: Float>(
     }
 }
 
+/// The input (n, cin, p_in) at the output positions of a strided 1x1 conv: (n, cin, p_out).
+fn subsample<T: Float>(x: &[T], g: &ConvGeom) -> Vec<T> {
+    let mut out = vec![T::zero(); g.n * g.cin * g.p_out()];
+    out.par_chunks_mut(g.p_out())
+        .zip(x.par_chunks(g.p_in()))
+        .for_each(|(o, xc)| strided_positions(g, |q, i| o[q] = xc[i]));
+    out
+}
+
+/// The adjoint of [`subsample`]: `xs` (n, cin, p_out) written at the output positions of a zero (n, cin, p_in).
+fn unsubsample<T: Float>(xs: &[T], g: &ConvGeom) -> Vec<T> {
+    let mut out = vec![T::zero(); g.n * g.cin * g.p_in()];
+    out.par_chunks_mut(g.p_in())
+        .zip(xs.par_chunks(g.p_out()))
+        .for_each(|(o, sc)| strided_positions(g, |q, i| o[i] = sc[q]));
+    out
+}
+
+/// Calls `f(q, i)` for each output position q of a strided 1x1 conv and the input position i it reads.
+fn strided_positions(g: &ConvGeom, mut f: impl FnMut(usize, usize)) {
+    let ([_, h, w], [od, oh, ow], [sz, sy, sx]) = (g.ins, g.outs, g.stride);
+    let mut q = 0;
+    for z in 0..od {
+        for y in 0..oh {
+            let row = (z * sz * h + y * sy) * w;
+            for x in 0..ow {
+                f(q, row + x * sx);
+                q += 1;
+            }
+        }
+    }
+}
+
 /// The chunk's one segment when it is a plain column range of one item.
 fn single(segs: &[Seg]) -> Option<&Seg> {
     (segs.len() == 1).then(|| &segs[0])
@@ -605,6 +647,9 @@ pub fn conv_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom
     let (p, pin, kd) = (g.p_out(), g.p_in(), g.kdim());
     assert_eq!(x.len(), g.n * g.cin * pin, "conv input size");
     assert_eq!(w.len(), g.cout * kd, "conv weight size");
+    if let Some(g1) = g.strided_pointwise() {
+        return conv_forward(&subsample(x, g), w, bias, &g1);
+    }
     let mut y = vec![T::zero(); g.n * g.cout * p];
     let par = gemm_par();
     let tile = g.tile_cols::<T>();
@@ -651,6 +696,9 @@ pub fn conv_backward_data<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Vec<T> {
     if g.same_size() && !g.pointwise() {
         let adjoint = ConvGeom::new(g.n, g.cout, g.cin, g.ins, g.k, g.stride, g.pad);
         return conv_forward(dy, &flipped_transposed(w, g), None, &adjoint);
+    }
+    if let Some(g1) = g.strided_pointwise() {
+        return unsubsample(&conv_backward_data(dy, w, &g1), g);
     }
     let mut dx = vec![T::zero(); g.n * g.cin * pin];
     let par = gemm_par();
@@ -709,6 +757,9 @@ fn flipped_transposed<T: Float>(w: &[T], g: &ConvGeom) -> Vec<T> {
 
 /// Weight gradient of a convolution: dW (cout, kdim) = Σ_chunks dY[:, chunk] · col(x)ᵀ, in a fixed order.
 pub fn conv_backward_weight<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Vec<T> {
+    if let Some(g1) = g.strided_pointwise() {
+        return conv_backward_weight(&subsample(x, g), dy, &g1);
+    }
     let (p, pin, kd) = (g.p_out(), g.p_in(), g.kdim());
     let mut dw = vec![T::zero(); g.cout * kd];
     let par = gemm_par();

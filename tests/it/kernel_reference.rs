@@ -119,6 +119,9 @@ fn implicit_im2col_matches_stored_and_gradients_are_adjoints() {
         (2, 12, 13, [5, 9, 13], [3, 3, 3], [1, 1, 1], [1, 1, 1]),
         (1, 7, 5, [4, 11, 37], [3, 3, 3], [2, 2, 2], [1, 1, 1]),
         (3, 40, 9, [1, 6, 7], [1, 3, 3], [1, 1, 1], [0, 1, 1]),
+        // strided 1x1 convs (downsamples): the pointwise conv of the subsampled input
+        (2, 6, 5, [3, 7, 9], [1, 1, 1], [2, 2, 2], [0, 0, 0]),
+        (3, 5, 4, [1, 9, 8], [1, 1, 1], [1, 2, 3], [0, 0, 0]),
     ];
     for (i, &(n, cin, cout, ins, k, s, p)) in cases.iter().enumerate() {
         let g = ConvGeom::new(n, cin, cout, ins, k, s, p);
