@@ -501,9 +501,8 @@ fn pack_b<'b>(
     let stride = kc * nr;
     let pack = |v: &View, pc: usize, kc: usize, cols: std::ops::Range<usize>, out: &mut [f32]| {
         match kernel {
-            // a Kernel is only run where the CPU supports it (PackedA::new asserts it)
-            Kernel::Avx512 => pack_b_panels::<32>(v, pc, kc, &cols, out, stride, true),
-            Kernel::Avx2 => pack_b_panels::<16>(v, pc, kc, &cols, out, stride, true),
+            Kernel::Avx512 => pack_b_panels::<32>(v, pc, kc, &cols, out, stride),
+            Kernel::Avx2 => pack_b_panels::<16>(v, pc, kc, &cols, out, stride),
         }
     };
     match b {
@@ -544,9 +543,10 @@ fn pack_b<'b>(
 }
 
 /// [`pack_b`] for a compile-time panel width (so that a full row of a panel is copied as a fixed-size array,
-/// not through a `memmove` call): rows pc..pc+kc of panel jp go to `out[jp·stride..]`. `simd` (only passed
-/// when the CPU has the instruction set of the kernel that NR belongs to) packs full panels of a transposed
-/// source (the colᵀ of a conv's weight gradient) by register transposes.
+/// not through a `memmove` call): rows pc..pc+kc of panel jp go to `out[jp·stride..]`. Full panels of a
+/// transposed source (the colᵀ of a conv's weight gradient) are packed by register transposes of the
+/// instruction set of the kernel NR belongs to: only that kernel's blocks call this, and a kernel only runs on
+/// a CPU that has its instruction set ([`PackedA::new`] asserts it).
 fn pack_b_panels<const NR: usize>(
     b: &View,
     pc: usize,
@@ -554,7 +554,6 @@ fn pack_b_panels<const NR: usize>(
     cols: &std::ops::Range<usize>,
     out: &mut [f32],
     stride: usize,
-    simd: bool,
 ) {
     for jp in 0..cols.len().div_ceil(NR) {
         let dst = &mut out[jp * stride..jp * stride + kc * NR];
@@ -578,7 +577,7 @@ fn pack_b_panels<const NR: usize>(
             // 8 x 8 on AVX2), the rest by walking each column of B along its own storage (rs = 1 in the
             // common case)
             let t = if NR == 32 { 16 } else { 8 };
-            let simd = cfg!(target_arch = "x86_64") && simd && b.rs == 1 && w == NR;
+            let simd = cfg!(target_arch = "x86_64") && b.rs == 1 && w == NR;
             let p0 = if simd { kc - kc % t } else { 0 };
             if p0 > 0 {
                 // the last block's last source row: column j0 + NR - 1 of B, rows pc + p0 - t .. pc + p0
@@ -592,8 +591,8 @@ fn pack_b_panels<const NR: usize>(
                         dst[p * NR + h..].as_mut_ptr(),
                     );
                     #[cfg(target_arch = "x86_64")]
-                    // SAFETY: `simd` is only passed when the CPU has the kernel's instruction set (AVX-512F for
-                    // NR = 32, AVX2 for NR = 16); the source rows are in bounds (asserted above for the panel's
+                    // SAFETY: the CPU has the instruction set of NR's kernel (see above: AVX-512F for NR = 32,
+                    // AVX2 for NR = 16); the source rows are in bounds (asserted above for the panel's
                     // last block), the destination rows p..p + t at columns h..h + t lie inside this panel
                     // (p + t ≤ kc, h + t ≤ NR), and `out` is not `b`.
                     unsafe {
