@@ -6,8 +6,10 @@
 //! Layout (BLIS's loop nest with the roles of A and B swapped, because our C is row-major and its long
 //! dimension is n, the spatial positions):
 //! - A (m x k) is packed once per call into panels of [`MR`] rows: for each k block of [`KC`], each panel is
-//!   `kc x MR` contiguous (alpha folded in), zero-padded past m. A panel (≤ 12 KB) stays in L1.
-//! - B (k x n) is packed per task into a `kc x nc` block of `NR`-column panels (≤ 480 KB, in L2).
+//!   `kc x MR` contiguous (alpha folded in), zero-padded past m (≤ 12 KB).
+//! - B (k x n) is packed per task into a `kc x nc` block of `NR`-column panels (≤ 480 KB). The task walks the
+//!   panels, and under each one all its row panels: the B panel (`kc x NR`, 16 KB on AVX2) stays in L1 while
+//!   the A panels stream past it.
 //! - The microkernel sums one k block of an `MR x NR` tile of C in registers from zero, then adds it to C
 //!   (prefetched during the loop) or stores it.
 //!
@@ -20,7 +22,7 @@
 use rayon::prelude::*;
 use std::sync::OnceLock;
 
-/// Depth of one k block: the packed A panel (`KC x MR`) fits L1, the packed B block (`KC x NC`) fits L2.
+/// Depth of one k block: a packed B panel (`KC x NR`) and an A panel (`KC x MR`) fit L1 together.
 pub const KC: usize = 256;
 /// Operands at least this large (m·k) are packed in parallel.
 const PARALLEL_PACK: usize = 1 << 18;
