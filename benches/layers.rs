@@ -5,7 +5,7 @@
 //! (the difference is what the conv's glue costs). Prints the README's markdown table.
 //!
 //! Run: `cargo bench --bench layers` (under a minute; `-- resnet18` or `-- neck` for one piece, `-- "layer4 3x3"`
-//! for the convs whose name contains it).
+//! for the convs whose name contains it; `-- resnet50` for ResNet-50's 3x3 convs, not in the default run).
 //! Each figure is the median of at least 3 calls and 0.5 s, after one warm-up call.
 
 use std::hint::black_box;
@@ -110,6 +110,38 @@ fn resnet18() -> Vec<Layer> {
             (1, 2),
             false,
         ),
+    ]
+}
+
+/// ResNet-50's 3x3 convs on 8 images of 360x480 (the paper presets' backbone; stem and layer1 frozen). Its
+/// 1x1 convs are plain GEMMs and not listed.
+fn resnet50() -> Vec<Layer> {
+    let l = |name, count, c: (usize, usize), hw: [usize; 2], ks, frozen| {
+        layer(name, count, (8, c.0, c.1), [1, hw[0], hw[1]], ks, frozen)
+    };
+    vec![
+        l(
+            "r50 conv1 (stem) 7x7/2",
+            1,
+            (3, 64),
+            [360, 480],
+            (7, 2),
+            true,
+        ),
+        l("r50 layer1 3x3", 3, (64, 64), [90, 120], (3, 1), true),
+        l(
+            "r50 layer2.0 3x3/2",
+            1,
+            (128, 128),
+            [90, 120],
+            (3, 2),
+            false,
+        ),
+        l("r50 layer2 3x3", 3, (128, 128), [45, 60], (3, 1), false),
+        l("r50 layer3.0 3x3/2", 1, (256, 256), [45, 60], (3, 2), false),
+        l("r50 layer3 3x3", 5, (256, 256), [23, 30], (3, 1), false),
+        l("r50 layer4.0 3x3/2", 1, (512, 512), [23, 30], (3, 2), false),
+        l("r50 layer4 3x3", 2, (512, 512), [12, 15], (3, 1), false),
     ]
 }
 
@@ -281,8 +313,17 @@ fn main() {
             "IndoorImVoxelNeck 64 → 64, one 40x40x16 volume (m = Cout, n = output voxels, k = Cin·k³)",
             neck64(),
         ),
+        (
+            "resnet50",
+            "ResNet-50's 3x3 convs, 8 images of 360x480 (m = Cout, n = output positions of all images, k = Cin·k²)",
+            resnet50(),
+        ),
     ];
     for (key, title, layers) in &pieces {
+        // ResNet-50's rows take minutes: only when asked for
+        if *key == "resnet50" && filter.is_empty() {
+            continue;
+        }
         let chosen: Vec<&Layer> = layers
             .iter()
             .filter(|l| wants(key) || filter.iter().any(|f| l.name.contains(f.as_str())))

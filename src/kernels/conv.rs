@@ -13,7 +13,7 @@
 use rayon::prelude::*;
 
 use crate::kernels::gemm::{Lhs, Operand, as_f32, gemm_par, gemm_strided};
-use crate::kernels::packed::{Rhs, RowSource};
+use crate::kernels::packed::{Kernel, Rhs, RowSource, Shifted};
 use crate::tensor::{Float, Tensor};
 
 /// Upper bound on one im2col (or col2im) tile buffer, in bytes. Kept below glibc's largest mmap threshold
@@ -29,6 +29,52 @@ thread_local! {
 /// tiles on small inputs); `None` restores [`IM2COL_BUDGET_BYTES`].
 pub fn set_thread_im2col_budget(bytes: Option<usize>) {
     BUDGET_OVERRIDE.with(|b| b.set(bytes));
+}
+
+thread_local! {
+    static DIRECT_OVERRIDE: std::cell::Cell<Option<bool>> = const { std::cell::Cell::new(None) };
+}
+
+/// Forces (`Some(true)`) or forbids (`Some(false)`) direct convolutions ([`conv_direct`]) for every stride-1
+/// conv called from this thread that could run direct; `None` restores the rule of [`direct_applies`]. Tests
+/// use it to compare the direct and im2col paths at any shape.
+pub fn set_thread_direct_conv(on: Option<bool>) {
+    DIRECT_OVERRIDE.with(|d| d.set(on));
+}
+
+/// Output positions per item below which a conv keeps implicit im2col: one product per item would be too small
+/// to spread over the threads (im2col batches small items side by side).
+const DIRECT_MIN_POSITIONS: usize = 1024;
+
+/// Whether a conv runs direct: stride 1, not pointwise, on the packed kernel (tile width `nr`), with at least
+/// [`DIRECT_MIN_POSITIONS`] output positions per item and output rows of whole tiles (the neck's 40x40x16
+/// volume, rows of 16 on AVX2). Measured (docs/architecture.md "The packed GEMM"): 64 → 64 3³ forward 117 →
+/// 156 GFLOP/s; ResNet-50's images, rows of 120 and 60 (a partial tile per row), no faster than im2col.
+fn direct_applies(g: &ConvGeom, nr: usize) -> bool {
+    let wo = g.outs[2];
+    let possible = g.stride == [1, 1, 1] && !g.pointwise() && g.kdim() > 0 && g.p_out() > 0;
+    possible
+        && DIRECT_OVERRIDE
+            .with(|d| d.get())
+            .or_else(direct_env)
+            .unwrap_or_else(|| g.p_out() >= DIRECT_MIN_POSITIONS && wo % nr == 0)
+}
+
+/// `GO_N3RDET_DIRECT_CONV=on|off`: every conv that could run direct does, or none does (for comparing the two
+/// paths in one build); unset, [`direct_applies`]'s rule decides.
+fn direct_env() -> Option<bool> {
+    static CHOICE: std::sync::OnceLock<Option<bool>> = std::sync::OnceLock::new();
+    *CHOICE.get_or_init(|| match std::env::var("GO_N3RDET_DIRECT_CONV").as_deref() {
+        Ok("on") => Some(true),
+        Ok("off") => Some(false),
+        _ => None,
+    })
+}
+
+/// Whether the f32 forward of this conv (and so the input gradient of a same-size one) runs direct on this
+/// CPU: the packed kernel is in use and [`direct_applies`].
+pub fn runs_direct(g: &ConvGeom) -> bool {
+    Kernel::detected().is_some_and(|k| direct_applies(g, k.nr()))
 }
 
 fn im2col_budget() -> usize {
@@ -641,6 +687,71 @@ fn mul_im2col<T: Float>(
     }
 }
 
+/// x (n, cin, D, H, W) zero-padded by `g.pad` on every side into (n, cin, D + 2pd, H + 2ph, W + 2pw), with
+/// `slack` zeros after the last item.
+fn pad_input(x: &[f32], g: &ConvGeom, slack: usize) -> Vec<f32> {
+    let ([d, h, w], [pd, ph, pw]) = (g.ins, g.pad);
+    let (hp, wp) = (h + 2 * ph, w + 2 * pw);
+    let pvol = (d + 2 * pd) * hp * wp;
+    let mut xp = vec![0.0f32; g.n * g.cin * pvol + slack];
+    xp[..g.n * g.cin * pvol]
+        .par_chunks_mut(pvol)
+        .zip(x.par_chunks(g.p_in()))
+        .for_each(|(dst, src)| {
+            for (r, row) in src.chunks_exact(w).enumerate() {
+                let (z, y) = (r / h, r % h);
+                let o = ((z + pd) * hp + y + ph) * wp + pw;
+                dst[o..o + w].copy_from_slice(row);
+            }
+        });
+    xp
+}
+
+/// A stride-1 convolution without im2col (docs/architecture.md "The packed GEMM", direct convolutions): the
+/// input is zero-padded once, and output position (oz, oy, ox) reads padded position (oz + kz, oy + ky,
+/// ox + kx) for kernel offset (kz, ky, kx). Row (c, kz, ky, kx) of the im2col matrix is then a shifted window
+/// of the padded input, the same for every output row, so the GEMM reads it in place ([`Shifted`]): one
+/// product per item with `rows[c, kz, ky, kx] = c·vol + (kz·Hp + ky)·Wp + kx` and one run per output row
+/// starting at `(oz·Hp + oy)·Wp`. Same sums in the same order as im2col, so the same bits. None when the conv
+/// does not run direct ([`direct_applies`]) or T is not f32 on the packed kernel.
+fn conv_direct<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom) -> Option<Vec<T>> {
+    let (kernel, x32) = (Kernel::detected()?, as_f32(x)?);
+    if !runs_direct(g) {
+        return None;
+    }
+    let (p, kd) = (g.p_out(), g.kdim());
+    let lhs = Lhs::new(Operand::rows(w, kd), g.cout, kd);
+    if !lhs.is_packed() {
+        return None;
+    }
+    let ([od, oh, wo], [pd, ph, pw]) = (g.outs, g.pad);
+    let (hp, wp) = (g.ins[1] + 2 * ph, g.ins[2] + 2 * pw);
+    let pvol = (g.ins[0] + 2 * pd) * hp * wp;
+    // a run's last tile reads up to NR - 1 floats past the padded item (see Shifted)
+    let xp = pad_input(x32, g, kernel.nr());
+    let rows: Vec<usize> = (0..kd)
+        .map(|r| {
+            let (kz, ky, kx) = kernel_offsets(g, r % g.kk());
+            (r / g.kk()) * pvol + (kz * hp + ky) * wp + kx
+        })
+        .collect();
+    let starts: Vec<usize> = (0..od * oh)
+        .map(|r| ((r / oh) * hp + r % oh) * wp)
+        .collect();
+    let mut y = vec![T::zero(); g.n * g.cout * p];
+    let par = gemm_par();
+    for (b, yb) in y.chunks_exact_mut(g.cout * p).enumerate() {
+        let src = Shifted {
+            data: &xp[b * g.cin * pvol..],
+            rows: &rows,
+            run: wo,
+            starts: &starts,
+        };
+        lhs.mul_generated(p, Rhs::Shifted(&src), yb, p, false, bias, par);
+    }
+    Some(y)
+}
+
 /// Forward convolution: x (n, cin, p_in), w (cout, kdim), optional bias (cout) -> y (n, cout, p_out).
 /// Y[:, chunk] = W · col(x) per column chunk, W packed once for all chunks, the bias added in the GEMM's store.
 pub fn conv_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom) -> Vec<T> {
@@ -649,6 +760,9 @@ pub fn conv_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom
     assert_eq!(w.len(), g.cout * kd, "conv weight size");
     if let Some(g1) = g.strided_pointwise() {
         return conv_forward(&subsample(x, g), w, bias, &g1);
+    }
+    if let Some(y) = conv_direct(x, w, bias, g) {
+        return y;
     }
     let mut y = vec![T::zero(); g.n * g.cout * p];
     let par = gemm_par();

@@ -103,34 +103,36 @@ impl Kernel {
         }
     }
 
-    /// Runs the microkernel on the first `h` rows (1..=MR) of one tile. See [`Tile`].
+    /// Runs the microkernel on the first `h` rows (1..=MR) of one tile; `IND`: B's rows are read in place
+    /// through `t.rows` (see [`Tile`]).
     ///
     /// # Safety
-    /// `t` must satisfy the contract documented on [`Tile`] for `h` rows, and the CPU must support `self`.
-    unsafe fn run(self, t: &Tile, h: usize) {
+    /// `t` must satisfy the contract documented on [`Tile`] for `h` rows (with `t.rows` non-null iff `IND`),
+    /// and the CPU must support `self`.
+    unsafe fn run<const IND: bool>(self, t: &Tile, h: usize) {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: forwarded from this function's contract.
         unsafe {
             use x86::{tile_avx2 as t2, tile_avx512 as t5};
             match (self, h) {
-                (Kernel::Avx512, 12) => t5::<12>(t),
-                (Kernel::Avx512, 11) => t5::<11>(t),
-                (Kernel::Avx512, 10) => t5::<10>(t),
-                (Kernel::Avx512, 9) => t5::<9>(t),
-                (Kernel::Avx512, 8) => t5::<8>(t),
-                (Kernel::Avx512, 7) => t5::<7>(t),
-                (Kernel::Avx512, 6) => t5::<6>(t),
-                (Kernel::Avx512, 5) => t5::<5>(t),
-                (Kernel::Avx512, 4) => t5::<4>(t),
-                (Kernel::Avx512, 3) => t5::<3>(t),
-                (Kernel::Avx512, 2) => t5::<2>(t),
-                (Kernel::Avx512, 1) => t5::<1>(t),
-                (Kernel::Avx2, 6) => t2::<6>(t),
-                (Kernel::Avx2, 5) => t2::<5>(t),
-                (Kernel::Avx2, 4) => t2::<4>(t),
-                (Kernel::Avx2, 3) => t2::<3>(t),
-                (Kernel::Avx2, 2) => t2::<2>(t),
-                (Kernel::Avx2, 1) => t2::<1>(t),
+                (Kernel::Avx512, 12) => t5::<12, IND>(t),
+                (Kernel::Avx512, 11) => t5::<11, IND>(t),
+                (Kernel::Avx512, 10) => t5::<10, IND>(t),
+                (Kernel::Avx512, 9) => t5::<9, IND>(t),
+                (Kernel::Avx512, 8) => t5::<8, IND>(t),
+                (Kernel::Avx512, 7) => t5::<7, IND>(t),
+                (Kernel::Avx512, 6) => t5::<6, IND>(t),
+                (Kernel::Avx512, 5) => t5::<5, IND>(t),
+                (Kernel::Avx512, 4) => t5::<4, IND>(t),
+                (Kernel::Avx512, 3) => t5::<3, IND>(t),
+                (Kernel::Avx512, 2) => t5::<2, IND>(t),
+                (Kernel::Avx512, 1) => t5::<1, IND>(t),
+                (Kernel::Avx2, 6) => t2::<6, IND>(t),
+                (Kernel::Avx2, 5) => t2::<5, IND>(t),
+                (Kernel::Avx2, 4) => t2::<4, IND>(t),
+                (Kernel::Avx2, 3) => t2::<3, IND>(t),
+                (Kernel::Avx2, 2) => t2::<2, IND>(t),
+                (Kernel::Avx2, 1) => t2::<1, IND>(t),
                 _ => unreachable!("tile height {h} out of range for {self:?}"),
             }
         }
@@ -197,6 +199,26 @@ pub enum Rhs<'a> {
     Rows(&'a dyn RowSource),
     /// B is the transpose of the source: `B[p, j] = S[j, p]` (colᵀ in a weight gradient).
     RowsTransposed(&'a dyn RowSource),
+    /// B read in place, never packed (a direct convolution over a zero-padded input).
+    Shifted(&'a Shifted<'a>),
+}
+
+/// A B operand whose rows are shifted windows of one buffer: `B[p, j] = data[rows[p] + base(j)]`, where the
+/// columns come in runs of `run` (an output row of a stride-1 conv) and `base(j) = starts[j / run] + j % run`.
+/// A tile of columns inside one run then reads each of its rows as `NR` contiguous floats, so the microkernel
+/// loads B straight from `data` (see docs/architecture.md "The packed GEMM", direct convolutions).
+///
+/// `data` must hold `max(rows) + max(starts) + run + NR - 1` floats: a tile at the end of a run reads a full
+/// vector past it (those lanes are dropped).
+pub struct Shifted<'a> {
+    /// The buffer all rows read from (a zero-padded conv input).
+    pub data: &'a [f32],
+    /// Offset of each of B's k rows.
+    pub rows: &'a [usize],
+    /// Columns per run.
+    pub run: usize,
+    /// Offset of each run's first column (n / run of them).
+    pub starts: &'a [usize],
 }
 
 /// Rows of B generated at a time by [`Rhs::Rows`] before they are packed (a 16 x 480 block stays in L1).
@@ -220,15 +242,18 @@ impl Epilogue<'_> {
 }
 
 /// One microkernel call on the first h rows (h ≤ MR) of a tile: `c[i*ldc + j] (= or +=) Σ_p a[p*MR + i] ·
-/// b[p*NR + j]` for i < h, j < NR, then the epilogue if `bias` is non-null or `relu`.
+/// B_p[j]` for i < h, j < NR, then the epilogue if `bias` is non-null or `relu`. B's row p is `b + p*NR`
+/// (packed), or `b + rows[p]` when `rows` is non-null (read in place, [`Shifted`]).
 ///
-/// Contract: `a` points to `kc * MR` readable floats, `b` to `kc * NR`, `c` to an `h x NR` block with row
-/// stride `ldc` that is writable and not accessed by anyone else during the call; `bias` is null or points to
-/// h readable floats.
+/// Contract: `a` points to `kc * MR` readable floats; `b` to `kc * NR` (packed), or `b + rows[p]` to NR
+/// readable floats for every p < kc, `rows` to kc offsets; `c` to an `h x NR` block with row stride `ldc`
+/// that is writable and not accessed by anyone else during the call; `bias` is null or points to h readable
+/// floats.
 struct Tile {
     kc: usize,
     a: *const f32,
     b: *const f32,
+    rows: *const usize,
     c: *mut f32,
     ldc: usize,
     load: bool,
@@ -364,6 +389,9 @@ pub fn gemm_prepacked(
     if let Rhs::View(v) = &b {
         check_view(v, k, n, "B");
     }
+    if let Rhs::Shifted(s) = &b {
+        check_shifted(s, k, n, kernel.nr());
+    }
     if let Some(bias) = epi.bias {
         assert_eq!(bias.len(), m, "gemm_packed: bias length");
     }
@@ -386,10 +414,17 @@ pub fn gemm_prepacked(
         1
     };
     let nr = kernel.nr();
+    // chunks are whole runs of a shifted B when runs are short, so that tiles start at a run's start
+    let unit = match &b {
+        Rhs::Shifted(s) if s.run <= NC => s.run,
+        _ => nr,
+    };
     let nc = if threads == 1 {
-        NC
+        NC / unit * unit
     } else {
-        n.div_ceil(2 * threads).next_multiple_of(nr).clamp(nr, NC)
+        n.div_ceil(2 * threads)
+            .next_multiple_of(unit)
+            .clamp(unit, NC / unit * unit)
     };
     let nb = n.div_ceil(nc);
     let panels = m.div_ceil(kernel.mr());
@@ -434,6 +469,26 @@ fn check_view(v: &View, rows: usize, cols: usize, name: &str) {
             "gemm_packed: {name} view out of bounds"
         );
     }
+}
+
+/// Checks a shifted B against its k x n shape and the reads of its last tiles (see [`Shifted`]).
+fn check_shifted(s: &Shifted, k: usize, n: usize, nr: usize) {
+    assert_eq!(
+        s.rows.len(),
+        k,
+        "gemm_packed: shifted B has {} rows, k = {k}",
+        s.rows.len()
+    );
+    assert!(
+        s.run > 0 && s.starts.len() * s.run == n,
+        "gemm_packed: shifted B's runs do not cover n = {n}"
+    );
+    let reach =
+        s.rows.iter().max().unwrap_or(&0) + s.starts.iter().max().unwrap_or(&0) + s.run + nr - 1;
+    assert!(
+        reach <= s.data.len(),
+        "gemm_packed: shifted B reads past its buffer"
+    );
 }
 
 /// [`PackedA::new`] for a compile-time panel height.
@@ -540,6 +595,7 @@ fn pack_b<'b>(
                 pack(&v, 0, kc, 0..w, &mut out[jp * kc * nr..(jp + 1) * kc * nr]);
             }
         }
+        Rhs::Shifted(_) => unreachable!("a shifted B is read in place (Block::run_shifted)"),
     }
     out
 }
@@ -662,6 +718,10 @@ impl Block<'_> {
     /// `c` must point to C with at least (m - 1)·ldc + n elements, and no one else may access this block's
     /// rectangle of C during the call.
     unsafe fn run(&self, c: SharedC) {
+        if let Rhs::Shifted(s) = self.b {
+            // SAFETY: forwarded from this function's contract.
+            return unsafe { self.run_shifted(c, s) };
+        }
         let (mr, nr) = (self.kernel.mr(), self.kernel.nr());
         let panels_m = self.m.div_ceil(mr);
         PACK_B.with(|buf| {
@@ -688,6 +748,7 @@ impl Block<'_> {
                             kc,
                             a: self.pa[a_off + (i0 / mr) * kc * mr..].as_ptr(),
                             b,
+                            rows: std::ptr::null(),
                             load,
                             bias,
                             relu: last && self.epi.relu,
@@ -699,6 +760,50 @@ impl Block<'_> {
                 a_off += kc * panels_m * mr;
             }
         });
+    }
+
+    /// [`Block::run`] for a [`Shifted`] B: no packing; per k block, the tiles walk each run of the block's
+    /// columns (a run's last tile may be partial), and under each tile all the block's row panels, reading B's
+    /// rows in place. The same tiles' sums in the same order as a packed B, so the same bits.
+    ///
+    /// # Safety
+    /// As [`Block::run`].
+    unsafe fn run_shifted(&self, c: SharedC, s: &Shifted) {
+        let (mr, nr) = (self.kernel.mr(), self.kernel.nr());
+        let panels_m = self.m.div_ceil(mr);
+        let mut a_off = 0;
+        for pc in (0..self.k).step_by(KC) {
+            let kc = KC.min(self.k - pc);
+            let last = pc + kc == self.k;
+            let load = pc > 0 || self.acc;
+            let mut j0 = self.cols.start;
+            while j0 < self.cols.end {
+                let t = j0 % s.run;
+                let w = nr.min(s.run - t).min(self.cols.end - j0);
+                // checked by check_shifted: start + t + rows[p] + NR ≤ data.len()
+                let b = s.data[s.starts[j0 / s.run] + t..].as_ptr();
+                for i0 in self.rows.clone().step_by(mr) {
+                    let h = mr.min(self.m - i0);
+                    let tile = TileArgs {
+                        kc,
+                        a: self.pa[a_off + (i0 / mr) * kc * mr..].as_ptr(),
+                        b,
+                        rows: s.rows[pc..pc + kc].as_ptr(),
+                        load,
+                        bias: if last {
+                            self.epi.bias.map(|b| &b[i0..i0 + h])
+                        } else {
+                            None
+                        },
+                        relu: last && self.epi.relu,
+                    };
+                    // SAFETY: the tile (i0.., j0..) of h x w lies inside this block's rectangle of C.
+                    unsafe { self.tile(tile, c.0.add(i0 * self.ldc + j0), h, w) };
+                }
+                j0 += w;
+            }
+            a_off += kc * panels_m * mr;
+        }
     }
 
     /// Runs the kernel on an h x w tile at `c`: a tile of full width straight into C (any h), a partial width
@@ -715,14 +820,16 @@ impl Block<'_> {
                 kc: t.kc,
                 a: t.a,
                 b: t.b,
+                rows: t.rows,
                 c,
                 ldc: self.ldc,
                 load: t.load,
                 bias,
                 relu: t.relu,
             };
-            // SAFETY: a, b hold kc·MR, kc·NR packed floats; c is the caller's h x NR block; bias has h floats.
-            unsafe { self.kernel.run(&tile, h) };
+            // SAFETY: a holds kc·MR packed floats, b kc·NR (or NR at each row offset, checked by
+            // check_shifted); c is the caller's h x NR block; bias has h floats.
+            unsafe { run_tile(self.kernel, &tile, h) };
             return;
         }
         // a partial width goes through a full-width local buffer
@@ -739,14 +846,15 @@ impl Block<'_> {
             kc: t.kc,
             a: t.a,
             b: t.b,
+            rows: t.rows,
             c: buf.as_mut_ptr(),
             ldc: nr,
             load: t.load,
             bias,
             relu: t.relu,
         };
-        // SAFETY: buf holds h x NR ≤ 12 x 32 floats with row stride NR; bias has h floats.
-        unsafe { self.kernel.run(&tile, h) };
+        // SAFETY: buf holds h x NR ≤ 12 x 32 floats with row stride NR; a and b as above; bias has h floats.
+        unsafe { run_tile(self.kernel, &tile, h) };
         for i in 0..h {
             for j in 0..w {
                 // SAFETY: as above.
@@ -756,11 +864,28 @@ impl Block<'_> {
     }
 }
 
+/// [`Kernel::run`] with B packed, or read in place when `t.rows` is non-null.
+///
+/// # Safety
+/// As [`Kernel::run`].
+unsafe fn run_tile(kernel: Kernel, t: &Tile, h: usize) {
+    // SAFETY: forwarded.
+    unsafe {
+        if t.rows.is_null() {
+            kernel.run::<false>(t, h)
+        } else {
+            kernel.run::<true>(t, h)
+        }
+    }
+}
+
 /// The per-tile arguments that vary inside a block.
 struct TileArgs<'a> {
     kc: usize,
     a: *const f32,
     b: *const f32,
+    /// Null for a packed B; B's row offsets for a [`Shifted`] one.
+    rows: *const usize,
     load: bool,
     bias: Option<&'a [f32]>,
     relu: bool,
@@ -782,13 +907,14 @@ mod x86 {
             /// # Safety
             /// The CPU supports the target features, and `t` satisfies [`Tile`]'s contract.
             #[target_feature(enable = $feature)]
-            pub unsafe fn $name<const H: usize>(t: &Tile) {
+            pub unsafe fn $name<const H: usize, const IND: bool>(t: &Tile) {
                 const MR: usize = $mr;
                 const { assert!(H >= 1 && H <= MR) };
                 const L: usize = $lanes;
                 // SAFETY (whole body): every pointer offset stays inside the extents Tile's contract
-                // guarantees: a + p·MR + i < kc·MR (i < H ≤ MR), b + p·2L + 2L ≤ kc·2L, c + i·ldc + 2L ≤ the
-                // tile's H rows, bias + i < H.
+                // guarantees: a + p·MR + i < kc·MR (i < H ≤ MR), b + p·2L + 2L ≤ kc·2L (packed) or
+                // b + rows[p] + 2L readable (IND, rows + p < kc), c + i·ldc + 2L ≤ the tile's H rows,
+                // bias + i < H.
                 unsafe {
                     let mut c0 = [$zero(); H];
                     let mut c1 = [$zero(); H];
@@ -801,16 +927,19 @@ mod x86 {
                         }
                     }
                     let (mut a, mut b) = (t.a, t.b);
-                    for _ in 0..t.kc {
-                        let b0 = $load(b);
-                        let b1 = $load(b.add(L));
+                    for p in 0..t.kc {
+                        let bp = if IND { t.b.add(*t.rows.add(p)) } else { b };
+                        let b0 = $load(bp);
+                        let b1 = $load(bp.add(L));
                         for i in 0..H {
                             let av = $set1(*a.add(i));
                             c0[i] = $fma(av, b0, c0[i]);
                             c1[i] = $fma(av, b1, c1[i]);
                         }
                         a = a.add(MR);
-                        b = b.add(2 * L);
+                        if !IND {
+                            b = b.add(2 * L);
+                        }
                     }
                     if t.load {
                         for i in 0..H {

@@ -4,9 +4,11 @@
 use crate::common::*;
 use go_n3rdet::Tensor;
 use go_n3rdet::kernels::conv::{
-    ConvGeom, conv_backward_data, conv_backward_weight, conv_forward, set_thread_im2col_budget,
+    ConvGeom, conv_backward_data, conv_backward_weight, conv_forward, runs_direct,
+    set_thread_direct_conv, set_thread_im2col_budget,
 };
 use go_n3rdet::kernels::gemm::{gemm, gemm_into_strided, gemm_matrixmultiply};
+use go_n3rdet::kernels::packed::Kernel;
 
 /// Direct 3D convolution in f64 by its definition.
 #[allow(clippy::too_many_arguments)]
@@ -182,6 +184,75 @@ fn implicit_im2col_matches_stored_and_gradients_are_adjoints() {
                 );
             }
         }
+    }
+}
+
+/// Direct convolutions (stride 1, B read in place from the zero-padded input) give the same bits as implicit
+/// im2col, forward (with a bias) and for the input gradient of same-size convs (the forward of the flipped
+/// weights), and match the definition: rows of a tile's width, longer (two tiles and a partial one) and
+/// shorter, several k blocks, partial row panels, two items, a 5x5 kernel and an unpadded 3x3x3; on 1 and 2
+/// threads.
+#[test]
+fn direct_conv_matches_im2col_bit_for_bit() {
+    let cases = [
+        // (n, cin, cout, ins, k, pad)
+        (2, 12, 13, [5, 9, 16], [3, 3, 3], [1, 1, 1]),
+        (1, 3, 7, [1, 11, 37], [1, 3, 3], [0, 1, 1]),
+        (2, 5, 4, [1, 6, 5], [1, 5, 5], [0, 2, 2]),
+        (1, 4, 9, [3, 8, 20], [3, 3, 3], [0, 0, 0]),
+        (1, 10, 6, [4, 4, 40], [3, 3, 3], [1, 1, 1]),
+    ];
+    for (i, &(n, cin, cout, ins, k, p)) in cases.iter().enumerate() {
+        let g = ConvGeom::new(n, cin, cout, ins, k, [1; 3], p);
+        let x = rt(&[n, cin, ins[0], ins[1], ins[2]], -1.0, 1.0, 600 + i as u64);
+        let w = rt(&[cout, cin, k[0], k[1], k[2]], -1.0, 1.0, 700 + i as u64);
+        let b = rt(&[cout], -1.0, 1.0, 800 + i as u64);
+        let dy = rt(&[n * cout * g.p_out()], -1.0, 1.0, 900 + i as u64);
+        let (x32, w32, b32, dy32) = (
+            x.cast::<f32>(),
+            w.cast::<f32>(),
+            b.cast::<f32>(),
+            dy.cast::<f32>(),
+        );
+        let run = |direct, threads| {
+            in_pool(threads, || {
+                set_thread_direct_conv(Some(direct));
+                assert_eq!(runs_direct(&g), direct && Kernel::detected().is_some());
+                let y = conv_forward(x32.data(), w32.data(), Some(b32.data()), &g);
+                let dx = conv_backward_data(dy32.data(), w32.data(), &g);
+                set_thread_direct_conv(None);
+                (y, dx)
+            })
+        };
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let (y0, dx0) = run(false, 2);
+        let (y1, dx1) = run(true, 2);
+        let (y2, dx2) = run(true, 1);
+        assert_eq!(bits(&y0), bits(&y1), "case {i}: forward bits");
+        assert_eq!(bits(&dx0), bits(&dx1), "case {i}: input-gradient bits");
+        assert_eq!(
+            bits(&y1),
+            bits(&y2),
+            "case {i}: forward bits, 1 vs 2 threads"
+        );
+        assert_eq!(
+            bits(&dx1),
+            bits(&dx2),
+            "case {i}: input-gradient bits, 1 vs 2 threads"
+        );
+        let xs = [n, cin, ins[0], ins[1], ins[2]];
+        let ws = [cout, cin, k[0], k[1], k[2]];
+        let (want, _) = naive_conv3d(x.data(), xs, w.data(), ws, Some(b.data()), [1; 3], p);
+        let err = want
+            .iter()
+            .zip(&y1)
+            .map(|(a, &b)| (a - b as f64).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            err < 1e-5 * g.kdim() as f64,
+            "case {i}: direct forward error {err}"
+        );
+        assert!(y1.iter().any(|v| v.abs() > 0.5) && dx1.iter().any(|v| v.abs() > 0.5));
     }
 }
 
