@@ -7,9 +7,10 @@
 //! dimension is n, the spatial positions):
 //! - A (m x k) is packed once per call into panels of [`MR`] rows: for each k block of [`KC`], each panel is
 //!   `kc x MR` contiguous (alpha folded in), zero-padded past m (≤ 12 KB).
-//! - B (k x n) is packed per task into a `kc x nc` block of `NR`-column panels (≤ 480 KB). The task walks the
-//!   panels, and under each one all its row panels: the B panel (`kc x NR`, 16 KB on AVX2) stays in L1 while
-//!   the A panels stream past it.
+//! - B (k x n) is packed per task into `NR`-column panels: a stored B one panel at a time, a generated one
+//!   (implicit im2col) a `kc x nc` block (≤ 480 KB) at a time. The task walks the panels, and under each one
+//!   all its row panels: the B panel (`kc x NR`, 16 KB on AVX2) stays in L1 while the A panels stream past
+//!   it. A [`Shifted`] B (a direct convolution) is not packed at all.
 //! - The microkernel sums one k block of an `MR x NR` tile of C in registers from zero, then adds it to C
 //!   (prefetched during the loop) or stores it.
 //!
@@ -730,13 +731,27 @@ impl Block<'_> {
             for pc in (0..self.k).step_by(KC) {
                 let kc = KC.min(self.k - pc);
                 let last = pc + kc == self.k;
-                let pb = pack_b(self.kernel, self.b, pc, kc, &self.cols, pb, tmp);
+                // a stored B is packed one panel at a time, just before its tiles (the panel is hot in L1
+                // and A's panels keep L2); a generated B a whole block at a time (its rows are made in
+                // pieces of the block's width)
+                let per_panel = matches!(self.b, Rhs::View(_));
+                let block = if per_panel {
+                    std::ptr::null()
+                } else {
+                    pack_b(self.kernel, self.b, pc, kc, &self.cols, pb, tmp).as_ptr()
+                };
                 let load = pc > 0 || self.acc;
                 // B's NR-column panel (kc x NR, 16 KB on AVX2) stays in L1 while the A panels of all the
                 // block's rows stream past it from L2
                 for (jp, j0) in self.cols.clone().step_by(nr).enumerate() {
                     let w = nr.min(self.cols.end - j0);
-                    let b = pb[jp * kc * nr..].as_ptr();
+                    let b = if per_panel {
+                        pack_b(self.kernel, self.b, pc, kc, &(j0..j0 + w), pb, tmp).as_ptr()
+                    } else {
+                        // SAFETY: the packed block holds one kc x NR panel per NR columns of the block's
+                        // columns, and `pb`, which owns it, is not touched again in this k block.
+                        unsafe { block.add(jp * kc * nr) }
+                    };
                     for i0 in self.rows.clone().step_by(mr) {
                         let h = mr.min(self.m - i0);
                         let bias = if last {
