@@ -46,18 +46,21 @@ pub fn set_thread_direct_conv(on: Option<bool>) {
 /// to spread over the threads (im2col batches small items side by side).
 const DIRECT_MIN_POSITIONS: usize = 1024;
 
-/// Whether a conv runs direct: stride 1, not pointwise, on the packed kernel (tile width `nr`), with at least
-/// [`DIRECT_MIN_POSITIONS`] output positions per item and output rows of whole tiles (the neck's 40x40x16
-/// volume, rows of 16 on AVX2). Measured (docs/architecture.md "The packed GEMM"): 64 → 64 3³ forward 117 →
-/// 156 GFLOP/s; ResNet-50's images, rows of 120 and 60 (a partial tile per row), no faster than im2col.
+/// Whether a conv runs direct: stride 1, not pointwise, output rows of whole vectors (a multiple of NR/2 = 8 on
+/// AVX2: each half of a tile then lies in one row), on the packed kernel (tile width `nr`), and at least
+/// [`DIRECT_MIN_POSITIONS`] output positions per item. See docs/architecture.md "The packed GEMM" for what
+/// was measured.
 fn direct_applies(g: &ConvGeom, nr: usize) -> bool {
-    let wo = g.outs[2];
-    let possible = g.stride == [1, 1, 1] && !g.pointwise() && g.kdim() > 0 && g.p_out() > 0;
+    let possible = g.stride == [1, 1, 1]
+        && !g.pointwise()
+        && g.kdim() > 0
+        && g.p_out() > 0
+        && g.outs[2] % (nr / 2) == 0;
     possible
         && DIRECT_OVERRIDE
             .with(|d| d.get())
             .or_else(direct_env)
-            .unwrap_or_else(|| g.p_out() >= DIRECT_MIN_POSITIONS && wo % nr == 0)
+            .unwrap_or_else(|| g.p_out() >= DIRECT_MIN_POSITIONS)
 }
 
 /// `GO_N3RDET_DIRECT_CONV=on|off`: every conv that could run direct does, or none does (for comparing the two
@@ -727,7 +730,7 @@ fn conv_direct<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom) -> 
     let ([od, oh, wo], [pd, ph, pw]) = (g.outs, g.pad);
     let (hp, wp) = (g.ins[1] + 2 * ph, g.ins[2] + 2 * pw);
     let pvol = (g.ins[0] + 2 * pd) * hp * wp;
-    // a run's last tile reads up to NR - 1 floats past the padded item (see Shifted)
+    // the last tile may read half a tile past the padded item (see Shifted)
     let xp = pad_input(x32, g, kernel.nr());
     let rows: Vec<usize> = (0..kd)
         .map(|r| {

@@ -206,11 +206,12 @@ pub enum Rhs<'a> {
 
 /// A B operand whose rows are shifted windows of one buffer: `B[p, j] = data[rows[p] + base(j)]`, where the
 /// columns come in runs of `run` (an output row of a stride-1 conv) and `base(j) = starts[j / run] + j % run`.
-/// A tile of columns inside one run then reads each of its rows as `NR` contiguous floats, so the microkernel
-/// loads B straight from `data` (see docs/architecture.md "The packed GEMM", direct convolutions).
+/// `run` is a multiple of NR/2 (a vector), so each half of a tile lies inside one run and the microkernel
+/// loads it straight from `data` as NR/2 contiguous floats (see docs/architecture.md "The packed GEMM", direct
+/// convolutions).
 ///
-/// `data` must hold `max(rows) + max(starts) + run + NR - 1` floats: a tile at the end of a run reads a full
-/// vector past it (those lanes are dropped).
+/// `data` must hold `max(rows) + max(starts) + run + NR/2` floats: the last tile of an n that is an odd number
+/// of halves reads one vector past the last run (those lanes are dropped).
 pub struct Shifted<'a> {
     /// The buffer all rows read from (a zero-padded conv input).
     pub data: &'a [f32],
@@ -244,17 +245,20 @@ impl Epilogue<'_> {
 
 /// One microkernel call on the first h rows (h ≤ MR) of a tile: `c[i*ldc + j] (= or +=) Σ_p a[p*MR + i] ·
 /// B_p[j]` for i < h, j < NR, then the epilogue if `bias` is non-null or `relu`. B's row p is `b + p*NR`
-/// (packed), or `b + rows[p]` when `rows` is non-null (read in place, [`Shifted`]).
+/// (packed), or, when `rows` is non-null (read in place, [`Shifted`]), its first NR/2 lanes are at
+/// `b + rows[p]` and its last NR/2 at `b1 + rows[p]`.
 ///
-/// Contract: `a` points to `kc * MR` readable floats; `b` to `kc * NR` (packed), or `b + rows[p]` to NR
-/// readable floats for every p < kc, `rows` to kc offsets; `c` to an `h x NR` block with row stride `ldc`
-/// that is writable and not accessed by anyone else during the call; `bias` is null or points to h readable
-/// floats.
+/// Contract: `a` points to `kc * MR` readable floats; `b` to `kc * NR` (packed), or `b + rows[p]` and
+/// `b1 + rows[p]` each to NR/2 readable floats for every p < kc, `rows` to kc offsets; `c` to an `h x NR`
+/// block with row stride `ldc` that is writable and not accessed by anyone else during the call; `bias` is
+/// null or points to h readable floats.
 struct Tile {
     kc: usize,
     a: *const f32,
     b: *const f32,
     rows: *const usize,
+    /// With `rows`: the base of the tile's second half (lanes L..2L of B's rows).
+    b1: *const f32,
     c: *mut f32,
     ldc: usize,
     load: bool,
@@ -415,17 +419,10 @@ pub fn gemm_prepacked(
         1
     };
     let nr = kernel.nr();
-    // chunks are whole runs of a shifted B when runs are short, so that tiles start at a run's start
-    let unit = match &b {
-        Rhs::Shifted(s) if s.run <= NC => s.run,
-        _ => nr,
-    };
     let nc = if threads == 1 {
-        NC / unit * unit
+        NC
     } else {
-        n.div_ceil(2 * threads)
-            .next_multiple_of(unit)
-            .clamp(unit, NC / unit * unit)
+        n.div_ceil(2 * threads).next_multiple_of(nr).clamp(nr, NC)
     };
     let nb = n.div_ceil(nc);
     let panels = m.div_ceil(kernel.mr());
@@ -484,8 +481,13 @@ fn check_shifted(s: &Shifted, k: usize, n: usize, nr: usize) {
         s.run > 0 && s.starts.len() * s.run == n,
         "gemm_packed: shifted B's runs do not cover n = {n}"
     );
+    assert_eq!(
+        s.run % (nr / 2),
+        0,
+        "gemm_packed: shifted B's runs are not whole vectors"
+    );
     let reach =
-        s.rows.iter().max().unwrap_or(&0) + s.starts.iter().max().unwrap_or(&0) + s.run + nr - 1;
+        s.rows.iter().max().unwrap_or(&0) + s.starts.iter().max().unwrap_or(&0) + s.run + nr / 2;
     assert!(
         reach <= s.data.len(),
         "gemm_packed: shifted B reads past its buffer"
@@ -764,6 +766,7 @@ impl Block<'_> {
                             a: self.pa[a_off + (i0 / mr) * kc * mr..].as_ptr(),
                             b,
                             rows: std::ptr::null(),
+                            b1: std::ptr::null(),
                             load,
                             bias,
                             relu: last && self.epi.relu,
@@ -777,9 +780,9 @@ impl Block<'_> {
         });
     }
 
-    /// [`Block::run`] for a [`Shifted`] B: no packing; per k block, the tiles walk each run of the block's
-    /// columns (a run's last tile may be partial), and under each tile all the block's row panels, reading B's
-    /// rows in place. The same tiles' sums in the same order as a packed B, so the same bits.
+    /// [`Block::run`] for a [`Shifted`] B: no packing; per k block, the block's NR-column tiles, each read as
+    /// two halves (each inside one run), and under each tile all the block's row panels, reading B's rows in
+    /// place. The same tiles' sums in the same order as a packed B, so the same bits.
     ///
     /// # Safety
     /// As [`Block::run`].
@@ -791,12 +794,21 @@ impl Block<'_> {
             let kc = KC.min(self.k - pc);
             let last = pc + kc == self.k;
             let load = pc > 0 || self.acc;
-            let mut j0 = self.cols.start;
-            while j0 < self.cols.end {
-                let t = j0 % s.run;
-                let w = nr.min(s.run - t).min(self.cols.end - j0);
-                // checked by check_shifted: start + t + rows[p] + NR ≤ data.len()
-                let b = s.data[s.starts[j0 / s.run] + t..].as_ptr();
+            let half = nr / 2;
+            let base = |j: usize| s.starts[j / s.run] + j % s.run;
+            for j0 in self.cols.clone().step_by(nr) {
+                let w = nr.min(self.cols.end - j0);
+                // a tile of one half (the end of n) reads its second half right after its first; both stay
+                // inside data (check_shifted)
+                let (b0, b1) = (
+                    base(j0),
+                    if w > half {
+                        base(j0 + half)
+                    } else {
+                        base(j0) + half
+                    },
+                );
+                let (b, b1) = (s.data[b0..].as_ptr(), s.data[b1..].as_ptr());
                 for i0 in self.rows.clone().step_by(mr) {
                     let h = mr.min(self.m - i0);
                     let tile = TileArgs {
@@ -804,6 +816,7 @@ impl Block<'_> {
                         a: self.pa[a_off + (i0 / mr) * kc * mr..].as_ptr(),
                         b,
                         rows: s.rows[pc..pc + kc].as_ptr(),
+                        b1,
                         load,
                         bias: if last {
                             self.epi.bias.map(|b| &b[i0..i0 + h])
@@ -815,7 +828,6 @@ impl Block<'_> {
                     // SAFETY: the tile (i0.., j0..) of h x w lies inside this block's rectangle of C.
                     unsafe { self.tile(tile, c.0.add(i0 * self.ldc + j0), h, w) };
                 }
-                j0 += w;
             }
             a_off += kc * panels_m * mr;
         }
@@ -836,6 +848,7 @@ impl Block<'_> {
                 a: t.a,
                 b: t.b,
                 rows: t.rows,
+                b1: t.b1,
                 c,
                 ldc: self.ldc,
                 load: t.load,
@@ -862,6 +875,7 @@ impl Block<'_> {
             a: t.a,
             b: t.b,
             rows: t.rows,
+            b1: t.b1,
             c: buf.as_mut_ptr(),
             ldc: nr,
             load: t.load,
@@ -901,6 +915,8 @@ struct TileArgs<'a> {
     b: *const f32,
     /// Null for a packed B; B's row offsets for a [`Shifted`] one.
     rows: *const usize,
+    /// The second half's base for a [`Shifted`] B.
+    b1: *const f32,
     load: bool,
     bias: Option<&'a [f32]>,
     relu: bool,
@@ -928,7 +944,7 @@ mod x86 {
                 const L: usize = $lanes;
                 // SAFETY (whole body): every pointer offset stays inside the extents Tile's contract
                 // guarantees: a + p·MR + i < kc·MR (i < H ≤ MR), b + p·2L + 2L ≤ kc·2L (packed) or
-                // b + rows[p] + 2L readable (IND, rows + p < kc), c + i·ldc + 2L ≤ the tile's H rows,
+                // b + rows[p] + L and b1 + rows[p] + L readable (IND, rows + p < kc), c + i·ldc + 2L ≤ the tile's H rows,
                 // bias + i < H.
                 unsafe {
                     let mut c0 = [$zero(); H];
@@ -943,9 +959,12 @@ mod x86 {
                     }
                     let (mut a, mut b) = (t.a, t.b);
                     for p in 0..t.kc {
-                        let bp = if IND { t.b.add(*t.rows.add(p)) } else { b };
-                        let b0 = $load(bp);
-                        let b1 = $load(bp.add(L));
+                        let (b0, b1) = if IND {
+                            let r = *t.rows.add(p);
+                            ($load(t.b.add(r)), $load(t.b1.add(r)))
+                        } else {
+                            ($load(b), $load(b.add(L)))
+                        };
                         for i in 0..H {
                             let av = $set1(*a.add(i));
                             c0[i] = $fma(av, b0, c0[i]);

@@ -189,18 +189,18 @@ fn implicit_im2col_matches_stored_and_gradients_are_adjoints() {
 
 /// Direct convolutions (stride 1, B read in place from the zero-padded input) give the same bits as implicit
 /// im2col, forward (with a bias) and for the input gradient of same-size convs (the forward of the flipped
-/// weights), and match the definition: rows of a tile's width, longer (two tiles and a partial one) and
-/// shorter, several k blocks, partial row panels, two items, a 5x5 kernel and an unpadded 3x3x3; on 1 and 2
-/// threads.
+/// weights), and match the definition: rows of a tile's width and of an odd number of half tiles (8, 24, 40:
+/// tiles whose halves lie in two rows), an odd number of halves in all (a last tile of one half), several k
+/// blocks, partial row panels, two items, a 5x5 kernel and an unpadded 3x3x3; on 1 and 2 threads.
 #[test]
 fn direct_conv_matches_im2col_bit_for_bit() {
     let cases = [
         // (n, cin, cout, ins, k, pad)
         (2, 12, 13, [5, 9, 16], [3, 3, 3], [1, 1, 1]),
-        (1, 3, 7, [1, 11, 37], [1, 3, 3], [0, 1, 1]),
-        (2, 5, 4, [1, 6, 5], [1, 5, 5], [0, 2, 2]),
-        (1, 4, 9, [3, 8, 20], [3, 3, 3], [0, 0, 0]),
-        (1, 10, 6, [4, 4, 40], [3, 3, 3], [1, 1, 1]),
+        (1, 3, 7, [1, 11, 24], [1, 3, 3], [0, 1, 1]),
+        (2, 5, 4, [1, 7, 8], [1, 5, 5], [0, 2, 2]),
+        (1, 4, 9, [3, 8, 26], [3, 3, 3], [0, 0, 0]),
+        (1, 10, 6, [4, 5, 40], [3, 3, 3], [1, 1, 1]),
     ];
     for (i, &(n, cin, cout, ins, k, p)) in cases.iter().enumerate() {
         let g = ConvGeom::new(n, cin, cout, ins, k, [1; 3], p);
