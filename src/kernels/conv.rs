@@ -35,8 +35,8 @@ thread_local! {
     static DIRECT_OVERRIDE: std::cell::Cell<Option<bool>> = const { std::cell::Cell::new(None) };
 }
 
-/// Forces (`Some(true)`) or forbids (`Some(false)`) direct convolutions ([`conv_direct`]) for every stride-1
-/// conv called from this thread that could run direct; `None` restores the rule of [`direct_applies`]. Tests
+/// Forces (`Some(true)`) or forbids (`Some(false)`) direct convolutions ([`conv_direct`]) for every conv
+/// called from this thread that could run direct; `None` restores the rule of [`direct_applies`]. Tests
 /// use it to compare the direct and im2col paths at any shape.
 pub fn set_thread_direct_conv(on: Option<bool>) {
     DIRECT_OVERRIDE.with(|d| d.set(on));
@@ -46,16 +46,12 @@ pub fn set_thread_direct_conv(on: Option<bool>) {
 /// to spread over the threads (im2col batches small items side by side).
 const DIRECT_MIN_POSITIONS: usize = 1024;
 
-/// Whether a conv runs direct: stride 1, not pointwise, output rows of whole vectors (a multiple of NR/2 = 8 on
-/// AVX2: each half of a tile then lies in one row), on the packed kernel (tile width `nr`), and at least
-/// [`DIRECT_MIN_POSITIONS`] output positions per item. See docs/architecture.md "The packed GEMM" for what
-/// was measured.
+/// Whether a conv runs direct: not pointwise, output rows of whole vectors (a multiple of NR/2 = 8 on AVX2:
+/// each half of a tile then lies in one row), on the packed kernel (tile width `nr`), and at least
+/// [`DIRECT_MIN_POSITIONS`] output positions per item. Any stride (strided 1x1 convs never get here: they are
+/// subsampled pointwise convs). See docs/architecture.md "The packed GEMM" for what was measured.
 fn direct_applies(g: &ConvGeom, nr: usize) -> bool {
-    let possible = g.stride == [1, 1, 1]
-        && !g.pointwise()
-        && g.kdim() > 0
-        && g.p_out() > 0
-        && g.outs[2] % (nr / 2) == 0;
+    let possible = !g.pointwise() && g.kdim() > 0 && g.p_out() > 0 && g.outs[2] % (nr / 2) == 0;
     possible
         && DIRECT_OVERRIDE
             .with(|d| d.get())
@@ -690,33 +686,71 @@ fn mul_im2col<T: Float>(
     }
 }
 
-/// x (n, cin, D, H, W) zero-padded by `g.pad` on every side into (n, cin, D + 2pd, H + 2ph, W + 2pw), with
-/// `slack` zeros after the last item.
-fn pad_input(x: &[f32], g: &ConvGeom, slack: usize) -> Vec<f32> {
-    let ([d, h, w], [pd, ph, pw]) = (g.ins, g.pad);
-    let (hp, wp) = (h + 2 * ph, w + 2 * pw);
-    let pvol = (d + 2 * pd) * hp * wp;
-    let mut xp = vec![0.0f32; g.n * g.cin * pvol + slack];
-    xp[..g.n * g.cin * pvol]
-        .par_chunks_mut(pvol)
-        .zip(x.par_chunks(g.p_in()))
-        .for_each(|(dst, src)| {
-            for (r, row) in src.chunks_exact(w).enumerate() {
-                let (z, y) = (r / h, r % h);
-                let o = ((z + pd) * hp + y + ph) * wp + pw;
-                dst[o..o + w].copy_from_slice(row);
-            }
-        });
-    xp
+/// The zero-padded input of a direct conv split into its stride's phases: per axis, padded position i (of
+/// Dp = D + 2·pad) goes to phase i % s at index i / s, so an item's channel holds `sz·sy·sx` phase volumes of
+/// Dq x Hq x Wq (Dq = ceil(Dp / sz), ...), phase (qz, qy, qx) at (qz·sy + qy)·sx + qx. With stride 1 there is
+/// one phase, the padded input itself.
+struct Phases {
+    /// (n, cin, phases, Dq, Hq, Wq), then `slack` zeros.
+    data: Vec<f32>,
+    /// Dq, Hq, Wq.
+    dims: [usize; 3],
+    /// Floats per channel (all its phases).
+    channel: usize,
 }
 
-/// A stride-1 convolution without im2col (docs/architecture.md "The packed GEMM", direct convolutions): the
-/// input is zero-padded once, and output position (oz, oy, ox) reads padded position (oz + kz, oy + ky,
-/// ox + kx) for kernel offset (kz, ky, kx). Row (c, kz, ky, kx) of the im2col matrix is then a shifted window
-/// of the padded input, the same for every output row, so the GEMM reads it in place ([`Shifted`]): one
-/// product per item with `rows[c, kz, ky, kx] = c·vol + (kz·Hp + ky)·Wp + kx` and one run per output row
-/// starting at `(oz·Hp + oy)·Wp`. Same sums in the same order as im2col, so the same bits. None when the conv
-/// does not run direct ([`direct_applies`]) or T is not f32 on the packed kernel.
+impl Phases {
+    fn new(x: &[f32], g: &ConvGeom, slack: usize) -> Self {
+        let ([_, h, w], [pd, ph, pw], s) = (g.ins, g.pad, g.stride);
+        let dims = [0, 1, 2].map(|i| (g.ins[i] + 2 * g.pad[i]).div_ceil(s[i]));
+        let vol = dims.iter().product::<usize>();
+        let channel = vol * s.iter().product::<usize>();
+        let mut data = vec![0.0f32; g.n * g.cin * channel + slack];
+        let [_, hq, wq] = dims;
+        data[..g.n * g.cin * channel]
+            .par_chunks_mut(channel)
+            .zip(x.par_chunks(g.p_in()))
+            .for_each(|(dst, src)| {
+                for (r, row) in src.chunks_exact(w).enumerate() {
+                    let (iz, iy) = (r / h + pd, r % h + ph);
+                    let plane = (iz % s[0] * s[1] + iy % s[1]) * s[2];
+                    let line = ((iz / s[0]) * hq + iy / s[1]) * wq;
+                    if s[2] == 1 {
+                        let o = plane * vol + line + pw;
+                        dst[o..o + w].copy_from_slice(row);
+                    } else {
+                        for (x, &v) in row.iter().enumerate() {
+                            let ix = x + pw;
+                            dst[(plane + ix % s[2]) * vol + line + ix / s[2]] = v;
+                        }
+                    }
+                }
+            });
+        Phases {
+            data,
+            dims,
+            channel,
+        }
+    }
+
+    /// Where im2col row (c, kz, ky, kx) starts for output position 0: padded position o·s + k is phase k % s
+    /// at index o + k / s.
+    fn row_offset(&self, g: &ConvGeom, c: usize, k: [usize; 3]) -> usize {
+        let ([_, hq, wq], s) = (self.dims, g.stride);
+        let vol = self.dims.iter().product::<usize>();
+        let phase = (k[0] % s[0] * s[1] + k[1] % s[1]) * s[2] + k[2] % s[2];
+        c * self.channel + phase * vol + ((k[0] / s[0]) * hq + k[1] / s[1]) * wq + k[2] / s[2]
+    }
+}
+
+/// A convolution without im2col (docs/architecture.md "The packed GEMM", direct convolutions). The input is
+/// zero-padded once and split into its stride's phases ([`Phases`]): output position (oz, oy, ox) reads, for
+/// kernel offset (kz, ky, kx), padded position (oz·sz + kz, ...), which is phase (kz % sz, ...) at (oz + kz /
+/// sz, ...). Row (c, kz, ky, kx) of the im2col matrix is then a shifted window of one phase, the same for every
+/// output row, so the GEMM reads it in place ([`Shifted`]): one product per item, `rows` from
+/// [`Phases::row_offset`] and one run per output row starting at `(oz·Hq + oy)·Wq`. Same sums in the same
+/// order as im2col, so the same bits. None when the conv does not run direct ([`direct_applies`]) or T is not
+/// f32 on the packed kernel.
 fn conv_direct<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom) -> Option<Vec<T>> {
     let (kernel, x32) = (Kernel::detected()?, as_f32(x)?);
     if !runs_direct(g) {
@@ -727,25 +761,24 @@ fn conv_direct<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom) -> 
     if !lhs.is_packed() {
         return None;
     }
-    let ([od, oh, wo], [pd, ph, pw]) = (g.outs, g.pad);
-    let (hp, wp) = (g.ins[1] + 2 * ph, g.ins[2] + 2 * pw);
-    let pvol = (g.ins[0] + 2 * pd) * hp * wp;
-    // the last tile may read half a tile past the padded item (see Shifted)
-    let xp = pad_input(x32, g, kernel.nr());
+    let [od, oh, wo] = g.outs;
+    // the last tile may read half a tile past the last item (see Shifted)
+    let xq = Phases::new(x32, g, kernel.nr());
+    let [_, hq, wq] = xq.dims;
     let rows: Vec<usize> = (0..kd)
         .map(|r| {
             let (kz, ky, kx) = kernel_offsets(g, r % g.kk());
-            (r / g.kk()) * pvol + (kz * hp + ky) * wp + kx
+            xq.row_offset(g, r / g.kk(), [kz, ky, kx])
         })
         .collect();
     let starts: Vec<usize> = (0..od * oh)
-        .map(|r| ((r / oh) * hp + r % oh) * wp)
+        .map(|r| ((r / oh) * hq + r % oh) * wq)
         .collect();
     let mut y = vec![T::zero(); g.n * g.cout * p];
     let par = gemm_par();
     for (b, yb) in y.chunks_exact_mut(g.cout * p).enumerate() {
         let src = Shifted {
-            data: &xp[b * g.cin * pvol..],
+            data: &xq.data[b * g.cin * xq.channel..],
             rows: &rows,
             run: wo,
             starts: &starts,

@@ -187,23 +187,28 @@ fn implicit_im2col_matches_stored_and_gradients_are_adjoints() {
     }
 }
 
-/// Direct convolutions (stride 1, B read in place from the zero-padded input) give the same bits as implicit
-/// im2col, forward (with a bias) and for the input gradient of same-size convs (the forward of the flipped
-/// weights), and match the definition: rows of a tile's width and of an odd number of half tiles (8, 24, 40:
-/// tiles whose halves lie in two rows), an odd number of halves in all (a last tile of one half), several k
-/// blocks, partial row panels, two items, a 5x5 kernel and an unpadded 3x3x3; on 1 and 2 threads.
+/// Direct convolutions (B read in place from the zero-padded input, split into the stride's phases) give the
+/// same bits as implicit im2col, forward (with a bias) and for the input gradient of same-size convs (the
+/// forward of the flipped weights), and match the definition: rows of a tile's width and of an odd number of
+/// half tiles (8, 24, 40: tiles whose halves lie in two rows), an odd number of halves in all (a last tile of
+/// one half), several k blocks, partial row panels, two items, a 5x5 kernel, an unpadded 3x3x3, and strides
+/// of 2 (a 7x7 stem, a 3x3x3, x only); on 1 and 2 threads.
 #[test]
 fn direct_conv_matches_im2col_bit_for_bit() {
     let cases = [
-        // (n, cin, cout, ins, k, pad)
-        (2, 12, 13, [5, 9, 16], [3, 3, 3], [1, 1, 1]),
-        (1, 3, 7, [1, 11, 24], [1, 3, 3], [0, 1, 1]),
-        (2, 5, 4, [1, 7, 8], [1, 5, 5], [0, 2, 2]),
-        (1, 4, 9, [3, 8, 26], [3, 3, 3], [0, 0, 0]),
-        (1, 10, 6, [4, 5, 40], [3, 3, 3], [1, 1, 1]),
+        // (n, cin, cout, ins, k, stride, pad)
+        (2, 12, 13, [5, 9, 16], [3, 3, 3], [1, 1, 1], [1, 1, 1]),
+        (1, 3, 7, [1, 11, 24], [1, 3, 3], [1, 1, 1], [0, 1, 1]),
+        (2, 5, 4, [1, 7, 8], [1, 5, 5], [1, 1, 1], [0, 2, 2]),
+        (1, 4, 9, [3, 8, 26], [3, 3, 3], [1, 1, 1], [0, 0, 0]),
+        (1, 10, 6, [4, 5, 40], [3, 3, 3], [1, 1, 1], [1, 1, 1]),
+        // strided: a 7x7/2 stem, a 3x3x3/2, and a stride along x only (the input split into phases)
+        (2, 3, 5, [1, 21, 32], [1, 7, 7], [1, 2, 2], [0, 3, 3]),
+        (1, 4, 6, [6, 9, 16], [3, 3, 3], [2, 2, 2], [1, 1, 1]),
+        (1, 3, 4, [1, 5, 31], [1, 3, 3], [1, 1, 2], [0, 1, 1]),
     ];
-    for (i, &(n, cin, cout, ins, k, p)) in cases.iter().enumerate() {
-        let g = ConvGeom::new(n, cin, cout, ins, k, [1; 3], p);
+    for (i, &(n, cin, cout, ins, k, s, p)) in cases.iter().enumerate() {
+        let g = ConvGeom::new(n, cin, cout, ins, k, s, p);
         let x = rt(&[n, cin, ins[0], ins[1], ins[2]], -1.0, 1.0, 600 + i as u64);
         let w = rt(&[cout, cin, k[0], k[1], k[2]], -1.0, 1.0, 700 + i as u64);
         let b = rt(&[cout], -1.0, 1.0, 800 + i as u64);
@@ -242,7 +247,7 @@ fn direct_conv_matches_im2col_bit_for_bit() {
         );
         let xs = [n, cin, ins[0], ins[1], ins[2]];
         let ws = [cout, cin, k[0], k[1], k[2]];
-        let (want, _) = naive_conv3d(x.data(), xs, w.data(), ws, Some(b.data()), [1; 3], p);
+        let (want, _) = naive_conv3d(x.data(), xs, w.data(), ws, Some(b.data()), s, p);
         let err = want
             .iter()
             .zip(&y1)
