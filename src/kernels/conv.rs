@@ -8,7 +8,10 @@
 //! (chunks accumulate in a fixed order) and dX += col2im(Wᵀ · dY[:, chunk]) (col2im is parallel over input
 //! planes, which are disjoint). Pointwise convs (1x1x1, stride 1, no padding) of one item skip im2col. In f32
 //! on the packed kernel the im2col matrix is not stored: its rows are written straight into the GEMM's B
-//! panels (docs/architecture.md "The packed GEMM", implicit im2col).
+//! panels (docs/architecture.md "The packed GEMM", implicit im2col). Where the output rows are whole vectors
+//! (a multiple of 8 on AVX2), the f32 forward does not make im2col rows at all: the GEMM reads them in place
+//! from the zero-padded input split into the stride's phases (`conv_direct`, direct convolutions), and a
+//! same-size conv's dX, a forward conv, does too.
 
 use rayon::prelude::*;
 
@@ -35,8 +38,8 @@ thread_local! {
     static DIRECT_OVERRIDE: std::cell::Cell<Option<bool>> = const { std::cell::Cell::new(None) };
 }
 
-/// Forces (`Some(true)`) or forbids (`Some(false)`) direct convolutions ([`conv_direct`]) for every conv
-/// called from this thread that could run direct; `None` restores the rule of [`direct_applies`]. Tests
+/// Forces (`Some(true)`) or forbids (`Some(false)`) direct convolutions (`conv_direct`) for every conv
+/// called from this thread that could run direct; `None` restores the rule of `direct_applies`. Tests
 /// use it to compare the direct and im2col paths at any shape.
 pub fn set_thread_direct_conv(on: Option<bool>) {
     DIRECT_OVERRIDE.with(|d| d.set(on));
@@ -71,7 +74,7 @@ fn direct_env() -> Option<bool> {
 }
 
 /// Whether the f32 forward of this conv (and so the input gradient of a same-size one) runs direct on this
-/// CPU: the packed kernel is in use and [`direct_applies`].
+/// CPU: the packed kernel is in use and `direct_applies`.
 pub fn runs_direct(g: &ConvGeom) -> bool {
     Kernel::detected().is_some_and(|k| direct_applies(g, k.nr()))
 }
