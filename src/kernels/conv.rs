@@ -698,51 +698,63 @@ struct Phases {
     data: Vec<f32>,
     /// Dq, Hq, Wq.
     dims: [usize; 3],
+    /// The stride (phases per axis).
+    stride: [usize; 3],
     /// Floats per channel (all its phases).
     channel: usize,
 }
 
 impl Phases {
     fn new(x: &[f32], g: &ConvGeom, slack: usize) -> Self {
-        let ([_, h, w], [pd, ph, pw], s) = (g.ins, g.pad, g.stride);
-        let dims = [0, 1, 2].map(|i| (g.ins[i] + 2 * g.pad[i]).div_ceil(s[i]));
-        let vol = dims.iter().product::<usize>();
-        let channel = vol * s.iter().product::<usize>();
-        let mut data = vec![0.0f32; g.n * g.cin * channel + slack];
-        let [_, hq, wq] = dims;
+        let dims = [0, 1, 2].map(|i| (g.ins[i] + 2 * g.pad[i]).div_ceil(g.stride[i]));
+        let channel = dims.iter().chain(&g.stride).product::<usize>();
+        let mut xq = Phases {
+            data: vec![0.0f32; g.n * g.cin * channel + slack],
+            dims,
+            stride: g.stride,
+            channel,
+        };
+        let ([_, h, w], [pd, ph, pw]) = (g.ins, g.pad);
+        let mut data = std::mem::take(&mut xq.data);
         data[..g.n * g.cin * channel]
             .par_chunks_mut(channel)
             .zip(x.par_chunks(g.p_in()))
             .for_each(|(dst, src)| {
                 for (r, row) in src.chunks_exact(w).enumerate() {
                     let (iz, iy) = (r / h + pd, r % h + ph);
-                    let plane = (iz % s[0] * s[1] + iy % s[1]) * s[2];
-                    let line = ((iz / s[0]) * hq + iy / s[1]) * wq;
-                    if s[2] == 1 {
-                        let o = plane * vol + line + pw;
+                    if g.stride[2] == 1 {
+                        // a row of one phase: contiguous
+                        let o = xq.offset([iz, iy, pw]);
                         dst[o..o + w].copy_from_slice(row);
                     } else {
-                        for (x, &v) in row.iter().enumerate() {
-                            let ix = x + pw;
-                            dst[(plane + ix % s[2]) * vol + line + ix / s[2]] = v;
+                        // phase q of the row holds padded x = q, q + s, ... at indices 0, 1, ...
+                        let s = g.stride[2];
+                        for q in 0..s {
+                            let o = xq.offset([iz, iy, q]);
+                            for (t, ix) in (q..pw + w).step_by(s).enumerate() {
+                                if ix >= pw {
+                                    dst[o + t] = row[ix - pw];
+                                }
+                            }
                         }
                     }
                 }
             });
-        Phases {
-            data,
-            dims,
-            channel,
-        }
+        xq.data = data;
+        xq
     }
 
-    /// Where im2col row (c, kz, ky, kx) starts for output position 0: padded position o·s + k is phase k % s
-    /// at index o + k / s.
-    fn row_offset(&self, g: &ConvGeom, c: usize, k: [usize; 3]) -> usize {
-        let ([_, hq, wq], s) = (self.dims, g.stride);
+    /// Offset of padded position i inside its channel: phase i % s at index i / s.
+    fn offset(&self, i: [usize; 3]) -> usize {
+        let ([_, hq, wq], s) = (self.dims, self.stride);
         let vol = self.dims.iter().product::<usize>();
-        let phase = (k[0] % s[0] * s[1] + k[1] % s[1]) * s[2] + k[2] % s[2];
-        c * self.channel + phase * vol + ((k[0] / s[0]) * hq + k[1] / s[1]) * wq + k[2] / s[2]
+        let phase = (i[0] % s[0] * s[1] + i[1] % s[1]) * s[2] + i[2] % s[2];
+        phase * vol + ((i[0] / s[0]) * hq + i[1] / s[1]) * wq + i[2] / s[2]
+    }
+
+    /// Where im2col row (c, kz, ky, kx) starts for output position 0: padded position k of channel c.
+    fn row_offset(&self, c: usize, k: [usize; 3]) -> usize {
+        c * self.channel + self.offset(k)
     }
 }
 
@@ -771,7 +783,7 @@ fn conv_direct<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom) -> 
     let rows: Vec<usize> = (0..kd)
         .map(|r| {
             let (kz, ky, kx) = kernel_offsets(g, r % g.kk());
-            xq.row_offset(g, r / g.kk(), [kz, ky, kx])
+            xq.row_offset(r / g.kk(), [kz, ky, kx])
         })
         .collect();
     let starts: Vec<usize> = (0..od * oh)

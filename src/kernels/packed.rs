@@ -725,14 +725,11 @@ impl Block<'_> {
             // SAFETY: forwarded from this function's contract.
             return unsafe { self.run_shifted(c, s) };
         }
-        let (mr, nr) = (self.kernel.mr(), self.kernel.nr());
-        let panels_m = self.m.div_ceil(mr);
+        let nr = self.kernel.nr();
         PACK_B.with(|buf| {
             let (pb, tmp) = &mut *buf.borrow_mut();
-            let mut a_off = 0;
-            for pc in (0..self.k).step_by(KC) {
-                let kc = KC.min(self.k - pc);
-                let last = pc + kc == self.k;
+            for kb in self.k_blocks() {
+                let (pc, kc) = (kb.pc, kb.kc);
                 // a stored B is packed one panel at a time, just before its tiles (the panel is hot in L1
                 // and A's panels keep L2); a generated B a whole block at a time (its rows are made in
                 // pieces of the block's width)
@@ -742,7 +739,6 @@ impl Block<'_> {
                 } else {
                     pack_b(self.kernel, self.b, pc, kc, &self.cols, pb, tmp).as_ptr()
                 };
-                let load = pc > 0 || self.acc;
                 // B's NR-column panel (kc x NR, 16 KB on AVX2) stays in L1 while the A panels of all the
                 // block's rows stream past it from L2
                 for (jp, j0) in self.cols.clone().step_by(nr).enumerate() {
@@ -754,28 +750,14 @@ impl Block<'_> {
                         // columns, and `pb`, which owns it, is not touched again in this k block.
                         unsafe { block.add(jp * kc * nr) }
                     };
-                    for i0 in self.rows.clone().step_by(mr) {
-                        let h = mr.min(self.m - i0);
-                        let bias = if last {
-                            self.epi.bias.map(|b| &b[i0..i0 + h])
-                        } else {
-                            None
-                        };
-                        let tile = TileArgs {
-                            kc,
-                            a: self.pa[a_off + (i0 / mr) * kc * mr..].as_ptr(),
-                            b,
-                            rows: std::ptr::null(),
-                            b1: std::ptr::null(),
-                            load,
-                            bias,
-                            relu: last && self.epi.relu,
-                        };
-                        // SAFETY: the tile (i0.., j0..) of h x w lies inside this block's rectangle of C.
-                        unsafe { self.tile(tile, c.0.add(i0 * self.ldc + j0), h, w) };
-                    }
+                    let b = TileB {
+                        b,
+                        rows: std::ptr::null(),
+                        b1: std::ptr::null(),
+                    };
+                    // SAFETY: forwarded; b holds a packed kc x NR panel.
+                    unsafe { self.column_tiles(c, kb, j0, w, b) };
                 }
-                a_off += kc * panels_m * mr;
             }
         });
     }
@@ -787,49 +769,70 @@ impl Block<'_> {
     /// # Safety
     /// As [`Block::run`].
     unsafe fn run_shifted(&self, c: SharedC, s: &Shifted) {
-        let (mr, nr) = (self.kernel.mr(), self.kernel.nr());
-        let panels_m = self.m.div_ceil(mr);
-        let mut a_off = 0;
-        for pc in (0..self.k).step_by(KC) {
-            let kc = KC.min(self.k - pc);
-            let last = pc + kc == self.k;
-            let load = pc > 0 || self.acc;
-            let half = nr / 2;
-            let base = |j: usize| s.starts[j / s.run] + j % s.run;
+        let nr = self.kernel.nr();
+        let half = nr / 2;
+        let base = |j: usize| s.starts[j / s.run] + j % s.run;
+        for kb in self.k_blocks() {
             for j0 in self.cols.clone().step_by(nr) {
                 let w = nr.min(self.cols.end - j0);
                 // a tile of one half (the end of n) reads its second half right after its first; both stay
                 // inside data (check_shifted)
-                let (b0, b1) = (
-                    base(j0),
-                    if w > half {
-                        base(j0 + half)
-                    } else {
-                        base(j0) + half
-                    },
-                );
-                let (b, b1) = (s.data[b0..].as_ptr(), s.data[b1..].as_ptr());
-                for i0 in self.rows.clone().step_by(mr) {
-                    let h = mr.min(self.m - i0);
-                    let tile = TileArgs {
-                        kc,
-                        a: self.pa[a_off + (i0 / mr) * kc * mr..].as_ptr(),
-                        b,
-                        rows: s.rows[pc..pc + kc].as_ptr(),
-                        b1,
-                        load,
-                        bias: if last {
-                            self.epi.bias.map(|b| &b[i0..i0 + h])
-                        } else {
-                            None
-                        },
-                        relu: last && self.epi.relu,
-                    };
-                    // SAFETY: the tile (i0.., j0..) of h x w lies inside this block's rectangle of C.
-                    unsafe { self.tile(tile, c.0.add(i0 * self.ldc + j0), h, w) };
-                }
+                let b1 = if w > half {
+                    base(j0 + half)
+                } else {
+                    base(j0) + half
+                };
+                let b = TileB {
+                    b: s.data[base(j0)..].as_ptr(),
+                    rows: s.rows[kb.pc..kb.pc + kb.kc].as_ptr(),
+                    b1: s.data[b1..].as_ptr(),
+                };
+                // SAFETY: forwarded; check_shifted bounds every row's two halves.
+                unsafe { self.column_tiles(c, kb, j0, w, b) };
             }
-            a_off += kc * panels_m * mr;
+        }
+    }
+
+    /// The block's k blocks: depth `KC` (the last shorter) and, since every earlier block is KC deep, A's
+    /// panels of block `pc` at `pc · panels · MR`.
+    fn k_blocks(&self) -> impl Iterator<Item = KBlock> + '_ {
+        let a_stride = self.m.div_ceil(self.kernel.mr()) * self.kernel.mr();
+        (0..self.k).step_by(KC).map(move |pc| {
+            let kc = KC.min(self.k - pc);
+            KBlock {
+                pc,
+                kc,
+                a_off: pc * a_stride,
+                load: pc > 0 || self.acc,
+                last: pc + kc == self.k,
+            }
+        })
+    }
+
+    /// The tiles of columns j0..j0 + w of k block `kb` for every row panel of the block, B's rows from `b`;
+    /// the epilogue on the last k block.
+    ///
+    /// # Safety
+    /// As [`Block::run`], with columns j0..j0 + w inside the block's, and `b` satisfying [`Tile`]'s contract
+    /// for B at depth `kb.kc`.
+    unsafe fn column_tiles(&self, c: SharedC, kb: KBlock, j0: usize, w: usize, b: TileB) {
+        let mr = self.kernel.mr();
+        for i0 in self.rows.clone().step_by(mr) {
+            let h = mr.min(self.m - i0);
+            let tile = TileArgs {
+                kc: kb.kc,
+                a: self.pa[kb.a_off + (i0 / mr) * kb.kc * mr..].as_ptr(),
+                b,
+                load: kb.load,
+                bias: if kb.last {
+                    self.epi.bias.map(|b| &b[i0..i0 + h])
+                } else {
+                    None
+                },
+                relu: kb.last && self.epi.relu,
+            };
+            // SAFETY: the tile (i0.., j0..) of h x w lies inside this block's rectangle of C.
+            unsafe { self.tile(tile, c.0.add(i0 * self.ldc + j0), h, w) };
         }
     }
 
@@ -846,9 +849,9 @@ impl Block<'_> {
             let tile = Tile {
                 kc: t.kc,
                 a: t.a,
-                b: t.b,
-                rows: t.rows,
-                b1: t.b1,
+                b: t.b.b,
+                rows: t.b.rows,
+                b1: t.b.b1,
                 c,
                 ldc: self.ldc,
                 load: t.load,
@@ -873,9 +876,9 @@ impl Block<'_> {
         let tile = Tile {
             kc: t.kc,
             a: t.a,
-            b: t.b,
-            rows: t.rows,
-            b1: t.b1,
+            b: t.b.b,
+            rows: t.b.rows,
+            b1: t.b.b1,
             c: buf.as_mut_ptr(),
             ldc: nr,
             load: t.load,
@@ -908,15 +911,35 @@ unsafe fn run_tile(kernel: Kernel, t: &Tile, h: usize) {
     }
 }
 
-/// The per-tile arguments that vary inside a block.
-struct TileArgs<'a> {
+/// One k block of a block's product.
+#[derive(Clone, Copy)]
+struct KBlock {
+    pc: usize,
     kc: usize,
-    a: *const f32,
+    /// Offset of the block's A panels in the packed A.
+    a_off: usize,
+    /// Add to C (a later k block, or an accumulating product).
+    load: bool,
+    /// The last k block: the epilogue applies.
+    last: bool,
+}
+
+/// Where a tile reads B (see [`Tile`]).
+#[derive(Clone, Copy)]
+struct TileB {
+    /// A packed panel, or the first half's base of a [`Shifted`] B.
     b: *const f32,
     /// Null for a packed B; B's row offsets for a [`Shifted`] one.
     rows: *const usize,
     /// The second half's base for a [`Shifted`] B.
     b1: *const f32,
+}
+
+/// The per-tile arguments that vary inside a block.
+struct TileArgs<'a> {
+    kc: usize,
+    a: *const f32,
+    b: TileB,
     load: bool,
     bias: Option<&'a [f32]>,
     relu: bool,
