@@ -2,6 +2,7 @@
 
 use crate::common::*;
 use go_n3rdet::autograd::checkpoint;
+use go_n3rdet::autograd::gradcheck::GradcheckOpts;
 use go_n3rdet::{SeededRng, Tensor};
 use proptest::prelude::*;
 
@@ -31,9 +32,12 @@ proptest! {
 
     #[test]
     fn sinusoidal_encoding(n in 1usize..6, d in 1usize..4, l in 0usize..11, seed in any::<u64>()) {
-        // large frequencies oscillate fast: keep x small enough that finite differences resolve 2^(L-1)
+        // The central difference's truncation error is f'''·eps²/6, and f''' grows as 2^(3(L-1)): at L = 10 and
+        // the default eps 1e-6 it reaches 1e-5 relative (a CI failure). eps 1e-7 keeps it near 1e-7, and the
+        // rounding error (|f|·1e-16/eps) stays near 1e-8.
         let x = rt(&[n, d], -0.3, 0.3, seed);
-        check(|t| t[0].sinusoidal_encoding(l), vec![x]);
+        let opts = GradcheckOpts { eps: 1e-7, ..GradcheckOpts::default() };
+        check_with(|t| t[0].sinusoidal_encoding(l), vec![x], opts);
     }
 
     #[test]
