@@ -3,12 +3,14 @@
 //! IndoorImVoxelNeck at 40x40x16) and the paper presets' pieces (ResNet-50 on 8x3x360x480, a 256 -> 128 neck at
 //! 40x40x16), to compare with PyTorch (`benches/pytorch_baseline.py --compare` prints the table).
 //!
-//! Run: `cargo bench --bench detector`, or one piece: `cargo bench --bench detector -- resnet50`
+//! Run: `cargo bench --bench detector`, or one piece: `cargo bench --bench detector -- resnet50`. With
+//! `GO_N3RDET_OP_PROFILE=1` each step bench first prints its wall time per op (`autograd::profile`).
 
 use std::cell::OnceCell;
 use std::time::Duration;
 
 use criterion::{Criterion, criterion_group, criterion_main};
+use go_n3rdet::autograd::profile;
 use go_n3rdet::config::{BackboneConfig, Config};
 use go_n3rdet::data::pipeline::{ViewBatch, prepare};
 use go_n3rdet::data::synth::one_scene;
@@ -25,6 +27,9 @@ fn batch_for(cfg: &Config, w: usize, h: usize, views: usize) -> (tempfile::TempD
     (dir, b)
 }
 
+/// Steps timed per op when `GO_N3RDET_OP_PROFILE` is set (after one warm-up step).
+const PROFILED_STEPS: usize = 3;
+
 fn bench_steps(c: &mut Criterion) {
     let mut g = group(c);
     // `small_no_oom`: the same step with OOM off, so OOM's share of a step is the difference
@@ -33,7 +38,7 @@ fn bench_steps(c: &mut Criterion) {
         ("small", 160, 120, 30),
         ("small_no_oom", 160, 120, 30),
     ] {
-        let setup = OnceCell::new();
+        let (setup, profiled) = (OnceCell::new(), OnceCell::new());
         g.bench_function(format!("{name}_fwd_bwd"), |b| {
             let (_d, batch, det, store) = setup.get_or_init(|| {
                 let mut cfg = Config::load(name.trim_end_matches("_no_oom")).unwrap();
@@ -44,11 +49,21 @@ fn bench_steps(c: &mut Criterion) {
                 let (det, store) = Detector::new::<f32>(&cfg, 0);
                 (d, batch, det, store)
             });
-            b.iter(|| {
+            let step = || {
                 let ctx = Ctx::new(store, true);
                 det.forward(&ctx, batch).total_loss().backward();
                 store.zero_grad();
-            })
+            };
+            if std::env::var_os("GO_N3RDET_OP_PROFILE").is_some() {
+                profiled.get_or_init(|| {
+                    step();
+                    profile::start();
+                    (0..PROFILED_STEPS).for_each(|_| step());
+                    let table = profile::table(&profile::stop(), PROFILED_STEPS);
+                    println!("\n{name}: wall time per op over {PROFILED_STEPS} steps\n\n{table}");
+                });
+            }
+            b.iter(step)
         });
     }
     g.finish();

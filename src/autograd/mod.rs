@@ -10,6 +10,7 @@
 
 pub mod checkpoint;
 pub mod gradcheck;
+pub mod profile;
 
 pub use checkpoint::checkpoint;
 
@@ -18,6 +19,9 @@ use std::collections::{HashMap, HashSet};
 use std::sync::{Arc, Mutex};
 
 use crate::tensor::{Float, Tensor};
+
+/// What [`profile`] charges the sums of gradients that reach one value along several paths to.
+const SUMS: &str = "(gradient sums)";
 
 /// The backward closure of one op: `(grad_output, needs_grad_per_input) -> grad per input`.
 pub type BackwardFn<T> = Box<dyn FnOnce(&Tensor<T>, &[bool]) -> Vec<Option<Tensor<T>>> + Send>;
@@ -188,10 +192,12 @@ impl<T: Float> Tensor<T> {
             };
             let node = e.node.as_ref().expect("graph edge without node");
             if node.is_leaf {
-                let mut slot = node.grad.lock().unwrap();
-                *slot = Some(match slot.take() {
-                    Some(old) => add_grads(&old, &g),
-                    None => g,
+                profile::backward(SUMS, || {
+                    let mut slot = node.grad.lock().unwrap();
+                    *slot = Some(match slot.take() {
+                        Some(old) => add_grads(&old, &g),
+                        None => g,
+                    });
                 });
                 continue;
             }
@@ -201,31 +207,33 @@ impl<T: Float> Tensor<T> {
             let needs: Vec<bool> = f.inputs.iter().map(|i| i.node.is_some()).collect();
             let inputs = f.inputs;
             let name = f.name;
-            let in_grads = (f.backward)(&g, &needs);
+            let in_grads = profile::backward(name, || (f.backward)(&g, &needs));
             drop(g);
             assert_eq!(
                 in_grads.len(),
                 inputs.len(),
                 "op {name} returned the wrong number of gradients"
             );
-            for ((inp, ig), need) in inputs.iter().zip(in_grads).zip(&needs) {
-                let (Some(ig), true) = (ig, *need) else {
-                    continue;
-                };
-                assert_eq!(
-                    ig.shape(),
-                    &inp.shape[..],
-                    "op {name} returned a gradient of the wrong shape"
-                );
-                let e = grads.remove(&inp.id);
-                grads.insert(
-                    inp.id,
-                    match e {
-                        Some(old) => add_grads(&old, &ig),
-                        None => ig,
-                    },
-                );
-            }
+            profile::backward(SUMS, || {
+                for ((inp, ig), need) in inputs.iter().zip(in_grads).zip(&needs) {
+                    let (Some(ig), true) = (ig, *need) else {
+                        continue;
+                    };
+                    assert_eq!(
+                        ig.shape(),
+                        &inp.shape[..],
+                        "op {name} returned a gradient of the wrong shape"
+                    );
+                    let e = grads.remove(&inp.id);
+                    grads.insert(
+                        inp.id,
+                        match e {
+                            Some(old) => add_grads(&old, &ig),
+                            None => ig,
+                        },
+                    );
+                }
+            });
         }
     }
 }

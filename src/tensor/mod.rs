@@ -148,6 +148,7 @@ impl<T: Float> Tensor<T> {
         inputs: Vec<Tensor<T>>,
         backward: impl FnOnce(&Tensor<T>, &[bool]) -> Vec<Option<Tensor<T>>> + Send + 'static,
     ) -> Self {
+        autograd::profile::forward(name);
         let track = autograd::is_grad_enabled() && inputs.iter().any(|t| t.requires_grad());
         let node = if track {
             Some(Node::op(GradFn::new(name, &inputs, backward)))
@@ -165,6 +166,7 @@ impl<T: Float> Tensor<T> {
         inputs: Vec<Tensor<T>>,
         backward: impl FnOnce(&Tensor<T>, &[bool]) -> Vec<Option<Tensor<T>>> + Send + 'static,
     ) -> Self {
+        autograd::profile::forward(name);
         let track = autograd::is_grad_enabled() && inputs.iter().any(|t| t.requires_grad());
         let node = if track {
             Some(Node::op(GradFn::new(name, &inputs, backward)))

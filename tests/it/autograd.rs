@@ -1,5 +1,6 @@
 //! Semantics of the autodiff graph: accumulation, no_grad, detach, frozen inputs, release after backward.
 
+use crate::common::rt;
 use go_n3rdet::{Tensor, no_grad};
 
 fn t(v: &[f64], s: &[usize]) -> Tensor<f64> {
@@ -75,4 +76,37 @@ fn graph_buffers_are_released_after_backward() {
         r.is_err(),
         "a second backward through a released graph must fail loudly"
     );
+}
+
+#[test]
+fn the_op_profile_counts_this_threads_ops_and_changes_no_value() {
+    use go_n3rdet::autograd::profile;
+    let run = || {
+        let x = rt(&[4, 5], -1.0, 1.0, 3).with_grad();
+        let y = x.mul(&x).sum_all();
+        y.backward();
+        (y.item(), x.grad().unwrap().to_vec())
+    };
+    let plain = run();
+    profile::start();
+    let profiled = run();
+    // ops on another thread while this one profiles are not this thread's
+    std::thread::spawn(|| rt(&[3], 0.0, 1.0, 1).exp())
+        .join()
+        .unwrap();
+    let times = profile::stop();
+    assert_eq!(plain, profiled, "profiling changed a value");
+    let get = |name: &str| times.iter().find(|(n, _)| *n == name).map(|(_, t)| *t);
+    let (mul, sum) = (get("mul").unwrap(), get("sum").unwrap());
+    assert_eq!((mul.calls, sum.calls), (1, 1));
+    assert!(mul.backward > 0.0 && sum.backward > 0.0 && mul.forward >= 0.0);
+    assert!(get("exp").is_none(), "another thread's op was charged here");
+    assert!(get("(gradient sums)").is_some_and(|t| t.backward > 0.0));
+    // sorted by total time, and nothing is collected after stop
+    let total = |t: &profile::OpTime| t.forward + t.backward;
+    assert!(times.windows(2).all(|w| total(&w[0].1) >= total(&w[1].1)));
+    run();
+    assert!(profile::stop().is_empty());
+    let table = profile::table(&times, 1);
+    assert!(table.lines().any(|l| l.starts_with("| mul | ")), "{table}");
 }
