@@ -20,26 +20,29 @@ impl<T: Float> Tensor<T> {
         let x = self.data();
         let mut out = vec![T::zero(); n * c * ho * wo];
         let mut arg = vec![0u32; n * c * ho * wo];
+        // each output's window clipped to the input once per row and column: taps lo..hi of k
+        let taps = |o: usize, size: usize| {
+            let start = (o * stride) as isize - pad as isize;
+            let lo = (-start).clamp(0, k as isize) as usize;
+            let hi = (size as isize - start).clamp(0, k as isize) as usize;
+            (start, lo, hi.max(lo))
+        };
+        let cols: Vec<(isize, usize, usize)> = (0..wo).map(|ox| taps(ox, w)).collect();
         out.par_chunks_mut(ho * wo)
             .zip(arg.par_chunks_mut(ho * wo))
             .enumerate()
             .for_each(|(pl, (o, a))| {
                 let xp = &x[pl * h * w..(pl + 1) * h * w];
                 for oy in 0..ho {
-                    for ox in 0..wo {
+                    let (y0, ky0, ky1) = taps(oy, h);
+                    for (ox, &(x0, kx0, kx1)) in cols.iter().enumerate() {
                         let mut best = T::neg_infinity();
                         let mut bi = u32::MAX;
-                        for ky in 0..k {
-                            let iy = (oy * stride + ky) as isize - pad as isize;
-                            if iy < 0 || iy >= h as isize {
-                                continue;
-                            }
-                            for kx in 0..k {
-                                let ix = (ox * stride + kx) as isize - pad as isize;
-                                if ix < 0 || ix >= w as isize {
-                                    continue;
-                                }
-                                let idx = iy as usize * w + ix as usize;
+                        // the same scan order as over the whole window, the padding skipped
+                        for ky in ky0..ky1 {
+                            let row = (y0 + ky as isize) as usize * w;
+                            for kx in kx0..kx1 {
+                                let idx = row + (x0 + kx as isize) as usize;
                                 let v = xp[idx];
                                 if bi == u32::MAX || v > best || v.is_nan() {
                                     best = v;
