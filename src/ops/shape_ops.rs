@@ -6,8 +6,66 @@ use crate::ops::reduce::sum_to_shape;
 use crate::tensor::shape::{norm_axis, numel, split_at_axis, strides};
 use crate::tensor::{Float, Tensor};
 
+/// Side of the square blocks a batched transpose copies at a time (32 x 32 f32 = 4 KB read and written).
+const TRANSPOSE_BLOCK: usize = 32;
+
+/// When `perm` keeps the leading axes 0..b and rotates the rest (output axes j+1.., then b..=j), it is a
+/// batch of 2D transposes: (batch, rows, cols) = (shape[..b], shape[b..=j], shape[j+1..]) products, each
+/// rows x cols matrix to cols x rows (`[0, 2, 1]` on (V, h, N), `[0, 2, 3, 1]` on (V, C, H, W)).
+fn as_batched_transpose(shape: &[usize], perm: &[usize]) -> Option<(usize, usize, usize)> {
+    let b = perm
+        .iter()
+        .enumerate()
+        .take_while(|&(i, &p)| i == p)
+        .count();
+    let rest = &perm[b..];
+    let first = *rest.first()?;
+    // rest = first, first + 1, ..., rank - 1, b, b + 1, ..., first - 1
+    let rotated = rest
+        .iter()
+        .enumerate()
+        .all(|(i, &p)| p == b + (first - b + i) % rest.len());
+    (rotated && first > b).then(|| {
+        let prod = |r: std::ops::Range<usize>| shape[r].iter().product::<usize>();
+        (prod(0..b), prod(b..first), prod(first..shape.len()))
+    })
+}
+
+/// Transposes each of `batch` row-major rows x cols matrices in `data`, in square blocks so that both the
+/// reads and the writes stay within a few cache lines per row.
+fn batched_transpose<T: Float>(data: &[T], batch: usize, rows: usize, cols: usize) -> Vec<T> {
+    let mut out = vec![T::zero(); data.len()];
+    if out.is_empty() {
+        return out;
+    }
+    debug_assert_eq!(data.len(), batch * rows * cols);
+    let bs = TRANSPOSE_BLOCK;
+    // per matrix, one task per strip of bs output rows (bs input columns); within it, bs x bs blocks
+    out.par_chunks_mut(rows * cols)
+        .zip(data.par_chunks(rows * cols))
+        .for_each(|(o, x)| {
+            o.par_chunks_mut(bs * rows)
+                .enumerate()
+                .for_each(|(ci, strip)| {
+                    let (c0, w) = (ci * bs, strip.len() / rows);
+                    for r0 in (0..rows).step_by(bs) {
+                        for r in r0..(r0 + bs).min(rows) {
+                            let src = &x[r * cols + c0..r * cols + c0 + w];
+                            for (c, &v) in src.iter().enumerate() {
+                                strip[c * rows + r] = v;
+                            }
+                        }
+                    }
+                });
+        });
+    out
+}
+
 /// Copies `data` (shape `shape`) into the axis order `perm` (output axis i = input axis perm[i]).
 pub(crate) fn permute_raw<T: Float>(data: &[T], shape: &[usize], perm: &[usize]) -> Vec<T> {
+    if let Some((batch, rows, cols)) = as_batched_transpose(shape, perm) {
+        return batched_transpose(data, batch, rows, cols);
+    }
     let st = strides(shape);
     let oshape: Vec<usize> = perm.iter().map(|&p| shape[p]).collect();
     let ost: Vec<usize> = perm.iter().map(|&p| st[p]).collect();
