@@ -6,12 +6,15 @@
 //!
 //! Run: `cargo bench --bench layers` (under a minute; `-- resnet18` or `-- neck` for one piece, `-- "layer4 3x3"`
 //! for the convs whose name contains it; `-- resnet50` for ResNet-50's 3x3 convs, not in the default run).
-//! Each figure is the median of at least 3 calls and 0.5 s, after one warm-up call.
+//! Each figure is the median of at least 3 calls and 0.5 s, after one warm-up call. `-- --ab-direct` (with or
+//! without a filter) instead times each conv's forward and dX on the im2col and the direct path in turn.
 
 use std::hint::black_box;
 use std::time::Instant;
 
-use go_n3rdet::kernels::conv::{ConvGeom, conv_backward_data, conv_backward_weight, conv_forward};
+use go_n3rdet::kernels::conv::{
+    ConvGeom, conv_backward_data, conv_backward_weight, conv_forward, set_thread_direct_conv,
+};
 use go_n3rdet::kernels::gemm::{gemm, gemm_par};
 use go_n3rdet::kernels::packed::Kernel;
 use go_n3rdet::{SeededRng, Tensor};
@@ -225,6 +228,66 @@ fn gemm_rate(m: usize, n: usize, k: usize) -> f64 {
     2.0 * (m * n * k) as f64 / s / 1e9
 }
 
+/// The geometry of a layer's conv (2D rows have depth 1), with its input, weight and output-gradient data.
+fn setup(l: &Layer) -> (ConvGeom, Vec<f32>, Vec<f32>, Vec<f32>) {
+    let p = l.k / 2;
+    let (k3, s3, p3) = if l.ins[0] == 1 {
+        ([1, l.k, l.k], [1, l.stride, l.stride], [0, p, p])
+    } else {
+        ([l.k; 3], [l.stride; 3], [p; 3])
+    };
+    let g = ConvGeom::new(l.n, l.cin, l.cout, l.ins, k3, s3, p3);
+    let x = rand(l.n * l.cin * g.p_in(), 3);
+    let w = rand(l.cout * g.kdim(), 4);
+    let dy = rand(l.n * l.cout * g.p_out(), 5);
+    (g, x, w, dy)
+}
+
+/// `--ab-direct`: each conv's forward and dX with the direct path forbidden (A) and forced (B), one call of
+/// each in turn (A B B A ...) so that the host's swings fall on both alike; medians of 12 calls each.
+fn ab_direct(layers: &[&Layer]) {
+    println!("\n| conv | fwd im2col / direct ms | ratio | dX im2col / direct ms | ratio |");
+    println!("|---|---|---|---|---|");
+    for l in layers {
+        let (g, x, w, dy) = setup(l);
+        let pass = |direct: bool, fwd: bool| {
+            set_thread_direct_conv(Some(direct));
+            let t = Instant::now();
+            if fwd {
+                black_box(conv_forward(&x, &w, None, &g));
+            } else {
+                black_box(conv_backward_data(&dy, &w, &g));
+            }
+            set_thread_direct_conv(None);
+            t.elapsed().as_secs_f64() * 1e3
+        };
+        let mut cells = Vec::new();
+        for fwd in [true, false] {
+            let (mut a, mut b) = (Vec::new(), Vec::new());
+            pass(false, fwd);
+            pass(true, fwd);
+            for i in 0..12 {
+                let order = if i % 2 == 0 {
+                    [false, true]
+                } else {
+                    [true, false]
+                };
+                for direct in order {
+                    let t = pass(direct, fwd);
+                    if direct { b.push(t) } else { a.push(t) }
+                }
+            }
+            let median = |v: &mut Vec<f64>| {
+                v.sort_by(f64::total_cmp);
+                v[v.len() / 2]
+            };
+            let (ma, mb) = (median(&mut a), median(&mut b));
+            cells.push(format!("{ma:.2} / {mb:.2} | {:.2}", mb / ma));
+        }
+        println!("| {} | {} | {} |", l.name, cells[0], cells[1]);
+    }
+}
+
 /// Prints one piece's table and its convs' total GFLOP and seconds (each conv times its count).
 fn piece(title: &str, layers: &[&Layer], peak: f64) {
     println!("\n{title}\n");
@@ -234,16 +297,7 @@ fn piece(title: &str, layers: &[&Layer], peak: f64) {
     println!("|---|---|---|---|---|---|---|---|");
     let (mut flop, mut secs) = (0.0, 0.0);
     for l in layers {
-        let p = l.k / 2;
-        let (k3, s3, p3) = if l.ins[0] == 1 {
-            ([1, l.k, l.k], [1, l.stride, l.stride], [0, p, p])
-        } else {
-            ([l.k; 3], [l.stride; 3], [p; 3])
-        };
-        let g = ConvGeom::new(l.n, l.cin, l.cout, l.ins, k3, s3, p3);
-        let x = rand(l.n * l.cin * g.p_in(), 3);
-        let w = rand(l.cout * g.kdim(), 4);
-        let dy = rand(l.n * l.cout * g.p_out(), 5);
+        let (g, x, w, dy) = setup(l);
         let f = g.flops();
         let fwd = time(|| {
             black_box(conv_forward(&x, &w, None, &g));
@@ -328,7 +382,12 @@ fn main() {
             .iter()
             .filter(|l| wants(key) || filter.iter().any(|f| l.name.contains(f.as_str())))
             .collect();
-        if !chosen.is_empty() {
+        if chosen.is_empty() {
+            continue;
+        }
+        if std::env::args().any(|a| a == "--ab-direct") {
+            ab_direct(&chosen);
+        } else {
             piece(title, &chosen, peak);
         }
     }

@@ -460,6 +460,54 @@ fn max_pool_and_nearest_upsample_match_brute_force() {
             }
         }
     }
+    // ties: the gradient goes to the first maximum in window scan order (values on a coarse grid tie often),
+    // for the stem's 3x3/2/1 and a 2x2/2 window over sizes that leave a partial window at the edges
+    for (k, s, p, h, w) in [(3, 2, 1, 7, 9), (2, 2, 0, 6, 5), (3, 1, 1, 4, 6)] {
+        let q = Tensor::<f64>::from_f64s(
+            &rt(&[1, 2, h, w], -1.0, 1.0, 9)
+                .to_vec()
+                .iter()
+                .map(|v| (v * 2.0).round())
+                .collect::<Vec<_>>(),
+            &[1, 2, h, w],
+        )
+        .with_grad();
+        let y = q.max_pool2d(k, s, p);
+        y.sum_all().backward();
+        let (ho, wo) = ((h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1);
+        let mut want = vec![0.0; 2 * h * w];
+        for c in 0..2 {
+            for oy in 0..ho {
+                for ox in 0..wo {
+                    let mut first: Option<(usize, f64)> = None;
+                    for ky in 0..k {
+                        for kx in 0..k {
+                            let (iy, ix) = (
+                                (oy * s + ky) as isize - p as isize,
+                                (ox * s + kx) as isize - p as isize,
+                            );
+                            if iy < 0 || ix < 0 || iy >= h as isize || ix >= w as isize {
+                                continue;
+                            }
+                            let i = (c * h + iy as usize) * w + ix as usize;
+                            let v = q.to_vec()[i];
+                            if first.is_none_or(|(_, b)| v > b) {
+                                first = Some((i, v));
+                            }
+                        }
+                    }
+                    let (i, v) = first.unwrap();
+                    assert_eq!(y.at(&[0, c, oy, ox]), v, "k {k} s {s}: value");
+                    want[i] += 1.0;
+                }
+            }
+        }
+        assert_eq!(
+            q.grad().unwrap().to_vec(),
+            want,
+            "k {k} s {s}: gradient routing"
+        );
+    }
     let u = x.upsample_nearest2d(15, 4);
     for oy in 0..15 {
         for ox in 0..4 {
@@ -622,6 +670,60 @@ fn long_reduction_gemm_matches_f64_reference_for_every_transpose() {
                     );
                 }
             }
+        }
+    }
+}
+
+/// All permutations of 0..n.
+fn permutations(n: usize) -> Vec<Vec<usize>> {
+    if n == 0 {
+        return vec![Vec::new()];
+    }
+    let mut out = Vec::new();
+    for p in permutations(n - 1) {
+        for i in 0..=p.len() {
+            let mut q = p.clone();
+            q.insert(i, n - 1);
+            out.push(q);
+        }
+    }
+    out
+}
+
+#[test]
+fn permute_matches_its_index_definition() {
+    // out[i0, .., ir] = x[j] with j_perm[a] = i_a; the rotations of trailing axes run as blocked batched
+    // transposes, so the shapes cross the 32-wide blocks and end inside one
+    for shape in [
+        vec![65, 40],
+        vec![3, 33, 70],
+        vec![2, 35, 3, 37],
+        vec![0, 4, 5],
+    ] {
+        let n: usize = shape.iter().product();
+        let x = Tensor::<f32>::from_vec((0..n).map(|v| v as f32).collect(), &shape);
+        for perm in permutations(shape.len()) {
+            let y = x.permute(&perm);
+            let oshape: Vec<usize> = perm.iter().map(|&p| shape[p]).collect();
+            assert_eq!(y.shape(), &oshape[..], "{shape:?} {perm:?}");
+            let mut idx = vec![0usize; shape.len()];
+            for (k, &v) in y.data().iter().enumerate() {
+                // output index of element k, then the input's flat index
+                let mut r = k;
+                for a in (0..oshape.len()).rev() {
+                    idx[perm[a]] = r % oshape[a];
+                    r /= oshape[a];
+                }
+                let flat = idx.iter().zip(&shape).fold(0, |f, (&i, &d)| f * d + i);
+                assert_eq!(v, flat as f32, "{shape:?} {perm:?} element {k}");
+            }
+            // the backward is the inverse permutation
+            let back = y.permute(&{
+                let mut inv = vec![0; perm.len()];
+                perm.iter().enumerate().for_each(|(i, &p)| inv[p] = i);
+                inv
+            });
+            assert_eq!(back.data(), x.data());
         }
     }
 }
