@@ -13,7 +13,8 @@ use std::hint::black_box;
 use std::time::Instant;
 
 use go_n3rdet::kernels::conv::{
-    ConvGeom, conv_backward_data, conv_backward_weight, conv_forward, set_thread_direct_conv,
+    ConvGeom, conv_backward_data, conv_backward_weight, conv_forward, runs_direct,
+    set_thread_direct_conv,
 };
 use go_n3rdet::kernels::gemm::{gemm, gemm_par};
 use go_n3rdet::kernels::packed::Kernel;
@@ -250,6 +251,16 @@ fn ab_direct(layers: &[&Layer]) {
     println!("|---|---|---|---|---|");
     for l in layers {
         let (g, x, w, dy) = setup(l);
+        set_thread_direct_conv(Some(true));
+        let possible = runs_direct(&g);
+        set_thread_direct_conv(None);
+        if !possible {
+            println!(
+                "| {} | — (no direct path: pointwise or rows not whole vectors) | | | |",
+                l.name
+            );
+            continue;
+        }
         let pass = |direct: bool, fwd: bool| {
             set_thread_direct_conv(Some(direct));
             let t = Instant::now();
