@@ -54,17 +54,15 @@ pub fn stop() -> Vec<(&'static str, OpTime)> {
     v
 }
 
-/// Charges `f` to op `name` on this thread, if it is profiling; `restart` moves the clock of the last op
-/// result to now.
-fn charge(name: &'static str, restart: bool, f: impl FnOnce(&mut OpTime, f64)) {
+/// Charges `f` to op `name` on this thread, if it is profiling (with the seconds since the last charge), and
+/// restarts the clock.
+fn charge(name: &'static str, f: impl FnOnce(&mut OpTime, f64)) {
     COLLECTED.with(|c| {
         if let Some(c) = c.borrow_mut().as_mut() {
             let now = Instant::now();
             let since = (now - c.last).as_secs_f64();
             f(c.times.entry(name).or_default(), since);
-            if restart {
-                c.last = now;
-            }
+            c.last = now;
         }
     });
 }
@@ -74,7 +72,7 @@ pub(crate) fn forward(name: &'static str) {
     if IN_BACKWARD.with(|b| b.get()) {
         return;
     }
-    charge(name, true, |o, since| {
+    charge(name, |o, since| {
         o.forward += since;
         o.calls += 1;
     });
@@ -92,7 +90,7 @@ pub(crate) fn backward<R>(name: &'static str, f: impl FnOnce() -> R) -> R {
     IN_BACKWARD.with(|b| b.set(outer));
     let secs = t.elapsed().as_secs_f64();
     // the backward pass's own time is not the next forward op's
-    charge(name, true, |o, _| o.backward += secs);
+    charge(name, |o, _| o.backward += secs);
     r
 }
 

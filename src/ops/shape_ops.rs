@@ -10,9 +10,9 @@ use crate::tensor::{Float, Tensor};
 const TRANSPOSE_BLOCK: usize = 32;
 
 /// When `perm` keeps the leading axes 0..b and rotates the rest (output axes j+1.., then b..=j), it is a
-/// batch of 2D transposes: (batch, rows, cols) = (shape[..b], shape[b..=j], shape[j+1..]) products, each
-/// rows x cols matrix to cols x rows (`[0, 2, 1]` on (V, h, N), `[0, 2, 3, 1]` on (V, C, H, W)).
-fn as_batched_transpose(shape: &[usize], perm: &[usize]) -> Option<(usize, usize, usize)> {
+/// batch of 2D transposes: (rows, cols) = the products of shape[b..=j] and shape[j+1..], each rows x cols
+/// matrix to cols x rows (`[0, 2, 1]` on (V, h, N), `[0, 2, 3, 1]` on (V, C, H, W)).
+fn as_batched_transpose(shape: &[usize], perm: &[usize]) -> Option<(usize, usize)> {
     let b = perm
         .iter()
         .enumerate()
@@ -27,18 +27,17 @@ fn as_batched_transpose(shape: &[usize], perm: &[usize]) -> Option<(usize, usize
         .all(|(i, &p)| p == b + (first - b + i) % rest.len());
     (rotated && first > b).then(|| {
         let prod = |r: std::ops::Range<usize>| shape[r].iter().product::<usize>();
-        (prod(0..b), prod(b..first), prod(first..shape.len()))
+        (prod(b..first), prod(first..shape.len()))
     })
 }
 
-/// Transposes each of `batch` row-major rows x cols matrices in `data`, in square blocks so that both the
-/// reads and the writes stay within a few cache lines per row.
-fn batched_transpose<T: Float>(data: &[T], batch: usize, rows: usize, cols: usize) -> Vec<T> {
+/// Transposes each row-major rows x cols matrix in `data` (one after the other), in square blocks so that
+/// both the reads and the writes stay within a few cache lines per row.
+fn batched_transpose<T: Float>(data: &[T], rows: usize, cols: usize) -> Vec<T> {
     let mut out = vec![T::zero(); data.len()];
     if out.is_empty() {
         return out;
     }
-    debug_assert_eq!(data.len(), batch * rows * cols);
     let bs = TRANSPOSE_BLOCK;
     // per matrix, one task per strip of bs output rows (bs input columns); within it, bs x bs blocks
     out.par_chunks_mut(rows * cols)
@@ -63,8 +62,8 @@ fn batched_transpose<T: Float>(data: &[T], batch: usize, rows: usize, cols: usiz
 
 /// Copies `data` (shape `shape`) into the axis order `perm` (output axis i = input axis perm[i]).
 pub(crate) fn permute_raw<T: Float>(data: &[T], shape: &[usize], perm: &[usize]) -> Vec<T> {
-    if let Some((batch, rows, cols)) = as_batched_transpose(shape, perm) {
-        return batched_transpose(data, batch, rows, cols);
+    if let Some((rows, cols)) = as_batched_transpose(shape, perm) {
+        return batched_transpose(data, rows, cols);
     }
     let st = strides(shape);
     let oshape: Vec<usize> = perm.iter().map(|&p| shape[p]).collect();

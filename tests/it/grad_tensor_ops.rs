@@ -33,8 +33,8 @@ proptest! {
     #[test]
     fn sinusoidal_encoding(n in 1usize..6, d in 1usize..4, l in 0usize..11, seed in any::<u64>()) {
         // The central difference's truncation error is f'''·eps²/6, and f''' grows as 2^(3(L-1)): at L = 10 and
-        // the default eps 1e-6 it reaches 1e-5 relative (a CI failure). eps 1e-7 keeps it near 1e-7, and the
-        // rounding error (|f|·1e-16/eps) stays near 1e-8.
+        // the default eps 1e-6 it reached 1e-5 to 2e-4 relative (a CI failure). eps 1e-7 keeps it near 1e-7,
+        // and the rounding error (|f|·1e-16/eps) stays near 1e-8.
         let x = rt(&[n, d], -0.3, 0.3, seed);
         let opts = GradcheckOpts { eps: 1e-7, ..GradcheckOpts::default() };
         check_with(|t| t[0].sinusoidal_encoding(l), vec![x], opts);

@@ -472,6 +472,7 @@ fn max_pool_and_nearest_upsample_match_brute_force() {
             &[1, 2, h, w],
         )
         .with_grad();
+        let qv = q.to_vec();
         let y = q.max_pool2d(k, s, p);
         y.sum_all().backward();
         let (ho, wo) = ((h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1);
@@ -490,7 +491,7 @@ fn max_pool_and_nearest_upsample_match_brute_force() {
                                 continue;
                             }
                             let i = (c * h + iy as usize) * w + ix as usize;
-                            let v = q.to_vec()[i];
+                            let v = qv[i];
                             if first.is_none_or(|(_, b)| v > b) {
                                 first = Some((i, v));
                             }
