@@ -4,7 +4,7 @@
 //! 40x40x16), to compare with PyTorch (`benches/pytorch_baseline.py --compare` prints the table).
 //!
 //! Run: `cargo bench --bench detector`, or one piece: `cargo bench --bench detector -- resnet50`. With
-//! `GO_N3RDET_OP_PROFILE=1` each step bench first prints its wall time per op (`autograd::profile`).
+//! `GO_N3RDET_OP_PROFILE=1` each bench first prints its wall time per op (`autograd::profile`).
 
 use std::cell::OnceCell;
 use std::time::Duration;
@@ -54,15 +54,7 @@ fn bench_steps(c: &mut Criterion) {
                 det.forward(&ctx, batch).total_loss().backward();
                 store.zero_grad();
             };
-            if std::env::var_os("GO_N3RDET_OP_PROFILE").is_some() {
-                profiled.get_or_init(|| {
-                    step();
-                    profile::start();
-                    (0..PROFILED_STEPS).for_each(|_| step());
-                    let table = profile::table(&profile::stop(), PROFILED_STEPS);
-                    println!("\n{name}: wall time per op over {PROFILED_STEPS} steps\n\n{table}");
-                });
-            }
+            profiled.get_or_init(|| print_op_profile(name, step));
             b.iter(step)
         });
     }
@@ -72,7 +64,7 @@ fn bench_steps(c: &mut Criterion) {
 /// ResNet forward + backward on `imgs` with the presets' settings (stem and layer1 frozen, BN in eval mode), the
 /// loss being the sum of the four stage outputs' means, as in `benches/pytorch_baseline.py`.
 fn bench_resnet(c: &mut Criterion, name: &str, depth: usize, imgs: [usize; 4]) {
-    let setup = OnceCell::new();
+    let (setup, profiled) = (OnceCell::new(), OnceCell::new());
     group(c).bench_function(name, |b| {
         let (net, store, imgs) = setup.get_or_init(|| {
             let mut store = ParamStore::<f32>::new();
@@ -88,17 +80,19 @@ fn bench_resnet(c: &mut Criterion, name: &str, depth: usize, imgs: [usize; 4]) {
             let imgs = Tensor::<f32>::rand_uniform(&imgs, -1.0, 1.0, &mut rng);
             (net, store, imgs)
         });
-        b.iter(|| {
+        let step = || {
             let ctx = Ctx::new(store, true);
             sum_of_means(&net.forward(&ctx, imgs)).backward();
             store.zero_grad();
-        })
+        };
+        profiled.get_or_init(|| print_op_profile(name, step));
+        b.iter(step)
     });
 }
 
 /// IndoorImVoxelNeck forward + backward (train-mode BN) on a `cin` x 40x40x16 volume, loss as above.
 fn bench_neck(c: &mut Criterion, name: &str, cin: usize, cout: usize) {
-    let setup = OnceCell::new();
+    let (setup, profiled) = (OnceCell::new(), OnceCell::new());
     group(c).bench_function(name, |b| {
         let (neck, store, vol) = setup.get_or_init(|| {
             let mut store = ParamStore::<f32>::new();
@@ -108,13 +102,27 @@ fn bench_neck(c: &mut Criterion, name: &str, cin: usize, cout: usize) {
                 Tensor::<f32>::rand_uniform(&[1, cin, 40, 40, 16], -1.0, 1.0, &mut rng).with_grad();
             (neck, store, vol)
         });
-        b.iter(|| {
+        let step = || {
             let ctx = Ctx::new(store, true);
             sum_of_means(&neck.forward(&ctx, vol)).backward();
             store.zero_grad();
             vol.zero_grad();
-        })
+        };
+        profiled.get_or_init(|| print_op_profile(name, step));
+        b.iter(step)
     });
+}
+
+/// With `GO_N3RDET_OP_PROFILE` set: one warm-up step, then the wall time per op of [`PROFILED_STEPS`] steps.
+fn print_op_profile(name: &str, step: impl Fn()) {
+    if std::env::var_os("GO_N3RDET_OP_PROFILE").is_none() {
+        return;
+    }
+    step();
+    profile::start();
+    (0..PROFILED_STEPS).for_each(|_| step());
+    let table = profile::table(&profile::stop(), PROFILED_STEPS);
+    println!("\n{name}: wall time per op over {PROFILED_STEPS} steps\n\n{table}");
 }
 
 fn sum_of_means(outs: &[Tensor<f32>]) -> Tensor<f32> {

@@ -5,7 +5,7 @@
 //! (the difference is what the conv's glue costs). Prints the README's markdown table.
 //!
 //! Run: `cargo bench --bench layers` (under a minute; `-- resnet18` or `-- neck` for one piece, `-- "layer4 3x3"`
-//! for the convs whose name contains it; `-- resnet50` for ResNet-50's 3x3 convs, not in the default run).
+//! for the convs whose name contains it; `-- resnet50` for ResNet-50's convs, not in the default run).
 //! Each figure is the median of at least 3 calls and 0.5 s, after one warm-up call. `-- --ab-direct` (with or
 //! without a filter) instead times each conv's forward and dX on the im2col and the direct path in turn.
 
@@ -117,8 +117,8 @@ fn resnet18() -> Vec<Layer> {
     ]
 }
 
-/// ResNet-50's 3x3 convs on 8 images of 360x480 (the paper presets' backbone; stem and layer1 frozen). Its
-/// 1x1 convs are plain GEMMs and not listed.
+/// ResNet-50's convs on 8 images of 360x480 (the paper presets' backbone; stem and layer1 frozen): the 3x3s,
+/// then the 1x1s (layer1's first block reads 64 channels, not 256: listed as the other two).
 fn resnet50() -> Vec<Layer> {
     let l = |name, count, c: (usize, usize), hw: [usize; 2], ks, frozen| {
         layer(name, count, (8, c.0, c.1), [1, hw[0], hw[1]], ks, frozen)
@@ -146,6 +146,76 @@ fn resnet50() -> Vec<Layer> {
         l("r50 layer3 3x3", 5, (256, 256), [23, 30], (3, 1), false),
         l("r50 layer4.0 3x3/2", 1, (512, 512), [23, 30], (3, 2), false),
         l("r50 layer4 3x3", 2, (512, 512), [12, 15], (3, 1), false),
+        l("r50 layer1 1x1 in", 3, (256, 64), [90, 120], (1, 1), true),
+        l("r50 layer1 1x1 out", 3, (64, 256), [90, 120], (1, 1), true),
+        l(
+            "r50 layer2.0 1x1 in",
+            1,
+            (256, 128),
+            [90, 120],
+            (1, 1),
+            false,
+        ),
+        l("r50 layer2 1x1 in", 3, (512, 128), [45, 60], (1, 1), false),
+        l("r50 layer2 1x1 out", 4, (128, 512), [45, 60], (1, 1), false),
+        l(
+            "r50 layer2 downsample 1x1/2",
+            1,
+            (256, 512),
+            [90, 120],
+            (1, 2),
+            false,
+        ),
+        l(
+            "r50 layer3.0 1x1 in",
+            1,
+            (512, 256),
+            [45, 60],
+            (1, 1),
+            false,
+        ),
+        l("r50 layer3 1x1 in", 5, (1024, 256), [23, 30], (1, 1), false),
+        l(
+            "r50 layer3 1x1 out",
+            6,
+            (256, 1024),
+            [23, 30],
+            (1, 1),
+            false,
+        ),
+        l(
+            "r50 layer3 downsample 1x1/2",
+            1,
+            (512, 1024),
+            [45, 60],
+            (1, 2),
+            false,
+        ),
+        l(
+            "r50 layer4.0 1x1 in",
+            1,
+            (1024, 512),
+            [23, 30],
+            (1, 1),
+            false,
+        ),
+        l("r50 layer4 1x1 in", 2, (2048, 512), [12, 15], (1, 1), false),
+        l(
+            "r50 layer4 1x1 out",
+            3,
+            (512, 2048),
+            [12, 15],
+            (1, 1),
+            false,
+        ),
+        l(
+            "r50 layer4 downsample 1x1/2",
+            1,
+            (1024, 2048),
+            [23, 30],
+            (1, 2),
+            false,
+        ),
     ]
 }
 
@@ -380,7 +450,7 @@ fn main() {
         ),
         (
             "resnet50",
-            "ResNet-50's 3x3 convs, 8 images of 360x480 (m = Cout, n = output positions of all images, k = Cin·k²)",
+            "ResNet-50's convs, 8 images of 360x480 (m = Cout, n = output positions of all images, k = Cin·k²)",
             resnet50(),
         ),
     ];
