@@ -267,6 +267,11 @@ struct Seg {
     off: usize,
 }
 
+/// Output positions from which each item of a pointwise conv is its own product (`cargo bench --bench layers --
+/// resnet50`: ResNet-50's 1x1 convs of 2700 and 690 positions per view, forward + dX + dW, 4.21 → 3.64–3.83 s
+/// in all; at 180 and 300 positions one product per item was no faster, docs/architecture.md "The packed GEMM").
+const POINTWISE_PER_ITEM: usize = 512;
+
 /// The column chunks one convolution is computed in, each at most `tile` columns wide: an item's positions
 /// in tiles when they are many, or several whole items side by side when they are few (deep layers with few
 /// positions per view then still make one wide product, parallel across views). The plan depends only on
@@ -277,7 +282,10 @@ fn chunks(g: &ConvGeom, tile: usize) -> Vec<(usize, Vec<Seg>)> {
     if p == 0 {
         return out;
     }
-    if 2 * p <= tile {
+    // a pointwise conv of large items reads its operands in place, one product per item: side by side they
+    // would be copied in and out (gather, scatter) for nothing
+    let side_by_side = !(g.pointwise() && p >= POINTWISE_PER_ITEM);
+    if 2 * p <= tile && side_by_side {
         let per = tile / p;
         for b0 in (0..g.n).step_by(per) {
             let items = per.min(g.n - b0);
@@ -1157,7 +1165,7 @@ mod tests {
     /// ResNet-18's layer4 at 20 views of 4x5 positions: the default budget puts all 20 views side by side in
     /// one chunk of 400 columns (not 20 chunks of 20, as when the tile was capped at one view's positions).
     #[test]
-    fn small_views_share_one_chunk() {
+    fn small_views_share_one_chunk_and_large_pointwise_items_do_not() {
         let g = ConvGeom::new(20, 512, 512, [1, 4, 5], [1, 3, 3], [1, 1, 1], [0, 1, 1]);
         let plan = chunks(&g, g.tile_cols::<f32>());
         assert_eq!(plan.len(), 1);
@@ -1176,5 +1184,18 @@ mod tests {
         let plan = chunks(&big, tile);
         assert_eq!(plan.len(), 2 * big.p_out().div_ceil(tile));
         assert!(plan.iter().all(|(w, segs)| segs.len() == 1 && *w <= tile));
+        // pointwise: items of POINTWISE_PER_ITEM positions or more are one product each, smaller ones side by
+        // side (ResNet-50's layer2 1x1 at 45x60, ResNet-18's layer2 downsample at 15x20)
+        let r50 = ConvGeom::new(8, 512, 128, [1, 45, 60], [1, 1, 1], [1, 1, 1], [0, 0, 0]);
+        let plan = chunks(&r50, r50.tile_cols::<f32>());
+        assert_eq!(plan.len(), 8);
+        assert!(plan.iter().enumerate().all(|(b, (w, segs))| *w == 2700
+            && segs.len() == 1
+            && segs[0].b == b
+            && segs[0].p0 == 0));
+        let r18 = ConvGeom::new(20, 64, 128, [1, 15, 20], [1, 1, 1], [1, 1, 1], [0, 0, 0]);
+        assert!(r18.p_out() < POINTWISE_PER_ITEM);
+        let plan = chunks(&r18, r18.tile_cols::<f32>());
+        assert!(plan.len() < 20 && plan.iter().all(|(_, segs)| segs.len() > 1));
     }
 }

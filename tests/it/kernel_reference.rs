@@ -112,8 +112,8 @@ fn tiled_conv_matches_direct_convolution() {
 
 /// f32 convolutions pack their im2col panels straight from the input (no stored im2col matrix); f64 stores
 /// it. At shapes whose im2col rows the packed GEMM asks for in pieces (kdim across k blocks, positions across
-/// panels, several items side by side, tiles inside one item, stride 2), both agree within f32 rounding, and
-/// the input and weight gradients are the forward's adjoints.
+/// panels, several items side by side, tiles inside one item, stride 2, large pointwise items one at a time),
+/// both agree within f32 rounding, and the input and weight gradients are the forward's adjoints.
 #[test]
 fn implicit_im2col_matches_stored_and_gradients_are_adjoints() {
     let cases = [
@@ -124,6 +124,8 @@ fn implicit_im2col_matches_stored_and_gradients_are_adjoints() {
         // strided 1x1 convs (downsamples): the pointwise conv of the subsampled input
         (2, 6, 5, [3, 7, 9], [1, 1, 1], [2, 2, 2], [0, 0, 0]),
         (3, 5, 4, [1, 9, 8], [1, 1, 1], [1, 2, 3], [0, 0, 0]),
+        // pointwise items of 528 positions: one product per item, operands read in place
+        (3, 9, 7, [1, 24, 22], [1, 1, 1], [1, 1, 1], [0, 0, 0]),
     ];
     for (i, &(n, cin, cout, ins, k, s, p)) in cases.iter().enumerate() {
         let g = ConvGeom::new(n, cin, cout, ins, k, s, p);
