@@ -15,8 +15,9 @@
 
 use rayon::prelude::*;
 
-use crate::kernels::gemm::{Lhs, Operand, as_f32, gemm_par, gemm_strided};
+use crate::kernels::gemm::{Lhs, Operand, RowEpilogue, as_f32, gemm_par, gemm_strided};
 use crate::kernels::packed::{Kernel, Rhs, RowSource, Shifted};
+use crate::ops::par_zip_map;
 use crate::tensor::{Float, Tensor};
 
 /// Upper bound on one im2col (or col2im) tile buffer, in bytes. Kept below glibc's largest mmap threshold
@@ -658,8 +659,8 @@ fn single(segs: &[Seg]) -> Option<&Seg> {
     (segs.len() == 1).then(|| &segs[0])
 }
 
-/// `C (+)= A · col` (or `A · colᵀ` when `transposed`) for the chunk's im2col matrix `col` of `x`, the bias
-/// added in the store. For f32 on the packed kernel the im2col rows go straight into the GEMM's B panels;
+/// `C (+)= A · col` (or `A · colᵀ` when `transposed`) for the chunk's im2col matrix `col` of `x`, `epi` (bias,
+/// ReLU) applied in the store. For f32 on the packed kernel the im2col rows go straight into the GEMM's B panels;
 /// otherwise `col` is stored in `buf` first. Both give the same bits.
 #[allow(clippy::too_many_arguments)]
 fn mul_im2col<T: Float>(
@@ -673,7 +674,7 @@ fn mul_im2col<T: Float>(
     c: &mut [T],
     ldc: usize,
     acc: bool,
-    bias: Option<&[T]>,
+    epi: RowEpilogue<T>,
 ) {
     let par = gemm_par();
     let n = if transposed { g.kdim() } else { width };
@@ -684,7 +685,7 @@ fn mul_im2col<T: Float>(
         } else {
             Rhs::Rows(&src)
         };
-        lhs.mul_generated(n, rhs, c, ldc, acc, bias, par);
+        lhs.mul_generated(n, rhs, c, ldc, acc, epi, par);
     } else {
         buf.resize(g.kdim() * width, T::zero());
         Im2col::new(x, g, segs).store(width, buf);
@@ -693,7 +694,7 @@ fn mul_im2col<T: Float>(
         } else {
             Operand::rows(buf, width)
         };
-        lhs.mul(n, rhs, c, ldc, acc, bias, par);
+        lhs.mul(n, rhs, c, ldc, acc, epi, par);
     }
 }
 
@@ -774,7 +775,7 @@ impl Phases {
 /// [`Phases::row_offset`] and one run per output row starting at `(oz·Hq + oy)·Wq`. Same sums in the same
 /// order as im2col, so the same bits. None when the conv does not run direct ([`direct_applies`]) or T is not
 /// f32 on the packed kernel.
-fn conv_direct<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom) -> Option<Vec<T>> {
+fn conv_direct<T: Float>(x: &[T], w: &[T], epi: RowEpilogue<T>, g: &ConvGeom) -> Option<Vec<T>> {
     let (kernel, x32) = (Kernel::detected()?, as_f32(x)?);
     if !runs_direct(g) {
         return None;
@@ -806,7 +807,7 @@ fn conv_direct<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom) -> 
             run: wo,
             starts: &starts,
         };
-        lhs.mul_generated(p, Rhs::Shifted(&src), yb, p, false, bias, par);
+        lhs.mul_generated(p, Rhs::Shifted(&src), yb, p, false, epi, par);
     }
     Some(y)
 }
@@ -814,13 +815,24 @@ fn conv_direct<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom) -> 
 /// Forward convolution: x (n, cin, p_in), w (cout, kdim), optional bias (cout) -> y (n, cout, p_out).
 /// Y[:, chunk] = W · col(x) per column chunk, W packed once for all chunks, the bias added in the GEMM's store.
 pub fn conv_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom) -> Vec<T> {
+    conv_forward_epilogue(x, w, RowEpilogue::bias(bias), g)
+}
+
+/// [`conv_forward`] with `epi` (bias, ReLU) applied in the GEMM's store: `relu(W · col(x) + bias)` in one
+/// pass (docs/architecture.md, "Eval-mode BN and ReLU in the conv's store").
+pub fn conv_forward_epilogue<T: Float>(
+    x: &[T],
+    w: &[T],
+    epi: RowEpilogue<T>,
+    g: &ConvGeom,
+) -> Vec<T> {
     let (p, pin, kd) = (g.p_out(), g.p_in(), g.kdim());
     assert_eq!(x.len(), g.n * g.cin * pin, "conv input size");
     assert_eq!(w.len(), g.cout * kd, "conv weight size");
     if let Some(g1) = g.strided_pointwise() {
-        return conv_forward(&subsample(x, g), w, bias, &g1);
+        return conv_forward_epilogue(&subsample(x, g), w, epi, &g1);
     }
-    if let Some(y) = conv_direct(x, w, bias, g) {
+    if let Some(y) = conv_direct(x, w, epi, g) {
         return y;
     }
     let mut y = vec![T::zero(); g.n * g.cout * p];
@@ -842,16 +854,14 @@ pub fn conv_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom
                 let yb = &mut y[s.b * g.cout * p + s.p0..(s.b + 1) * g.cout * p];
                 if g.pointwise() {
                     let xb = &x[s.b * g.cin * pin + s.p0..(s.b + 1) * g.cin * pin];
-                    lhs.mul(width, Operand::rows(xb, p), yb, p, false, bias, par);
+                    lhs.mul(width, Operand::rows(xb, p), yb, p, false, epi, par);
                 } else {
-                    mul_im2col(&lhs, x, g, segs, width, false, &mut col, yb, p, false, bias);
+                    mul_im2col(&lhs, x, g, segs, width, false, &mut col, yb, p, false, epi);
                 }
             }
             None => {
                 let (c, ldc) = (&mut out[..], width);
-                mul_im2col(
-                    &lhs, x, g, segs, width, false, &mut col, c, ldc, false, bias,
-                );
+                mul_im2col(&lhs, x, g, segs, width, false, &mut col, c, ldc, false, epi);
                 scatter_segments(&out, g.cout, p, segs, width, &mut y);
             }
         }
@@ -893,7 +903,15 @@ pub fn conv_backward_data<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Vec<T> {
                 if g.pointwise() {
                     // each input position is written by exactly one output column: no col2im
                     let dxb = &mut dx[s.b * g.cin * pin + s.p0..(s.b + 1) * g.cin * pin];
-                    lhs.mul(width, Operand::rows(dyb, p), dxb, p, false, None, par);
+                    lhs.mul(
+                        width,
+                        Operand::rows(dyb, p),
+                        dxb,
+                        p,
+                        false,
+                        RowEpilogue::NONE,
+                        par,
+                    );
                     continue;
                 }
                 Operand::rows(dyb, p)
@@ -903,7 +921,7 @@ pub fn conv_backward_data<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Vec<T> {
                 Operand::rows(&gathered, width)
             }
         };
-        lhs.mul(width, rhs, &mut dcol, width, false, None, par);
+        lhs.mul(width, rhs, &mut dcol, width, false, RowEpilogue::NONE, par);
         col2im_add(&mut dcol, g, segs, width, &mut dx);
     }
     dx
@@ -965,7 +983,17 @@ pub fn conv_backward_weight<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Vec<T>
         };
         let lhs = Lhs::new(dyc, g.cout, width);
         mul_im2col(
-            &lhs, x, g, segs, width, true, &mut col, &mut dw, kd, true, None,
+            &lhs,
+            x,
+            g,
+            segs,
+            width,
+            true,
+            &mut col,
+            &mut dw,
+            kd,
+            true,
+            RowEpilogue::NONE,
         );
     }
     dw
@@ -995,11 +1023,45 @@ fn spatial3(shape: &[usize], rank: usize) -> [usize; 3] {
     }
 }
 
+/// What a convolution applies to each output channel o in the GEMM's store: `relu?(conv(x, w·scale[o]) +
+/// bias[o])`, each part optional (docs/architecture.md, "Eval-mode BN and ReLU in the conv's store").
+#[derive(Clone, Copy)]
+pub struct ConvEpilogue<'a, T: Float> {
+    /// Per-output-channel factor on the weights (an eval-mode BN's γ / sqrt(rv + ε)), (Cout).
+    pub scale: Option<&'a Tensor<T>>,
+    /// Per-output-channel bias, (Cout).
+    pub bias: Option<&'a Tensor<T>>,
+    /// A ReLU on the result.
+    pub relu: bool,
+}
+
+impl<'a, T: Float> ConvEpilogue<'a, T> {
+    /// Only a bias (or nothing): a plain convolution.
+    pub fn bias(bias: Option<&'a Tensor<T>>) -> Self {
+        ConvEpilogue {
+            scale: None,
+            bias,
+            relu: false,
+        }
+    }
+}
+
+/// `w` (cout, kdim) with row o multiplied by `s[o]`.
+fn scale_rows<T: Float>(w: &[T], s: &[T]) -> Vec<T> {
+    let kd = w.len() / s.len().max(1);
+    let mut out = w.to_vec();
+    out.par_chunks_mut(kd.max(1))
+        .zip(s.par_iter())
+        .for_each(|(r, &f)| r.iter_mut().for_each(|v| *v *= f));
+    out
+}
+
 impl<T: Float> Tensor<T> {
+    #[allow(clippy::too_many_arguments)]
     fn conv_nd(
         &self,
         w: &Tensor<T>,
-        bias: Option<&Tensor<T>>,
+        epi: ConvEpilogue<T>,
         k: [usize; 3],
         stride: [usize; 3],
         pad: [usize; 3],
@@ -1025,31 +1087,72 @@ impl<T: Float> Tensor<T> {
             w.dim(1)
         );
         let g = ConvGeom::new(n, cin, cout, spatial3(self.shape(), rank), k, stride, pad);
-        if let Some(b) = bias {
-            assert_eq!(b.shape(), [cout], "conv bias must be (Cout)");
+        for (what, t) in [("bias", epi.bias), ("scale", epi.scale)] {
+            if let Some(t) = t {
+                assert_eq!(t.shape(), [cout], "conv {what} must be (Cout)");
+            }
         }
-        let y = conv_forward(self.data(), w.data(), bias.map(|b| b.data()), &g);
+        // the weights the GEMM multiplies by: w·scale[o] (kept for dX), or w itself
+        let scaled = epi.scale.map(|s| scale_rows(w.data(), s.data()));
+        let store = RowEpilogue {
+            bias: epi.bias.map(|b| b.data()),
+            relu: epi.relu,
+        };
+        let weights = scaled.as_deref().unwrap_or(w.data());
+        let y = std::sync::Arc::new(conv_forward_epilogue(self.data(), weights, store, &g));
         let mut oshape = vec![n, cout];
         oshape.extend_from_slice(&g.outs[3 - rank..]);
+        // inputs: x, w, then the bias and the scale when present
         let mut inputs = vec![self.clone(), w.clone()];
-        inputs.extend(bias.cloned());
+        inputs.extend(epi.bias.cloned());
+        inputs.extend(epi.scale.cloned());
+        let (has_bias, scale) = (epi.bias.is_some(), epi.scale.map(|s| s.to_vec()));
         let (x, wt) = (self.clone(), w.clone());
-        Tensor::from_op(
+        let kept = epi.relu.then(|| y.clone());
+        Tensor::from_op_shared(
             y,
             oshape,
             if rank == 2 { "conv2d" } else { "conv3d" },
             inputs,
             move |gy, needs| {
-                let dx = needs[0].then(|| {
-                    Tensor::from_vec(conv_backward_data(gy.data(), wt.data(), &g), x.shape())
+                // through the ReLU: the gradient where the output is positive (as `relu`'s backward)
+                let masked = kept.map(|y| {
+                    let m = par_zip_map(
+                        gy.data(),
+                        &y,
+                        |g, y| if y > T::zero() { g } else { T::zero() },
+                    );
+                    Tensor::from_vec(m, gy.shape())
                 });
-                let dw = needs[1].then(|| {
-                    Tensor::from_vec(conv_backward_weight(x.data(), gy.data(), &g), wt.shape())
+                let gy = masked.as_ref().unwrap_or(gy);
+                let weights = scaled.as_deref().unwrap_or(wt.data());
+                let dx = needs[0].then(|| {
+                    Tensor::from_vec(conv_backward_data(gy.data(), weights, &g), x.shape())
+                });
+                // the gradient of the weights the GEMM used; of w and scale through w·scale[o]
+                let (need_w, need_s) = (needs[1], scale.is_some() && needs[needs.len() - 1]);
+                let dws = (need_w || need_s).then(|| conv_backward_weight(x.data(), gy.data(), &g));
+                let kd = g.kdim();
+                let dw = need_w.then(|| {
+                    let d = dws.as_deref().expect("computed above");
+                    let d = scale
+                        .as_ref()
+                        .map_or_else(|| d.to_vec(), |s| scale_rows(d, s));
+                    Tensor::from_vec(d, wt.shape())
                 });
                 let mut r = vec![dx, dw];
-                if needs.len() == 3 {
+                if has_bias {
                     r.push(needs[2].then(|| {
                         Tensor::from_vec(channel_sums(gy.data(), g.n, g.cout, g.p_out()), &[g.cout])
+                    }));
+                }
+                if scale.is_some() {
+                    r.push(need_s.then(|| {
+                        let (d, w) = (dws.as_deref().expect("computed above"), wt.data());
+                        let ds = (0..g.cout)
+                            .map(|o| (o * kd..(o + 1) * kd).fold(T::zero(), |a, i| a + w[i] * d[i]))
+                            .collect();
+                        Tensor::from_vec(ds, &[g.cout])
                     }));
                 }
                 r
@@ -1065,9 +1168,21 @@ impl<T: Float> Tensor<T> {
         stride: [usize; 2],
         pad: [usize; 2],
     ) -> Tensor<T> {
+        self.conv2d_with(w, ConvEpilogue::bias(bias), stride, pad)
+    }
+
+    /// [`Tensor::conv2d`] with a per-channel weight scale, bias and ReLU applied in one pass, in the GEMM's
+    /// store ([`ConvEpilogue`]); backward masks the output gradient once.
+    pub fn conv2d_with(
+        &self,
+        w: &Tensor<T>,
+        epi: ConvEpilogue<T>,
+        stride: [usize; 2],
+        pad: [usize; 2],
+    ) -> Tensor<T> {
         self.conv_nd(
             w,
-            bias,
+            epi,
             [1, w.dim(2), w.dim(3)],
             [1, stride[0], stride[1]],
             [0, pad[0], pad[1]],
@@ -1083,7 +1198,18 @@ impl<T: Float> Tensor<T> {
         stride: [usize; 3],
         pad: [usize; 3],
     ) -> Tensor<T> {
-        self.conv_nd(w, bias, [w.dim(2), w.dim(3), w.dim(4)], stride, pad, 3)
+        self.conv3d_with(w, ConvEpilogue::bias(bias), stride, pad)
+    }
+
+    /// [`Tensor::conv3d`] with a [`ConvEpilogue`], as [`Tensor::conv2d_with`].
+    pub fn conv3d_with(
+        &self,
+        w: &Tensor<T>,
+        epi: ConvEpilogue<T>,
+        stride: [usize; 3],
+        pad: [usize; 3],
+    ) -> Tensor<T> {
+        self.conv_nd(w, epi, [w.dim(2), w.dim(3), w.dim(4)], stride, pad, 3)
     }
 
     /// 3D transposed convolution (PyTorch `conv_transpose3d`): x (N, Cin, D, H, W), w (Cin, Cout, kd, kh, kw);

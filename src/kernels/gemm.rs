@@ -369,6 +369,55 @@ impl<'a, T: Float> Operand<'a, T> {
     }
 }
 
+/// What a product's store applies to each element of C's row i: `relu(c + bias[i])`, either part optional.
+/// The packed kernel applies it in its store; the faer path in a pass after the product, in the same order.
+#[derive(Clone, Copy)]
+pub struct RowEpilogue<'a, T> {
+    /// Per-row bias (a conv's per-output-channel bias), length m.
+    pub bias: Option<&'a [T]>,
+    /// Clamp at zero after the bias (a conv followed by its ReLU).
+    pub relu: bool,
+}
+
+impl<'a, T: Float> RowEpilogue<'a, T> {
+    /// Nothing: the product as it is.
+    pub const NONE: Self = RowEpilogue {
+        bias: None,
+        relu: false,
+    };
+
+    /// Only a bias (or nothing).
+    pub fn bias(bias: Option<&'a [T]>) -> Self {
+        RowEpilogue { bias, relu: false }
+    }
+
+    fn packed(self) -> Epilogue<'a> {
+        Epilogue {
+            bias: self.bias.map(|x| as_f32(x).expect("T is f32")),
+            relu: self.relu,
+        }
+    }
+
+    /// Applies it to the (m x n) block of C with row stride `ldc` (the faer path).
+    fn apply(self, c: &mut [T], m: usize, n: usize, ldc: usize) {
+        if self.bias.is_none() && !self.relu {
+            return;
+        }
+        for i in 0..m {
+            let b = self.bias.map(|b| b[i]);
+            c[i * ldc..i * ldc + n].iter_mut().for_each(|v| {
+                if let Some(b) = b {
+                    *v += b;
+                }
+                // as `Tensor::relu`: zero unless positive (also for NaN)
+                if self.relu {
+                    *v = if *v > T::zero() { *v } else { T::zero() };
+                }
+            });
+        }
+    }
+}
+
 /// `C (+)= A·B + bias[row]` for strided operands, C (m x n) with row stride `ldc`: the packed kernel for f32
 /// (bias fused in its store), faer otherwise.
 #[allow(clippy::too_many_arguments)]
@@ -384,7 +433,7 @@ pub fn gemm_strided<T: Float>(
     bias: Option<&[T]>,
     par: Par,
 ) {
-    Lhs::new(a, m, k).mul(n, b, c, ldc, acc, bias, par);
+    Lhs::new(a, m, k).mul(n, b, c, ldc, acc, RowEpilogue::bias(bias), par);
 }
 
 /// A left operand prepared for several products (a convolution's weights over its batch items and tiles):
@@ -411,7 +460,7 @@ impl<'a, T: Float> Lhs<'a, T> {
         self.packed.is_some()
     }
 
-    /// `C (+)= A·B + bias[row]` on the packed kernel, with B stored or generated on the fly (an im2col
+    /// `C (+)= A·B`, then `epi`, on the packed kernel, with B stored or generated on the fly (an im2col
     /// matrix that is never stored whole).
     ///
     /// # Panics
@@ -424,7 +473,7 @@ impl<'a, T: Float> Lhs<'a, T> {
         c: &mut [T],
         ldc: usize,
         acc: bool,
-        bias: Option<&[T]>,
+        epi: RowEpilogue<T>,
         par: Par,
     ) {
         let pa = self
@@ -435,14 +484,19 @@ impl<'a, T: Float> Lhs<'a, T> {
             return;
         }
         let c32 = as_f32_mut(c).expect("T is f32");
-        let epi = Epilogue {
-            bias: bias.map(|x| as_f32(x).expect("T is f32")),
-            relu: false,
-        };
-        gemm_prepacked(pa, n, b, c32, ldc, acc, epi, !matches!(par, Par::Seq));
+        gemm_prepacked(
+            pa,
+            n,
+            b,
+            c32,
+            ldc,
+            acc,
+            epi.packed(),
+            !matches!(par, Par::Seq),
+        );
     }
 
-    /// `C (+)= A·B + bias[row]`, B (k x n), C (m x n) with row stride `ldc`.
+    /// `C (+)= A·B`, then `epi`; B (k x n), C (m x n) with row stride `ldc`.
     #[allow(clippy::too_many_arguments)]
     pub fn mul(
         &self,
@@ -451,7 +505,7 @@ impl<'a, T: Float> Lhs<'a, T> {
         c: &mut [T],
         ldc: usize,
         acc: bool,
-        bias: Option<&[T]>,
+        epi: RowEpilogue<T>,
         par: Par,
     ) {
         let (m, k) = (self.m, self.k);
@@ -459,7 +513,7 @@ impl<'a, T: Float> Lhs<'a, T> {
             return;
         }
         if let (true, Some(bv)) = (self.is_packed(), b.view32()) {
-            self.mul_generated(n, Rhs::View(bv), c, ldc, acc, bias, par);
+            self.mul_generated(n, Rhs::View(bv), c, ldc, acc, epi, par);
             return;
         }
         let (am, bm) = (self.a.faer(m, k), b.faer(k, n));
@@ -471,10 +525,6 @@ impl<'a, T: Float> Lhs<'a, T> {
         } else if k > 0 {
             matmul(row_major_mut(c, m, n, ldc), accum, am, bm, T::one(), par);
         }
-        if let Some(bias) = bias {
-            for (i, &bv) in bias.iter().enumerate() {
-                c[i * ldc..i * ldc + n].iter_mut().for_each(|v| *v += bv);
-            }
-        }
+        epi.apply(c, m, n, ldc);
     }
 }

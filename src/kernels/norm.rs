@@ -110,13 +110,26 @@ impl<T: Float> Tensor<T> {
         running_var: &[f64],
         eps: f64,
     ) -> Tensor<T> {
-        let c = self.dim(1);
+        let (scale, shift) = Self::bn_eval_affine(gamma, beta, running_mean, running_var, eps);
+        self.channel_affine(&scale, &shift)
+    }
+
+    /// The per-channel affine map of an eval-mode batch norm, `y = x·scale + shift` with scale = γ / sqrt(rv +
+    /// eps) and shift = β - rm·scale, as differentiable functions of γ and β.
+    pub fn bn_eval_affine(
+        gamma: &Tensor<T>,
+        beta: &Tensor<T>,
+        running_mean: &[f64],
+        running_var: &[f64],
+        eps: f64,
+    ) -> (Tensor<T>, Tensor<T>) {
+        let c = gamma.numel();
         let inv: Vec<f64> = running_var.iter().map(|v| 1.0 / (v + eps).sqrt()).collect();
         let inv_t = Tensor::<T>::from_f64s(&inv, &[c]);
         let rm = Tensor::<T>::from_f64s(running_mean, &[c]);
         let scale = gamma.mul(&inv_t);
         let shift = beta.sub(&rm.mul(&scale));
-        self.channel_affine(&scale, &shift)
+        (scale, shift)
     }
 
     /// Training-mode batch norm with batch statistics (biased variance), y = x̂ · γ + β. Returns the output and

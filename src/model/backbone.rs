@@ -144,25 +144,18 @@ impl ResNet {
 
     /// C2..C5 of a batch of images (N, 3, H, W).
     pub fn forward<T: Float>(&self, ctx: &Ctx<T>, x: &Tensor<T>) -> Vec<Tensor<T>> {
-        let mut h = self
-            .stem
-            .1
-            .forward(ctx, &self.stem.0.forward(ctx, x))
-            .relu()
-            .max_pool2d(3, 2, 1);
+        let (conv, bn) = &self.stem;
+        let mut h = conv.forward_bn(ctx, x, bn, true).max_pool2d(3, 2, 1);
         let mut outs = Vec::new();
         for layer in &self.layers {
             for b in layer {
                 let mut y = h.clone();
                 let last = b.convs.len() - 1;
                 for (i, (c, n)) in b.convs.iter().enumerate() {
-                    y = n.forward(ctx, &c.forward(ctx, &y));
-                    if i < last {
-                        y = y.relu();
-                    }
+                    y = c.forward_bn(ctx, &y, n, i < last);
                 }
                 let id = match &b.down {
-                    Some((c, n)) => n.forward(ctx, &c.forward(ctx, &h)),
+                    Some((c, n)) => c.forward_bn(ctx, &h, n, false),
                     None => h.clone(),
                 };
                 h = y.add(&id).relu();

@@ -135,28 +135,23 @@ impl Neck3d {
         let mut d = Vec::new();
         let mut h = x.clone();
         for m in &self.down {
-            let y = m.conv0.1.forward(ctx, &m.conv0.0.forward(ctx, &h)).relu();
-            let y = m.conv1.1.forward(ctx, &m.conv1.0.forward(ctx, &y));
+            let y = m.conv0.0.forward_bn(ctx, &h, &m.conv0.1, true);
+            let y = m.conv1.0.forward_bn(ctx, &y, &m.conv1.1, false);
             let id = match &m.down {
-                Some((c, b)) => b.forward(ctx, &c.forward(ctx, &h)),
+                Some((c, b)) => c.forward_bn(ctx, &h, b, false),
                 None => h.clone(),
             };
             h = y.add(&id).relu();
             d.push(h.clone());
         }
-        let outb = |i: usize, t: &Tensor<T>| {
-            self.out[i]
-                .1
-                .forward(ctx, &self.out[i].0.forward(ctx, t))
-                .relu()
-        };
+        let outb = |i: usize, t: &Tensor<T>| self.out[i].0.forward_bn(ctx, t, &self.out[i].1, true);
         let o2 = outb(2, &d[2]);
         let mut t = d[2].clone();
         let mut outs = vec![o2];
         for i in (0..2).rev() {
             let u = &self.up[i];
             let y = u.bn0.forward(ctx, &u.convt.forward(ctx, &t)).relu();
-            let y = u.bn1.forward(ctx, &u.conv.forward(ctx, &y)).relu();
+            let y = u.conv.forward_bn(ctx, &y, &u.bn1, true);
             t = d[i].add(&y);
             outs.push(outb(i, &t));
         }

@@ -2,6 +2,7 @@
 //! back in `forward`.
 
 use super::{Ctx, ParamStore, init};
+use crate::kernels::conv::ConvEpilogue;
 use crate::tensor::{Float, SeededRng, Tensor};
 
 /// How a conv's weight is initialised.
@@ -138,13 +139,48 @@ impl Conv {
     }
     /// Applies the conv.
     pub fn forward<T: Float>(&self, ctx: &Ctx<T>, x: &Tensor<T>) -> Tensor<T> {
-        let w = ctx.p(&format!("{}.weight", self.name));
         let b = self.bias.then(|| ctx.p(&format!("{}.bias", self.name)));
+        self.apply(ctx, x, ConvEpilogue::bias(b.as_ref()))
+    }
+
+    fn apply<T: Float>(&self, ctx: &Ctx<T>, x: &Tensor<T>, epi: ConvEpilogue<T>) -> Tensor<T> {
+        let w = ctx.p(&format!("{}.weight", self.name));
         if self.rank == 2 {
-            x.conv2d(&w, b.as_ref(), [self.stride; 2], [self.pad; 2])
+            x.conv2d_with(&w, epi, [self.stride; 2], [self.pad; 2])
         } else {
-            x.conv3d(&w, b.as_ref(), [self.stride; 3], [self.pad; 3])
+            x.conv3d_with(&w, epi, [self.stride; 3], [self.pad; 3])
         }
+    }
+
+    /// `relu?(bn(conv(x)))`. A BN that applies its running statistics (eval mode, or a frozen backbone's) is
+    /// folded into the conv: its per-channel scale on the weights and its shift as the bias, applied with the
+    /// ReLU in the conv's GEMM ([`ConvEpilogue`]), so neither is a pass of its own. A training-mode BN and its
+    /// ReLU run as ops after the conv. docs/architecture.md, "Eval-mode BN and ReLU in the conv's store".
+    pub fn forward_bn<T: Float>(
+        &self,
+        ctx: &Ctx<T>,
+        x: &Tensor<T>,
+        bn: &BatchNorm,
+        relu: bool,
+    ) -> Tensor<T> {
+        let Some((scale, shift)) = bn.eval_affine(ctx) else {
+            let y = bn.forward(ctx, &self.forward(ctx, x));
+            return if relu { y.relu() } else { y };
+        };
+        // BN(conv + b) = conv·s + (b·s + t)
+        let bias = match self.bias {
+            true => ctx
+                .p(&format!("{}.bias", self.name))
+                .mul(&scale)
+                .add(&shift),
+            false => shift,
+        };
+        let epi = ConvEpilogue {
+            scale: Some(&scale),
+            bias: Some(&bias),
+            relu,
+        };
+        self.apply(ctx, x, epi)
     }
 }
 
@@ -235,24 +271,47 @@ impl BatchNorm {
     }
     /// Applies it: batch statistics (and a running-stat update) in training unless `eval_only`.
     pub fn forward<T: Float>(&self, ctx: &Ctx<T>, x: &Tensor<T>) -> Tensor<T> {
+        if let Some((scale, shift)) = self.eval_affine(ctx) {
+            return x.channel_affine(&scale, &shift);
+        }
         let n = |s: &str| format!("{}.{s}", self.name);
         let (g, b) = (ctx.p(&n("weight")), ctx.p(&n("bias")));
-        let rm = ctx.p(&n("running_mean")).to_f64_vec();
-        let rv = ctx.p(&n("running_var")).to_f64_vec();
-        if ctx.training && !self.eval_only {
-            let (y, st) = x.batch_norm_train(&g, &b, BN_EPS);
-            let (mut m2, mut v2) = (rm, rv);
-            st.update_running(&mut m2, &mut v2, BN_MOMENTUM);
-            let c = m2.len();
-            let nb = ctx.p(&n("num_batches_tracked")).item().as_f64() + 1.0;
-            let mut up = ctx.buffer_updates.borrow_mut();
-            up.push((n("running_mean"), Tensor::from_f64s(&m2, &[c])));
-            up.push((n("running_var"), Tensor::from_f64s(&v2, &[c])));
-            up.push((n("num_batches_tracked"), Tensor::from_f64s(&[nb], &[])));
-            y
-        } else {
-            x.batch_norm_eval(&g, &b, &rm, &rv, BN_EPS)
+        let (y, st) = x.batch_norm_train(&g, &b, BN_EPS);
+        let (mut m2, mut v2) = self.running(ctx);
+        st.update_running(&mut m2, &mut v2, BN_MOMENTUM);
+        let c = m2.len();
+        let nb = ctx.p(&n("num_batches_tracked")).item().as_f64() + 1.0;
+        let mut up = ctx.buffer_updates.borrow_mut();
+        up.push((n("running_mean"), Tensor::from_f64s(&m2, &[c])));
+        up.push((n("running_var"), Tensor::from_f64s(&v2, &[c])));
+        up.push((n("num_batches_tracked"), Tensor::from_f64s(&[nb], &[])));
+        y
+    }
+
+    /// Whether it applies its running statistics: in eval mode, or always when `eval_only`.
+    pub fn uses_running_stats<T: Float>(&self, ctx: &Ctx<T>) -> bool {
+        !ctx.training || self.eval_only
+    }
+
+    /// Its map as `y = x·scale + shift` per channel when it applies its running statistics (see
+    /// [`Tensor::bn_eval_affine`]); None in training mode.
+    pub fn eval_affine<T: Float>(&self, ctx: &Ctx<T>) -> Option<(Tensor<T>, Tensor<T>)> {
+        if !self.uses_running_stats(ctx) {
+            return None;
         }
+        let (g, b) = (
+            ctx.p(&format!("{}.weight", self.name)),
+            ctx.p(&format!("{}.bias", self.name)),
+        );
+        let (rm, rv) = self.running(ctx);
+        Some(Tensor::bn_eval_affine(&g, &b, &rm, &rv, BN_EPS))
+    }
+
+    fn running<T: Float>(&self, ctx: &Ctx<T>) -> (Vec<f64>, Vec<f64>) {
+        (
+            ctx.p(&format!("{}.running_mean", self.name)).to_f64_vec(),
+            ctx.p(&format!("{}.running_var", self.name)).to_f64_vec(),
+        )
     }
 }
 

@@ -3,7 +3,7 @@
 
 use crate::common::*;
 use go_n3rdet::Tensor;
-use go_n3rdet::kernels::conv::set_thread_im2col_budget;
+use go_n3rdet::kernels::conv::{ConvEpilogue, set_thread_im2col_budget};
 use proptest::prelude::*;
 
 proptest! {
@@ -23,6 +23,43 @@ proptest! {
             check(|t| t[0].conv2d(&t[1], None, [s, s], [p, p]), vec![x, wt]);
         }
         set_thread_im2col_budget(None);
+    }
+
+    /// A conv with a per-channel weight scale, a bias and a ReLU in the GEMM's store: the values of
+    /// `conv(x, w·s) + b` and `relu`, and gradients to x, w, b and s that match finite differences
+    /// (pre-activations kept away from the ReLU's kink).
+    #[test]
+    fn conv_epilogue_gradients(n in 1usize..3, cin in 1usize..4, cout in 1usize..4, h in 3usize..6, k in 1usize..4,
+                               s in 1usize..3, p in 0usize..2, three_d in any::<bool>(), relu in any::<bool>(),
+                               seed in any::<u64>()) {
+        prop_assume!(h + 2 * p >= k);
+        let (xs, ws) = if three_d {
+            (vec![n, cin, h, h + 1, h], vec![cout, cin, k, k, k])
+        } else {
+            (vec![n, cin, h, h + 1], vec![cout, cin, k, k])
+        };
+        let x = rt(&xs, -1.0, 1.0, seed);
+        let wt = rt(&ws, -1.0, 1.0, seed ^ 1);
+        let b = rt(&[cout], -0.5, 0.5, seed ^ 2);
+        let sc = away_from_zero(&[cout], seed ^ 3);
+        fn fused<T: go_n3rdet::Float>(t: &[Tensor<T>], relu: bool, s: usize, p: usize, three_d: bool) -> Tensor<T> {
+            let epi = ConvEpilogue { scale: Some(&t[3]), bias: Some(&t[2]), relu };
+            if three_d { t[0].conv3d_with(&t[1], epi, [s; 3], [p; 3]) } else { t[0].conv2d_with(&t[1], epi, [s; 2], [p; 2]) }
+        }
+        fn ops<T: go_n3rdet::Float>(t: &[Tensor<T>], relu: bool, s: usize, p: usize, three_d: bool) -> Tensor<T> {
+            let mut per_channel = vec![1; t[1].rank()];
+            per_channel[0] = t[1].dim(0);
+            let w = t[1].mul(&t[3].reshape(&per_channel));
+            let y = if three_d { t[0].conv3d(&w, Some(&t[2]), [s; 3], [p; 3]) } else { t[0].conv2d(&w, Some(&t[2]), [s; 2], [p; 2]) };
+            if relu { y.relu() } else { y }
+        }
+        let inputs = vec![x, wt, b, sc];
+        prop_assume!(ops(&inputs, false, s, p, three_d).data().iter().all(|v| v.abs() > 1e-3));
+        // the same bits as the ops it fuses, in f64 and in f32 (the packed kernel's store)
+        prop_assert_eq!(fused(&inputs, relu, s, p, three_d).to_vec(), ops(&inputs, relu, s, p, three_d).to_vec());
+        let i32s: Vec<Tensor<f32>> = inputs.iter().map(|t| t.cast::<f32>()).collect();
+        prop_assert_eq!(fused(&i32s, relu, s, p, three_d).to_vec(), ops(&i32s, relu, s, p, three_d).to_vec());
+        check(|t| fused(t, relu, s, p, three_d), inputs);
     }
 
     #[test]

@@ -554,6 +554,86 @@ fn batch_norm_train_and_eval_match_their_formulas() {
     assert!((e.at(&[1, 1, 2, 3]) - ((x.at(&[1, 1, 2, 3]) + 0.5) / 0.5 * 2.0 - 1.0)).abs() < 1e-12);
 }
 
+/// An eval-mode BN folded into the conv before it (`Conv::forward_bn`: weights scaled per channel, the shift
+/// and the ReLU in the conv's store) gives the values and gradients of conv, BN and ReLU as three ops, for 2D
+/// and 3D convs with and without a bias; a training-mode BN is not folded (the same bits as the three ops).
+#[test]
+fn eval_batch_norm_folded_into_the_conv_matches_the_three_ops() {
+    use go_n3rdet::SeededRng;
+    use go_n3rdet::nn::layers::{BatchNorm, Conv, ConvSpec, Init};
+    use go_n3rdet::nn::{Ctx, ParamStore};
+    for (rank, bias) in [(2, false), (2, true), (3, true)] {
+        let mut store = ParamStore::<f64>::new();
+        let mut rng = SeededRng::new(rank as u64);
+        let spec = ConvSpec {
+            rank,
+            cin: 3,
+            cout: 4,
+            k: 3,
+            pad: 1,
+            bias,
+            init: Init::Default,
+            ..ConvSpec::default()
+        };
+        let conv = Conv::new(&mut store, &mut rng, "c", spec);
+        // a trainable affine, so that the fold's gradients to γ and β are checked too
+        let bn = BatchNorm::new(&mut store, "bn", 4, true, false);
+        for (name, seed) in [("bn.weight", 1), ("bn.bias", 2), ("bn.running_mean", 3)] {
+            store.set(name, rt(&[4], -1.0, 1.0, seed)).unwrap();
+        }
+        store.set("bn.running_var", rt(&[4], 0.2, 2.0, 4)).unwrap();
+        let mut xs = vec![2, 3, 5, 6];
+        if rank == 3 {
+            xs.push(4);
+        }
+        let x = rt(&xs, -1.0, 1.0, 5).with_grad();
+        let params = ["c.weight", "bn.weight", "bn.bias"];
+        let run = |training: bool, fused: bool| {
+            store.zero_grad();
+            x.zero_grad();
+            let ctx = Ctx::new(&store, training);
+            let y = if fused {
+                conv.forward_bn(&ctx, &x, &bn, true)
+            } else {
+                bn.forward(&ctx, &conv.forward(&ctx, &x)).relu()
+            };
+            // a loss that weighs every output differently
+            let wts = rt(y.shape(), -1.0, 1.0, 6);
+            y.mul(&wts).sum_all().backward();
+            let mut grads = vec![x.grad().unwrap().to_vec()];
+            grads.extend(params.iter().map(|p| store.get(p).grad().unwrap().to_vec()));
+            (y.to_vec(), grads)
+        };
+        let worst = |a: &[f64], b: &[f64]| {
+            a.iter()
+                .zip(b)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max)
+        };
+        let (y_fold, g_fold) = run(false, true);
+        let (y_ops, g_ops) = run(false, false);
+        assert!(y_ops.iter().any(|&v| v > 0.1) && y_ops.contains(&0.0));
+        let e = worst(&y_fold, &y_ops);
+        assert!(
+            e < 1e-12,
+            "rank {rank} bias {bias}: eval forward differs by {e}"
+        );
+        for (i, (a, b)) in g_fold.iter().zip(&g_ops).enumerate() {
+            let e = worst(a, b);
+            assert!(
+                e < 1e-10,
+                "rank {rank} bias {bias}: gradient {i} differs by {e}"
+            );
+        }
+        // training mode: batch statistics, not folded
+        assert_eq!(
+            run(true, true),
+            run(true, false),
+            "rank {rank}: training mode"
+        );
+    }
+}
+
 #[test]
 fn multi_view_mean_var_matches_brute_force() {
     use go_n3rdet::kernels::fusion::bilinear_mean_var;
