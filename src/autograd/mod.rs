@@ -151,14 +151,21 @@ pub fn enable_grad<R>(f: impl FnOnce() -> R) -> R {
 }
 
 /// Adds two gradients of the same shape (no graph).
-pub(crate) fn add_grads<T: Float>(a: &Tensor<T>, b: &Tensor<T>) -> Tensor<T> {
+/// `a + b`, added into `a`'s buffer when `a` is its only owner (a gradient usually is): no new buffer and
+/// no zero-fill; the same sums in the same order either way.
+pub(crate) fn add_grads<T: Float>(a: Tensor<T>, b: &Tensor<T>) -> Tensor<T> {
+    use rayon::prelude::*;
     assert_eq!(
         a.shape(),
         b.shape(),
         "gradient shape mismatch in accumulation"
     );
-    let data = crate::ops::par_zip_map(a.data(), b.data(), |x, y| x + y);
-    Tensor::from_vec(data, a.shape())
+    let shape = a.shape().to_vec();
+    let mut data = a.into_vec();
+    data.par_chunks_mut(crate::ops::CHUNK)
+        .zip(b.data().par_chunks(crate::ops::CHUNK))
+        .for_each(|(d, s)| d.iter_mut().zip(s).for_each(|(x, &y)| *x += y));
+    Tensor::from_vec(data, &shape)
 }
 
 impl<T: Float> Tensor<T> {
@@ -195,7 +202,7 @@ impl<T: Float> Tensor<T> {
                 profile::backward(SUMS, || {
                     let mut slot = node.grad.lock().unwrap();
                     *slot = Some(match slot.take() {
-                        Some(old) => add_grads(&old, &g),
+                        Some(old) => add_grads(old, &g),
                         None => g,
                     });
                 });
@@ -228,7 +235,7 @@ impl<T: Float> Tensor<T> {
                     grads.insert(
                         inp.id,
                         match e {
-                            Some(old) => add_grads(&old, &ig),
+                            Some(old) => add_grads(old, &ig),
                             None => ig,
                         },
                     );

@@ -237,6 +237,14 @@ impl<T: Float> Tensor<T> {
         self.inner.data.clone()
     }
 
+    /// The elements, moved out when this handle is their only owner, copied otherwise.
+    pub(crate) fn into_vec(self) -> Vec<T> {
+        match Arc::try_unwrap(self.inner) {
+            Ok(inner) => Arc::try_unwrap(inner.data).unwrap_or_else(|d| d.to_vec()),
+            Err(shared) => shared.data.to_vec(),
+        }
+    }
+
     /// A copy of the elements.
     pub fn to_vec(&self) -> Vec<T> {
         self.inner.data.to_vec()
