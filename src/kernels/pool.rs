@@ -6,8 +6,8 @@ use rayon::prelude::*;
 use crate::tensor::{Float, Tensor};
 
 impl<T: Float> Tensor<T> {
-    /// `max_pool2d(x, k, stride, padding)` on (N, C, H, W), floor mode, padding never wins. The gradient goes to
-    /// the first maximum in window scan order.
+    /// `max_pool2d(x, k, stride, padding)` on (N, C, H, W), floor mode, padding never wins, a NaN in the window
+    /// gives NaN. The gradient goes to the first maximum (or NaN) in window scan order.
     pub fn max_pool2d(&self, k: usize, stride: usize, pad: usize) -> Tensor<T> {
         assert_eq!(self.rank(), 4, "max_pool2d input must be (N, C, H, W)");
         let (n, c, h, w) = (self.dim(0), self.dim(1), self.dim(2), self.dim(3));
@@ -19,7 +19,15 @@ impl<T: Float> Tensor<T> {
         let wo = (w + 2 * pad - k) / stride + 1;
         let x = self.data();
         let mut out = vec![T::zero(); n * c * ho * wo];
-        let mut arg = vec![0u32; n * c * ho * wo];
+        // the window maxima's input offsets, kept only for a backward pass
+        let mut arg = vec![
+            0u32;
+            if crate::autograd::is_grad_enabled() && self.requires_grad() {
+                n * c * ho * wo
+            } else {
+                0
+            }
+        ];
         // each output's window clipped to the input once per row and column: taps lo..hi of k
         let taps = |o: usize, size: usize| {
             let start = (o * stride) as isize - pad as isize;
@@ -28,36 +36,77 @@ impl<T: Float> Tensor<T> {
             (start, lo, hi.max(lo))
         };
         let cols: Vec<(isize, usize, usize)> = (0..wo).map(|ox| taps(ox, w)).collect();
-        out.par_chunks_mut(ho * wo)
-            .zip(arg.par_chunks_mut(ho * wo))
-            .enumerate()
-            .for_each(|(pl, (o, a))| {
-                let xp = &x[pl * h * w..(pl + 1) * h * w];
-                for oy in 0..ho {
-                    let (y0, ky0, ky1) = taps(oy, h);
-                    for (ox, &(x0, kx0, kx1)) in cols.iter().enumerate() {
-                        let mut best = T::neg_infinity();
-                        let mut bi = u32::MAX;
-                        // the same scan order as over the whole window, the padding skipped
-                        for ky in ky0..ky1 {
-                            let row = (y0 + ky as isize) as usize * w;
-                            for kx in kx0..kx1 {
-                                let idx = row + (x0 + kx as isize) as usize;
-                                let v = xp[idx];
-                                if bi == u32::MAX || v > best || v.is_nan() {
-                                    best = v;
-                                    bi = idx as u32;
-                                    if v.is_nan() {
-                                        break;
-                                    }
-                                }
-                            }
+        // the outputs ia..ib whose windows lie inside the input along x
+        let ia = pad.div_ceil(stride).min(wo);
+        let ib = ((w + pad).saturating_sub(k) / stride + 1).clamp(ia, wo);
+        // the window in scan order, padding skipped (padding never wins): a later tap replaces the best only
+        // when it is larger, or NaN while the best is not, so the result is the first maximum, and the first
+        // NaN wins
+        let update = |best: &mut T, bi: &mut u32, v: T, i: usize| {
+            let take = (v > *best) | (v.is_nan() & !best.is_nan());
+            *best = if take { v } else { *best };
+            *bi = if take { i as u32 } else { *bi };
+        };
+        let plane = |pl: usize, o: &mut [T], mut a: Option<&mut [u32]>| {
+            let xp = &x[pl * h * w..(pl + 1) * h * w];
+            let mut nan = vec![false; wo];
+            for (oy, orow) in o.chunks_exact_mut(wo).enumerate() {
+                let (y0, ky0, ky1) = taps(oy, h);
+                let row = |ky: usize| (y0 + ky as isize) as usize * w;
+                // output ox's window, clipped at the input's edges, in scan order
+                let window = |ox: usize| {
+                    let (x0, kx0, kx1) = cols[ox];
+                    let at = move |ky: usize, kx: usize| row(ky) + (x0 + kx as isize) as usize;
+                    let (mut best, mut bi) = (xp[at(ky0, kx0)], at(ky0, kx0) as u32);
+                    for ky in ky0..ky1 {
+                        for kx in kx0..kx1 {
+                            update(&mut best, &mut bi, xp[at(ky, kx)], at(ky, kx));
                         }
-                        o[oy * wo + ox] = best;
-                        a[oy * wo + ox] = bi;
+                    }
+                    (best, bi)
+                };
+                if let Some(a) = a.as_deref_mut() {
+                    // with the maxima's offsets for the backward pass: window by window
+                    for ox in 0..wo {
+                        (orow[ox], a[oy * wo + ox]) = window(ox);
+                    }
+                    continue;
+                }
+                // values only: the interior outputs tap by tap across the row, a plain running maximum (which
+                // compiles without a branch, unlike the offset's update: 31 -> 16 ms for the ResNet-18 stem's
+                // pool of 20x64x60x80) and a flag for a NaN; the few windows with one are rescanned, as are the
+                // edges
+                let r0 = row(ky0);
+                for ox in ia..ib {
+                    orow[ox] = xp[r0 + ox * stride - pad];
+                    nan[ox] = false;
+                }
+                for ky in (ky0..ky1).filter(|_| ia < ib) {
+                    for kx in 0..k {
+                        let src = &xp[row(ky) + kx + ia * stride - pad..];
+                        for (j, (b, f)) in orow[ia..ib].iter_mut().zip(&mut nan[ia..ib]).enumerate()
+                        {
+                            let v = src[j * stride];
+                            *b = if v > *b { v } else { *b };
+                            *f |= v.is_nan();
+                        }
                     }
                 }
-            });
+                for ox in (ia..ib).filter(|&ox| nan[ox]).chain(0..ia).chain(ib..wo) {
+                    orow[ox] = window(ox).0;
+                }
+            }
+        };
+        if arg.is_empty() {
+            out.par_chunks_mut(ho * wo)
+                .enumerate()
+                .for_each(|(pl, o)| plane(pl, o, None));
+        } else {
+            out.par_chunks_mut(ho * wo)
+                .zip(arg.par_chunks_mut(ho * wo))
+                .enumerate()
+                .for_each(|(pl, (o, a))| plane(pl, o, Some(a)));
+        }
         let in_shape = self.shape().to_vec();
         Tensor::from_op(
             out,

@@ -511,6 +511,26 @@ fn max_pool_and_nearest_upsample_match_brute_force() {
             "k {k} s {s}: gradient routing"
         );
     }
+    // NaN: a window holding one gives NaN and its gradient goes to the first NaN in scan order; a window
+    // without one is unaffected (with and without gradient tracking, which take different paths)
+    let nan = f64::NAN;
+    let vals = [0.5, nan, 2.0, nan, 1.0, -3.0, 0.0, 7.0];
+    for tracked in [false, true] {
+        let mut q = Tensor::<f64>::from_f64s(&vals, &[1, 2, 2, 2]);
+        if tracked {
+            q = q.with_grad();
+        }
+        let y = q.max_pool2d(2, 2, 0);
+        assert!(y.at(&[0, 0, 0, 0]).is_nan(), "tracked {tracked}");
+        assert_eq!(y.at(&[0, 1, 0, 0]), 7.0, "tracked {tracked}");
+        if tracked {
+            y.sum_all().backward();
+            assert_eq!(
+                q.grad().unwrap().to_vec(),
+                [0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+            );
+        }
+    }
     let u = x.upsample_nearest2d(15, 4);
     for oy in 0..15 {
         for ox in 0..4 {
