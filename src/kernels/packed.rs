@@ -425,6 +425,14 @@ pub fn gemm_prepacked(
         n.div_ceil(2 * threads).next_multiple_of(nr).clamp(nr, NC)
     };
     let nb = n.div_ceil(nc);
+    // the column chunks split n's NR-wide panels as evenly as whole panels allow (400 columns in four: 112, 96,
+    // 96, 96, not 112, 112, 112, 64), so that two threads get about the same work; the chunks' widths do not
+    // change any sum, so neither do they change the bits
+    let col_panels = n.div_ceil(nr);
+    let chunk_cols = |tb: usize| {
+        let (p0, p1) = (tb * col_panels / nb, (tb + 1) * col_panels / nb);
+        (p0 * nr)..(p1 * nr).min(n)
+    };
     let panels = m.div_ceil(kernel.mr());
     let row_splits = if threads == 1 {
         1
@@ -435,20 +443,20 @@ pub fn gemm_prepacked(
     let mb = m.div_ceil(mc);
     let shared = SharedC(c.as_mut_ptr());
     let task = |t: usize| {
-        let (i0, j0) = ((t / nb) * mc, (t % nb) * nc);
+        let i0 = (t / nb) * mc;
         let block = Block {
             kernel,
             m,
             k,
             rows: i0..(i0 + mc).min(m),
-            cols: j0..(j0 + nc).min(n),
+            cols: chunk_cols(t % nb),
             pa: &pa.data,
             b: &b,
             ldc,
             acc,
             epi,
         };
-        // SAFETY: task t writes only rows i0..i0+mc and columns j0..j0+nc of C, which no other task touches
+        // SAFETY: task t writes only rows i0..i0+mc and its column chunk of C, which no other task touches
         // (see SharedC); C holds (m - 1)·ldc + n elements (asserted above).
         unsafe { block.run(shared) };
     };
