@@ -425,8 +425,8 @@ pub fn gemm_prepacked(
         n.div_ceil(2 * threads).next_multiple_of(nr).clamp(nr, NC)
     };
     let nb = n.div_ceil(nc);
-    // the column chunks split n's NR-wide panels as evenly as whole panels allow (400 columns in four: 112, 96,
-    // 96, 96, not 112, 112, 112, 64), so that two threads get about the same work; the chunks' widths do not
+    // the column chunks split n's NR-wide panels as evenly as whole panels allow (400 columns in four: 96, 96,
+    // 96, 112, not 112, 112, 112, 64), so that two threads get about the same work; the chunks' widths do not
     // change any sum, so neither do they change the bits
     let col_panels = n.div_ceil(nr);
     let chunk_cols = |tb: usize| {
