@@ -150,9 +150,8 @@ pub fn enable_grad<R>(f: impl FnOnce() -> R) -> R {
     f()
 }
 
-/// Adds two gradients of the same shape (no graph).
-/// `a + b`, added into `a`'s buffer when `a` is its only owner (a gradient usually is): no new buffer and
-/// no zero-fill; the same sums in the same order either way.
+/// Adds two gradients of the same shape (no graph): `a + b`, into `a`'s buffer when `a` is its only owner (a
+/// gradient usually is), so no new buffer and no zero-fill; the same sums in the same order either way.
 pub(crate) fn add_grads<T: Float>(a: Tensor<T>, b: &Tensor<T>) -> Tensor<T> {
     use rayon::prelude::*;
     assert_eq!(
