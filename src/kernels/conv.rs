@@ -16,7 +16,7 @@
 use rayon::prelude::*;
 
 use crate::kernels::gemm::{Lhs, Operand, RowEpilogue, as_f32, gemm_par, gemm_strided};
-use crate::kernels::packed::{Kernel, Rhs, RowSource, Shifted};
+use crate::kernels::packed::{Kernel, PackedA, Rhs, RowSource, Shifted};
 use crate::ops::par_zip_map;
 use crate::tensor::{Float, Tensor};
 
@@ -775,16 +775,17 @@ impl Phases {
 /// [`Phases::row_offset`] and one run per output row starting at `(oz·Hq + oy)·Wq`. Same sums in the same
 /// order as im2col, so the same bits. None when the conv does not run direct ([`direct_applies`]) or T is not
 /// f32 on the packed kernel.
-fn conv_direct<T: Float>(x: &[T], w: &[T], epi: RowEpilogue<T>, g: &ConvGeom) -> Option<Vec<T>> {
+fn conv_direct<T: Float>(
+    x: &[T],
+    lhs: &Lhs<T>,
+    epi: RowEpilogue<T>,
+    g: &ConvGeom,
+) -> Option<Vec<T>> {
     let (kernel, x32) = (Kernel::detected()?, as_f32(x)?);
-    if !runs_direct(g) {
+    if !runs_direct(g) || !lhs.is_packed() {
         return None;
     }
     let (p, kd) = (g.p_out(), g.kdim());
-    let lhs = Lhs::new(Operand::rows(w, kd), g.cout, kd);
-    if !lhs.is_packed() {
-        return None;
-    }
     let [od, oh, wo] = g.outs;
     // the last tile may read half a tile past the last item (see Shifted)
     let xq = Phases::new(x32, g, kernel.nr());
@@ -826,15 +827,21 @@ pub fn conv_forward_epilogue<T: Float>(
     epi: RowEpilogue<T>,
     g: &ConvGeom,
 ) -> Vec<T> {
-    let (p, pin, kd) = (g.p_out(), g.p_in(), g.kdim());
-    assert_eq!(x.len(), g.n * g.cin * pin, "conv input size");
+    let kd = g.kdim();
+    assert_eq!(x.len(), g.n * g.cin * g.p_in(), "conv input size");
     assert_eq!(w.len(), g.cout * kd, "conv weight size");
     if let Some(g1) = g.strided_pointwise() {
         return conv_forward_epilogue(&subsample(x, g), w, epi, &g1);
     }
-    if let Some(y) = conv_direct(x, w, epi, g) {
+    conv_forward_lhs(x, &Lhs::new(Operand::rows(w, kd), g.cout, kd), epi, g)
+}
+
+/// [`conv_forward_epilogue`] with the weights already prepared as the product's left operand (cout x kdim).
+fn conv_forward_lhs<T: Float>(x: &[T], lhs: &Lhs<T>, epi: RowEpilogue<T>, g: &ConvGeom) -> Vec<T> {
+    if let Some(y) = conv_direct(x, lhs, epi, g) {
         return y;
     }
+    let (p, pin) = (g.p_out(), g.p_in());
     let mut y = vec![T::zero(); g.n * g.cout * p];
     let par = gemm_par();
     let tile = g.tile_cols::<T>();
@@ -846,7 +853,6 @@ pub fn conv_forward_epilogue<T: Float>(
     } else {
         Vec::new()
     };
-    let lhs = Lhs::new(Operand::rows(w, kd), g.cout, kd);
     for (width, segs) in &plan {
         let width = *width;
         match single(segs) {
@@ -856,12 +862,12 @@ pub fn conv_forward_epilogue<T: Float>(
                     let xb = &x[s.b * g.cin * pin + s.p0..(s.b + 1) * g.cin * pin];
                     lhs.mul(width, Operand::rows(xb, p), yb, p, false, epi, par);
                 } else {
-                    mul_im2col(&lhs, x, g, segs, width, false, &mut col, yb, p, false, epi);
+                    mul_im2col(lhs, x, g, segs, width, false, &mut col, yb, p, false, epi);
                 }
             }
             None => {
                 let (c, ldc) = (&mut out[..], width);
-                mul_im2col(&lhs, x, g, segs, width, false, &mut col, c, ldc, false, epi);
+                mul_im2col(lhs, x, g, segs, width, false, &mut col, c, ldc, false, epi);
                 scatter_segments(&out, g.cout, p, segs, width, &mut y);
             }
         }
@@ -878,6 +884,12 @@ pub fn conv_backward_data<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Vec<T> {
     assert_eq!(dy.len(), g.n * g.cout * p, "conv output-gradient size");
     if g.same_size() && !g.pointwise() {
         let adjoint = ConvGeom::new(g.n, g.cout, g.cin, g.ins, g.k, g.stride, g.pad);
+        // on the packed kernel the adjoint's weights are packed straight from w, not stored first
+        if let (Some(kernel), Some(w32)) = (Kernel::detected(), as_f32(w)) {
+            let pa = PackedA::flipped_transposed(kernel, w32, g.cout, g.cin, g.kk());
+            let lhs = Lhs::from_packed(pa);
+            return conv_forward_lhs(dy, &lhs, RowEpilogue::NONE, &adjoint);
+        }
         return conv_forward(dy, &flipped_transposed(w, g), None, &adjoint);
     }
     if let Some(g1) = g.strided_pointwise() {

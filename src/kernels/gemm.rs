@@ -455,6 +455,18 @@ impl<'a, T: Float> Lhs<'a, T> {
         Lhs { a, m, k, packed }
     }
 
+    /// A left operand already packed for the f32 kernel (m and k are the packed A's); its products always run
+    /// on the packed kernel, so no stored A is kept.
+    pub fn from_packed(packed: PackedA) -> Self {
+        let (m, k) = (packed.rows(), packed.depth());
+        Lhs {
+            a: Operand::rows(&[], k),
+            m,
+            k,
+            packed: Some(packed),
+        }
+    }
+
     /// Whether A is packed for the f32 kernel (then [`Lhs::mul_generated`] applies).
     pub fn is_packed(&self) -> bool {
         self.packed.is_some()

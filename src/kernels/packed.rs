@@ -350,14 +350,32 @@ impl PackedA {
     /// Packs alpha·A (m x k) for `kernel`: `[k block][MR panel]`, each panel `kc x MR` (row i of the panel at
     /// offset i), zero past row m.
     pub fn new(kernel: Kernel, m: usize, k: usize, alpha: f32, a: View) -> Self {
+        check_view(&a, m, k, "A");
+        Self::pack(kernel, m, k, &ASource::View(alpha, a))
+    }
+
+    /// Packs the weights of a same-size conv's adjoint straight from the conv's weights `w` (cout x cin x kk):
+    /// A (cin x cout·kk) with `A[c][o·kk + r] = w[o][c][kk - 1 - r]`, the input and output channels swapped and
+    /// the kernel offsets reversed (see `conv_backward_data`), without storing that matrix first.
+    pub fn flipped_transposed(
+        kernel: Kernel,
+        w: &[f32],
+        cout: usize,
+        cin: usize,
+        kk: usize,
+    ) -> Self {
+        assert_eq!(w.len(), cout * cin * kk, "packed GEMM: conv weight size");
+        Self::pack(kernel, cin, cout * kk, &ASource::Flipped { w, cin, kk })
+    }
+
+    fn pack(kernel: Kernel, m: usize, k: usize, a: &ASource) -> Self {
         assert!(
             kernel.is_supported(),
             "packed GEMM: {kernel:?} not supported by this CPU"
         );
-        check_view(&a, m, k, "A");
         let data = match kernel {
-            Kernel::Avx512 => pack_a_panels::<12>(m, k, alpha, &a),
-            Kernel::Avx2 => pack_a_panels::<6>(m, k, alpha, &a),
+            Kernel::Avx512 => pack_a_panels::<12>(m, k, a),
+            Kernel::Avx2 => pack_a_panels::<6>(m, k, a),
         };
         PackedA { kernel, m, k, data }
     }
@@ -502,36 +520,69 @@ fn check_shifted(s: &Shifted, k: usize, n: usize, nr: usize) {
     );
 }
 
-/// [`PackedA::new`] for a compile-time panel height.
-fn pack_a_panels<const MR: usize>(m: usize, k: usize, alpha: f32, a: &View) -> Vec<f32> {
+/// Where [`PackedA`] reads A: a strided view scaled by alpha, or a conv's weights read as its adjoint's
+/// ([`PackedA::flipped_transposed`]).
+enum ASource<'a> {
+    View(f32, View<'a>),
+    Flipped { w: &'a [f32], cin: usize, kk: usize },
+}
+
+/// [`PackedA::new`] for a compile-time panel height. Every entry is written once (A's, or zero past row m),
+/// straight into the vector's unused capacity: a weight matrix of megabytes is not zero-filled first.
+fn pack_a_panels<const MR: usize>(m: usize, k: usize, a: &ASource) -> Vec<f32> {
+    use std::mem::MaybeUninit;
     let panels = m.div_ceil(MR);
-    let mut out = vec![0.0f32; panels * MR * k];
+    let len = panels * MR * k;
+    let mut out: Vec<f32> = Vec::with_capacity(len);
+    let spare = &mut out.spare_capacity_mut()[..len];
     // block pc starts at pc·panels·MR (blocks are kc·panels·MR long, kc = KC except the last)
     let mut off = 0;
     for pc in (0..k).step_by(KC) {
         let kc = KC.min(k - pc);
-        let pack_panel = |(ip, dst): (usize, &mut [f32])| {
+        let pack_panel = |(ip, dst): (usize, &mut [MaybeUninit<f32>])| {
             let h = MR.min(m - ip * MR);
-            if a.cs == 1 {
-                // row-major A: MR rows read side by side, each contiguously
-                let rows: Vec<&[f32]> = (0..h)
-                    .map(|i| &a.data[(ip * MR + i) * a.rs + pc..][..kc])
-                    .collect();
-                for (p, d) in dst.chunks_exact_mut(MR).enumerate() {
-                    for (dv, row) in d.iter_mut().zip(&rows) {
-                        *dv = alpha * row[p];
+            match a {
+                ASource::View(alpha, v) if v.cs == 1 => {
+                    // MR rows read side by side, each contiguously
+                    let rows: Vec<&[f32]> = (0..h)
+                        .map(|i| &v.data[(ip * MR + i) * v.rs + pc..][..kc])
+                        .collect();
+                    for (p, d) in dst.chunks_exact_mut(MR).enumerate() {
+                        for (dv, row) in d.iter_mut().zip(&rows) {
+                            dv.write(alpha * row[p]);
+                        }
+                        zero_rest(&mut d[h..]);
                     }
                 }
-            } else {
-                for p in 0..kc {
-                    let col = (pc + p) * a.cs;
-                    for i in 0..h {
-                        dst[p * MR + i] = alpha * a.data[(ip * MR + i) * a.rs + col];
+                ASource::View(alpha, v) => {
+                    for (p, d) in dst.chunks_exact_mut(MR).enumerate() {
+                        let col = (pc + p) * v.cs;
+                        for (i, dv) in d[..h].iter_mut().enumerate() {
+                            dv.write(alpha * v.data[(ip * MR + i) * v.rs + col]);
+                        }
+                        zero_rest(&mut d[h..]);
+                    }
+                }
+                &ASource::Flipped { w, cin, kk } => {
+                    // column q = o·kk + r of row c reads w[o][c][kk - 1 - r]: for each o, the panel's rows are
+                    // h·kk contiguous floats of w, so each column's h entries lie kk apart
+                    let c0 = ip * MR;
+                    let (mut o, mut r) = (pc / kk, pc % kk);
+                    for d in dst.chunks_exact_mut(MR) {
+                        let base = (o * cin + c0) * kk + kk - 1 - r;
+                        for (i, dv) in d[..h].iter_mut().enumerate() {
+                            dv.write(w[base + i * kk]);
+                        }
+                        zero_rest(&mut d[h..]);
+                        r += 1;
+                        if r == kk {
+                            (o, r) = (o + 1, 0);
+                        }
                     }
                 }
             }
         };
-        let block = &mut out[off..off + kc * panels * MR];
+        let block = &mut spare[off..off + kc * panels * MR];
         // large operands (a tall A, a weight gradient's dY chunk) are packed by all threads; each panel is
         // written by one task, so the result does not depend on the thread count
         if m * k >= PARALLEL_PACK {
@@ -547,7 +598,18 @@ fn pack_a_panels<const MR: usize>(m: usize, k: usize, alpha: f32, a: &View) -> V
         }
         off += kc * panels * MR;
     }
+    assert_eq!(off, len);
+    // SAFETY: the k blocks tile 0..len (asserted), each block's panels tile the block, and `fill` writes all
+    // kc·MR entries of its panel, so every one of the first len elements is initialised.
+    unsafe { out.set_len(len) };
     out
+}
+
+/// Zeroes a packed A panel's entries past row m.
+fn zero_rest(d: &mut [std::mem::MaybeUninit<f32>]) {
+    d.iter_mut().for_each(|v| {
+        v.write(0.0);
+    });
 }
 
 /// Packs rows pc..pc+kc and columns cols of B into NR-column panels, `kc x NR` each, zero past column n.

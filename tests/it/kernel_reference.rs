@@ -263,6 +263,43 @@ fn direct_conv_matches_im2col_bit_for_bit() {
     }
 }
 
+/// A same-size conv's input gradient on the packed kernel packs its adjoint's weights (channels swapped, kernel
+/// offsets reversed) straight from the conv's weights; the bits are those of the forward conv of the stored
+/// flipped, transposed weights: input channels that fill no whole row panel, several k blocks, a weight matrix
+/// large enough to be packed in parallel, a 3x3x3 kernel; on 1 and 2 threads.
+#[test]
+fn same_size_input_gradient_packs_the_adjoint_weights_in_place() {
+    let cases = [
+        // (n, cin, cout, ins, k, pad)
+        (2, 13, 40, [1, 6, 7], [1, 3, 3], [0, 1, 1]),
+        (1, 70, 420, [1, 4, 5], [1, 3, 3], [0, 1, 1]),
+        (1, 7, 11, [3, 4, 5], [3, 3, 3], [1, 1, 1]),
+    ];
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    for (i, &(n, cin, cout, ins, k, p)) in cases.iter().enumerate() {
+        let g = ConvGeom::new(n, cin, cout, ins, k, [1, 1, 1], p);
+        let kk = k.iter().product::<usize>();
+        let w = rt(&[cout * cin * kk], -1.0, 1.0, 1000 + i as u64).cast::<f32>();
+        let dy = rt(&[n * cout * g.p_out()], -1.0, 1.0, 1100 + i as u64).cast::<f32>();
+        // v[c][o][kk - 1 - r] = w[o][c][r], stored
+        let mut v = vec![0.0f32; w.data().len()];
+        for o in 0..cout {
+            for c in 0..cin {
+                for r in 0..kk {
+                    v[(c * cout + o) * kk + kk - 1 - r] = w.data()[(o * cin + c) * kk + r];
+                }
+            }
+        }
+        let adjoint = ConvGeom::new(n, cout, cin, ins, k, [1, 1, 1], p);
+        let want = conv_forward(dy.data(), &v, None, &adjoint);
+        for threads in [1, 2] {
+            let dx = in_pool(threads, || conv_backward_data(dy.data(), w.data(), &g));
+            assert_eq!(bits(&dx), bits(&want), "case {i}, {threads} threads");
+        }
+        assert!(want.iter().any(|x| x.abs() > 0.5), "case {i}: not all zero");
+    }
+}
+
 #[test]
 fn conv_transpose3d_matches_its_definition() {
     // out[co, i*s - p + k] += x[ci, i] * w[ci, co, k]
