@@ -5,7 +5,11 @@
 //! costs a page fault per 4 KiB page on first touch and a `munmap` on free — a fifth of the NeRF render bench
 //! was page faults. Here blocks of at least [`MIN_CACHED`] bytes are rounded up to a size class (a multiple of
 //! 1/16 of their power of two, so at most 1/8 larger), and freed ones are kept (up to [`MAX_CACHED_BYTES`] in all, [`SLOTS`] blocks) for the next request
-//! of the same class, already mapped. Nothing here changes any computed value.
+//! of the same class, already mapped. On Linux, fresh blocks of at least 4 MiB are advised to use transparent
+//! huge pages (`madvise(MADV_HUGEPAGE)`, which this kind of host honours only when asked): the packed GEMM
+//! streams weight panels of up to 9.4 MB and activations of tens of MB, and 2 MiB pages cut the TLB misses of
+//! those passes (ResNet-18's layer4 GEMM alone, one thread, best of 15 alternated: 69.5–73.5 vs 67.7–70.8
+//! GFLOP/s in 3 of 4 pairs). Nothing here changes any computed value.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::Mutex;
@@ -68,6 +72,25 @@ impl RecyclingAllocator {
     }
 }
 
+/// Asks the kernel to back the 2 MiB-aligned part of a fresh block with transparent huge pages.
+fn huge_pages(p: *mut u8, len: usize) -> *mut u8 {
+    #[cfg(target_os = "linux")]
+    if !p.is_null() && len >= HUGE_MIN {
+        const HUGE: usize = 2 << 20;
+        let start = (p as usize).next_multiple_of(HUGE);
+        let end = (p as usize + len) / HUGE * HUGE;
+        if end > start {
+            // SAFETY: madvise only gives advice about pages inside our own mapping [p, p + len); it changes
+            // no contents (MADV_HUGEPAGE), and its failure is harmless.
+            unsafe { libc::madvise(start as *mut libc::c_void, end - start, libc::MADV_HUGEPAGE) };
+        }
+    }
+    p
+}
+
+/// Blocks at least this large are advised to use transparent huge pages.
+const HUGE_MIN: usize = 4 << 20;
+
 // SAFETY: every block handed out is either fresh from `System` with the layout (class size, align) or a block
 // that `System` allocated with exactly that layout and that was freed to us (so nobody else holds it); blocks
 // are freed to `System` with the same (class, align) layout they were allocated with, because `size_class` is a
@@ -85,7 +108,7 @@ unsafe impl GlobalAlloc for RecyclingAllocator {
         }
         match Layout::from_size_align(class, layout.align()) {
             // SAFETY: a valid layout no smaller than the request.
-            Ok(l) => unsafe { System.alloc(l) },
+            Ok(l) => huge_pages(unsafe { System.alloc(l) }, class),
             Err(_) => std::ptr::null_mut(),
         }
     }
@@ -103,7 +126,7 @@ unsafe impl GlobalAlloc for RecyclingAllocator {
         }
         match Layout::from_size_align(class, layout.align()) {
             // SAFETY: as in `alloc`.
-            Ok(l) => unsafe { System.alloc_zeroed(l) },
+            Ok(l) => huge_pages(unsafe { System.alloc_zeroed(l) }, class),
             Err(_) => std::ptr::null_mut(),
         }
     }
