@@ -325,10 +325,7 @@ fn ab_direct(layers: &[&Layer]) {
         let possible = runs_direct(&g);
         set_thread_direct_conv(None);
         if !possible {
-            println!(
-                "| {} | — (no direct path: pointwise or rows not whole vectors) | | | |",
-                l.name
-            );
+            println!("| {} | — (no direct path: pointwise) | | | |", l.name);
             continue;
         }
         let pass = |direct: bool, fwd: bool| {

@@ -50,17 +50,27 @@ pub fn set_thread_direct_conv(on: Option<bool>) {
 /// to spread over the threads (im2col batches small items side by side).
 const DIRECT_MIN_POSITIONS: usize = 1024;
 
-/// Whether a conv runs direct: not pointwise, output rows of whole vectors (a multiple of NR/2 = 8 on AVX2:
-/// each half of a tile then lies in one row), on the packed kernel (tile width `nr`), and at least
-/// [`DIRECT_MIN_POSITIONS`] output positions per item. Any stride (strided 1x1 convs never get here: they are
+/// Whether a conv runs direct: not pointwise, on the packed kernel (tile width `nr`), and, unless forced (by
+/// [`set_thread_direct_conv`] or `GO_N3RDET_DIRECT_CONV`), output rows of whole vectors (a multiple of NR/2 =
+/// 8 on AVX2, 16 on AVX-512: each half of a tile then lies in one row) and at least [`DIRECT_MIN_POSITIONS`]
+/// output positions per item. A forced conv whose rows are not whole vectors computes them padded
+/// ([`direct_pitch`]); on the AVX-512 Xeon that was 6–20% slower than im2col even at 7% padding (ResNet-50's
+/// 60-wide rows), so the rule does not choose it. Any stride (strided 1x1 convs never get here: they are
 /// subsampled pointwise convs). See docs/architecture.md "The packed GEMM" for what was measured.
 fn direct_applies(g: &ConvGeom, nr: usize) -> bool {
-    let possible = !g.pointwise() && g.kdim() > 0 && g.p_out() > 0 && g.outs[2] % (nr / 2) == 0;
+    let possible = !g.pointwise() && g.kdim() > 0 && g.p_out() > 0;
+    let [_, _, wo] = g.outs;
     possible
         && DIRECT_OVERRIDE
             .with(|d| d.get())
             .or_else(direct_env)
-            .unwrap_or_else(|| g.p_out() >= DIRECT_MIN_POSITIONS)
+            .unwrap_or_else(|| g.p_out() >= DIRECT_MIN_POSITIONS && direct_pitch(wo, nr) == wo)
+}
+
+/// Columns a direct conv computes per output row of `wo`: rounded up to whole vectors (NR/2 floats), so that
+/// each half of a tile lies in one row. The columns past `wo` are computed and dropped.
+fn direct_pitch(wo: usize, nr: usize) -> usize {
+    wo.next_multiple_of(nr / 2)
 }
 
 /// `GO_N3RDET_DIRECT_CONV=on|off`: every conv that could run direct does, or none does (for comparing the two
@@ -787,8 +797,11 @@ fn conv_direct<T: Float>(
     }
     let (p, kd) = (g.p_out(), g.kdim());
     let [od, oh, wo] = g.outs;
-    // the last tile may read half a tile past the last item (see Shifted)
-    let xq = Phases::new(x32, g, kernel.nr());
+    // output rows of whole vectors: `pitch` columns each, of which the first wo are kept
+    let pitch = direct_pitch(wo, kernel.nr());
+    // the last tile may read half a tile past the last item's last row, and that row's dropped columns past
+    // its end (see Shifted)
+    let xq = Phases::new(x32, g, kernel.nr() + pitch - wo);
     let [_, hq, wq] = xq.dims;
     let rows: Vec<usize> = (0..kd)
         .map(|r| {
@@ -801,14 +814,32 @@ fn conv_direct<T: Float>(
         .collect();
     let mut y = vec![T::zero(); g.n * g.cout * p];
     let par = gemm_par();
+    // with padded rows, each item's product goes to `wide` (cout x od·oh·pitch) and its rows are compacted
+    let padded = od * oh * pitch;
+    let mut wide = vec![T::zero(); if pitch > wo { g.cout * padded } else { 0 }];
     for (b, yb) in y.chunks_exact_mut(g.cout * p).enumerate() {
         let src = Shifted {
             data: &xq.data[b * g.cin * xq.channel..],
             rows: &rows,
-            run: wo,
+            run: pitch,
             starts: &starts,
         };
-        lhs.mul_generated(p, Rhs::Shifted(&src), yb, p, false, epi, par);
+        if pitch == wo {
+            lhs.mul_generated(p, Rhs::Shifted(&src), yb, p, false, epi, par);
+            continue;
+        }
+        lhs.mul_generated(
+            padded,
+            Rhs::Shifted(&src),
+            &mut wide,
+            padded,
+            false,
+            epi,
+            par,
+        );
+        for (dst, src) in yb.chunks_exact_mut(wo).zip(wide.chunks_exact(pitch)) {
+            dst.copy_from_slice(&src[..wo]);
+        }
     }
     Some(y)
 }
