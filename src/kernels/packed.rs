@@ -1022,10 +1022,11 @@ mod x86 {
 
     /// One register-tile kernel: H ≤ MR rows (a panel's last tile may have fewer) x two vectors of LANES
     /// columns, `2·H` accumulators, one broadcast A element and two B vectors per FMA pair. Written once for
-    /// both instruction sets.
+    /// both instruction sets; `prefetch_next` adds one L2 prefetch of the next row panel's A per k step
+    /// (docs/architecture.md "The packed GEMM", the next A panel).
     macro_rules! tile_kernel {
         ($(#[$doc:meta])* $name:ident, $feature:literal, $mr:literal, $lanes:literal, $zero:ident, $load:ident,
-         $store:ident, $set1:ident, $fma:ident, $add:ident, $max:ident) => {
+         $store:ident, $set1:ident, $fma:ident, $add:ident, $max:ident, $prefetch_next:literal) => {
             $(#[$doc])*
             ///
             /// # Safety
@@ -1051,7 +1052,15 @@ mod x86 {
                         }
                     }
                     let (mut a, mut b) = (t.a, t.b);
+                    // the next row panel's A (the next tile's, kc·MR floats on in the packed A), one line per
+                    // step into L2: the first pass over a k block's A panels then does not wait on memory.
+                    // Prefetches never fault, so the address past the last panel is harmless (wrapping_add:
+                    // it is never dereferenced)
+                    let next = t.a.wrapping_add(t.kc * MR);
                     for p in 0..t.kc {
+                        if $prefetch_next {
+                            _mm_prefetch::<_MM_HINT_T1>(next.wrapping_add(p * MR) as *const i8);
+                        }
                         let (b0, b1) = if IND {
                             let r = *t.rows.add(p);
                             ($load(t.b.add(r)), $load(t.b1.add(r)))
@@ -1100,12 +1109,12 @@ mod x86 {
     tile_kernel!(
         /// 12 x 32 tile on AVX-512: 24 zmm accumulators.
         tile_avx512, "avx512f", 12, 16, _mm512_setzero_ps, _mm512_loadu_ps, _mm512_storeu_ps,
-        _mm512_set1_ps, _mm512_fmadd_ps, _mm512_add_ps, _mm512_max_ps
+        _mm512_set1_ps, _mm512_fmadd_ps, _mm512_add_ps, _mm512_max_ps, true
     );
     tile_kernel!(
         /// 6 x 16 tile on AVX2 + FMA: 12 ymm accumulators.
         tile_avx2, "avx2,fma", 6, 8, _mm256_setzero_ps, _mm256_loadu_ps, _mm256_storeu_ps,
-        _mm256_set1_ps, _mm256_fmadd_ps, _mm256_add_ps, _mm256_max_ps
+        _mm256_set1_ps, _mm256_fmadd_ps, _mm256_add_ps, _mm256_max_ps, false
     );
 
     /// Writes the transpose of an 8 x 8 block: source row j is the 8 floats at `src + j·ld_src`, and destination
