@@ -442,11 +442,18 @@ pub fn gemm_prepacked(
     } else {
         n.div_ceil(2 * threads).next_multiple_of(nr).clamp(nr, NC)
     };
-    let nb = n.div_ceil(nc);
     // the column chunks split n's NR-wide panels as evenly as whole panels allow (400 columns in four: 96, 96,
     // 96, 112, not 112, 112, 112, 64), so that two threads get about the same work; the chunks' widths do not
-    // change any sum, so neither do they change the bits
+    // change any sum, so neither do they change the bits. Their number is a multiple of the thread count
+    // where there are panels enough (2400 columns in six chunks of 400, not five of 480: with five, one
+    // thread did three and the other waited)
     let col_panels = n.div_ceil(nr);
+    let nb = n.div_ceil(nc);
+    let nb = if threads > 1 && nb > threads && !nb.is_multiple_of(threads) {
+        nb.next_multiple_of(threads).min(col_panels)
+    } else {
+        nb
+    };
     let chunk_cols = |tb: usize| {
         let (p0, p1) = (tb * col_panels / nb, (tb + 1) * col_panels / nb);
         (p0 * nr)..(p1 * nr).min(n)
