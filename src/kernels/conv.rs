@@ -15,7 +15,7 @@
 
 use rayon::prelude::*;
 
-use crate::kernels::gemm::{Lhs, Operand, RowEpilogue, as_f32, gemm_par, gemm_strided};
+use crate::kernels::gemm::{Lhs, Operand, RowEpilogue, as_f32, as_f32_mut, gemm_par, gemm_strided};
 use crate::kernels::packed::{Kernel, PackedA, Rhs, RowSource, Shifted};
 use crate::ops::par_zip_map;
 use crate::tensor::{Float, Tensor};
@@ -475,6 +475,9 @@ impl<'a, T: Float> Im2col<'a, T> {
             let dst = &mut dst[seg.off + a - cols.start..seg.off + b - cols.start];
             if let Some(t) = &self.gather {
                 let idx = &t[rem * p + a..rem * p + b];
+                if gather_avx512(xc, idx, dst) {
+                    continue;
+                }
                 for (v, &i) in dst.iter_mut().zip(idx) {
                     // u32::MAX is past every channel: the padding reads as zero
                     *v = xc.get(i as usize).copied().unwrap_or(T::zero());
@@ -529,6 +532,54 @@ impl<'a, T: Float> Im2col<'a, T> {
 impl RowSource for Im2col<'_, f32> {
     fn row(&self, r: usize, cols: std::ops::Range<usize>, dst: &mut [f32]) {
         self.fill_row(r, cols, dst)
+    }
+}
+
+/// `dst[j] = xc[idx[j]]`, or zero where `idx[j]` is past `xc` (the padding), by AVX-512 masked gathers of 16
+/// lanes, when T is f32 and the AVX-512 kernel is in use; false (nothing written) otherwise. Same values as
+/// the scalar loop of [`Im2col::fill_row`]. On the AVX-512 Xeon this halved the gather rows' time (see
+/// docs/architecture.md "The packed GEMM", convolutions); AMD's Zen 3 gathers were slower than scalar loads.
+fn gather_avx512<T: Float>(xc: &[T], idx: &[u32], dst: &mut [T]) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    if Kernel::detected() == Some(Kernel::Avx512)
+        && let (Some(x), Some(d)) = (as_f32(xc), as_f32_mut(dst))
+        && x.len() <= i32::MAX as usize
+    {
+        // SAFETY: the AVX-512 kernel is only detected on a CPU with AVX-512F; the lengths agree (asserted
+        // inside), and every lane the gather reads has an index below x.len() ≤ i32::MAX (the mask).
+        unsafe { gather_avx512_f32(x, idx, d) };
+        return true;
+    }
+    let _ = (xc, idx, dst);
+    false
+}
+
+/// [`gather_avx512`]'s kernel.
+///
+/// # Safety
+/// The CPU supports AVX-512F, and `x.len() <= i32::MAX`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn gather_avx512_f32(x: &[f32], idx: &[u32], dst: &mut [f32]) {
+    use std::arch::x86_64::*;
+    assert_eq!(
+        idx.len(),
+        dst.len(),
+        "gather: index and destination lengths"
+    );
+    let len = _mm512_set1_epi32(x.len() as i32);
+    for j in (0..dst.len()).step_by(16) {
+        let lanes = (dst.len() - j).min(16);
+        let tail: __mmask16 = if lanes == 16 { !0 } else { (1u16 << lanes) - 1 };
+        // SAFETY: the masked load and store touch only lanes < `lanes`, inside idx and dst from j; the gather
+        // reads x[i] only in lanes whose index i (unsigned) is below x.len(), and x.len() fits an i32, so the
+        // signed 32-bit offsets the instruction uses are the same i.
+        unsafe {
+            let i = _mm512_maskz_loadu_epi32(tail, idx.as_ptr().add(j) as *const i32);
+            let inside = tail & _mm512_cmplt_epu32_mask(i, len);
+            let v = _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), inside, i, x.as_ptr());
+            _mm512_mask_storeu_ps(dst.as_mut_ptr().add(j), tail, v);
+        }
     }
 }
 
@@ -1174,13 +1225,15 @@ impl<T: Float> Tensor<T> {
                 });
                 // the gradient of the weights the GEMM used; of w and scale through w·scale[o]
                 let (need_w, need_s) = (needs[1], scale.is_some() && needs[needs.len() - 1]);
-                let dws = (need_w || need_s).then(|| conv_backward_weight(x.data(), gy.data(), &g));
+                let mut dws =
+                    (need_w || need_s).then(|| conv_backward_weight(x.data(), gy.data(), &g));
                 let kd = g.kdim();
                 let dw = need_w.then(|| {
-                    let d = dws.as_deref().expect("computed above");
-                    let d = scale
-                        .as_ref()
-                        .map_or_else(|| d.to_vec(), |s| scale_rows(d, s));
+                    // without a scale the GEMM's weight gradient is w's own: moved, not copied
+                    let d = match &scale {
+                        Some(s) => scale_rows(dws.as_deref().expect("computed above"), s),
+                        None => dws.take().expect("computed above"),
+                    };
                     Tensor::from_vec(d, wt.shape())
                 });
                 let mut r = vec![dx, dw];
