@@ -876,21 +876,18 @@ fn conv_direct<T: Float>(
             run: pitch,
             starts: &starts,
         };
-        if pitch == wo {
-            lhs.mul_generated(p, Rhs::Shifted(&src), yb, p, false, epi, par);
-            continue;
-        }
-        lhs.mul_generated(
-            padded,
-            Rhs::Shifted(&src),
-            &mut wide,
-            padded,
-            false,
-            epi,
-            par,
-        );
-        for (dst, src) in yb.chunks_exact_mut(wo).zip(wide.chunks_exact(pitch)) {
-            dst.copy_from_slice(&src[..wo]);
+        // the product's columns (padded = p when the rows are whole vectors): the output itself, or the padded
+        // rows to compact into it
+        let c = if pitch == wo {
+            &mut yb[..]
+        } else {
+            &mut wide[..]
+        };
+        lhs.mul_generated(padded, Rhs::Shifted(&src), c, padded, false, epi, par);
+        if pitch > wo {
+            for (dst, src) in yb.chunks_exact_mut(wo).zip(wide.chunks_exact(pitch)) {
+                dst.copy_from_slice(&src[..wo]);
+            }
         }
     }
     Some(y)
