@@ -212,17 +212,10 @@ pub fn batch_norm_train_forward<T: Float>(
         .into_par_iter()
         .map(|ch| {
             let plane = |b: usize| &x[(b * c + ch) * s..(b * c + ch + 1) * s];
-            let sum: f64 = (0..n)
-                .map(|b| plane(b).iter().map(|v| v.as_f64()).sum::<f64>())
-                .sum();
+            let sum: f64 = (0..n).map(|b| lane_sum(plane(b), |v| v)).sum();
             let mean = sum / count;
             let sq: f64 = (0..n)
-                .map(|b| {
-                    plane(b)
-                        .iter()
-                        .map(|v| (v.as_f64() - mean).powi(2))
-                        .sum::<f64>()
-                })
+                .map(|b| lane_sum(plane(b), |v| (v - mean).powi(2)))
                 .sum();
             (mean, sq / count)
         })
@@ -253,6 +246,50 @@ pub fn batch_norm_train_forward<T: Float>(
     }
 }
 
+/// Partial sums per lane: element i goes to lane i mod [`LANES`], and the lanes are added pairwise at the end.
+/// A fixed order (the same bits on every run and at any thread count, docs/architecture.md "Determinism
+/// contract") that the compiler vectorises; one running sum is a chain of dependent f64 adds.
+const LANES: usize = 8;
+
+/// The lanes of a [`LANES`]-wide partial sum added in a fixed pairwise order.
+fn add_lanes(l: [f64; LANES]) -> f64 {
+    ((l[0] + l[4]) + (l[2] + l[6])) + ((l[1] + l[5]) + (l[3] + l[7]))
+}
+
+/// Σ f(a[i]) in f64, in [`LANES`] partial sums.
+fn lane_sum<T: Float>(a: &[T], f: impl Fn(f64) -> f64) -> f64 {
+    let mut acc = [0.0f64; LANES];
+    let mut chunks = a.chunks_exact(LANES);
+    for ch in &mut chunks {
+        for (l, v) in acc.iter_mut().zip(ch) {
+            *l += f(v.as_f64());
+        }
+    }
+    for (l, v) in acc.iter_mut().zip(chunks.remainder()) {
+        *l += f(v.as_f64());
+    }
+    add_lanes(acc)
+}
+
+/// (Σ a[i], Σ a[i]·b[i]) in f64, each in [`LANES`] partial sums.
+fn lane_sum_with<T: Float>(a: &[T], b: &[T]) -> (f64, f64) {
+    let (mut sa, mut sab) = ([0.0f64; LANES], [0.0f64; LANES]);
+    let (mut ca, mut cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    for (x, y) in (&mut ca).zip(&mut cb) {
+        for l in 0..LANES {
+            let v = x[l].as_f64();
+            sa[l] += v;
+            sab[l] += v * y[l].as_f64();
+        }
+    }
+    for (l, (x, y)) in ca.remainder().iter().zip(cb.remainder()).enumerate() {
+        let v = x.as_f64();
+        sa[l] += v;
+        sab[l] += v * y.as_f64();
+    }
+    (add_lanes(sa), add_lanes(sab))
+}
+
 /// Backward of training-mode batch norm on raw buffers, given the output gradient `g`: per channel (Σ g, Σ g·x̂)
 /// (the gradients of β and γ) and, when `want_x`, dx = γ·inv/M · (M·g − Σ g − x̂ · Σ g·x̂) with M = N·S.
 pub fn batch_norm_train_backward<T: Float>(
@@ -268,12 +305,10 @@ pub fn batch_norm_train_backward<T: Float>(
         .map(|ch| {
             let (mut sg, mut sgx) = (0.0, 0.0);
             for b in 0..n {
-                let pl = b * c + ch;
-                for i in 0..s {
-                    let gv = g[pl * s + i].as_f64();
-                    sg += gv;
-                    sgx += gv * xhat[pl * s + i].as_f64();
-                }
+                let pl = (b * c + ch) * s..(b * c + ch + 1) * s;
+                let (a, ax) = lane_sum_with(&g[pl.clone()], &xhat[pl]);
+                sg += a;
+                sgx += ax;
             }
             (sg, sgx)
         })
