@@ -554,7 +554,13 @@ fn pack_a_panels<const MR: usize>(m: usize, k: usize, a: &ASource) -> Vec<f32> {
                     let rows: Vec<&[f32]> = (0..h)
                         .map(|i| &v.data[(ip * MR + i) * v.rs + pc..][..kc])
                         .collect();
-                    for (p, d) in dst.chunks_exact_mut(MR).enumerate() {
+                    // whole panels of the AVX-512 kernel: 16 columns at a time by register transposes
+                    let p0 = if MR == 12 && h == MR {
+                        pack_a12_simd(&rows, *alpha, dst)
+                    } else {
+                        0
+                    };
+                    for (p, d) in dst.chunks_exact_mut(MR).enumerate().skip(p0) {
                         for (dv, row) in d.iter_mut().zip(&rows) {
                             dv.write(alpha * row[p]);
                         }
@@ -610,6 +616,25 @@ fn pack_a_panels<const MR: usize>(m: usize, k: usize, a: &ASource) -> Vec<f32> {
     // kc·MR entries of its panel, so every one of the first len elements is initialised.
     unsafe { out.set_len(len) };
     out
+}
+
+/// Packs the first `16·⌊kc / 16⌋` columns of a whole 12-row panel (`rows`, each kc long) into `dst` (kc x 12) by
+/// [`x86::pack_a12`] when the AVX-512 kernel's instruction set is there, and returns how many columns it packed
+/// (0 otherwise: the scalar loop packs them all).
+fn pack_a12_simd(rows: &[&[f32]], alpha: f32, dst: &mut [std::mem::MaybeUninit<f32>]) -> usize {
+    #[cfg(target_arch = "x86_64")]
+    if Kernel::Avx512.is_supported() {
+        let kc = rows[0].len();
+        let blocks = kc / 16;
+        assert!(rows.len() == 12 && rows.iter().all(|r| r.len() == kc) && dst.len() >= 12 * kc);
+        let ptrs: [*const f32; 12] = std::array::from_fn(|i| rows[i].as_ptr());
+        // SAFETY: AVX-512F is present (checked above); each row has kc ≥ 16·blocks readable floats and dst
+        // 12·kc ≥ 12·16·blocks writable ones (asserted), and dst (the packed panel being built) is not A.
+        unsafe { x86::pack_a12(&ptrs, blocks, alpha, dst.as_mut_ptr() as *mut f32) };
+        return 16 * blocks;
+    }
+    let _ = (rows, alpha, dst);
+    0
 }
 
 /// Zeroes a packed A panel's entries past row m.
@@ -1169,8 +1194,7 @@ mod x86 {
     }
 
     /// Writes the transpose of a 16 x 16 block: source row j is the 16 floats at `src + j·ld_src`, and
-    /// destination row q (the source's column q) goes to the 16 floats at `dst + q·ld_dst`. Three shuffle stages
-    /// (32-bit, 64-bit and 128-bit interleaves) instead of 256 scalar stores.
+    /// destination row q (the source's column q) goes to the 16 floats at `dst + q·ld_dst`.
     ///
     /// # Safety
     /// The CPU supports AVX-512F; `src + j·ld_src .. + 16` is readable and `dst + q·ld_dst .. + 16` writable for
@@ -1183,47 +1207,76 @@ mod x86 {
             for (j, r) in r.iter_mut().enumerate() {
                 *r = _mm512_loadu_ps(src.add(j * ld_src));
             }
-            // per 128-bit lane: t[2i] = (a0 b0 a1 b1), t[2i + 1] = (a2 b2 a3 b3) of rows a = 2i, b = 2i + 1
-            let mut t = [_mm512_setzero_ps(); 16];
-            for i in 0..8 {
-                t[2 * i] = _mm512_unpacklo_ps(r[2 * i], r[2 * i + 1]);
-                t[2 * i + 1] = _mm512_unpackhi_ps(r[2 * i], r[2 * i + 1]);
-            }
-            // u[4g + c], lane l: rows 4g..4g + 4 at column 4l + c
-            let mut u = [_mm512_setzero_ps(); 16];
-            let lo = |a: __m512, b: __m512| {
-                _mm512_castpd_ps(_mm512_unpacklo_pd(_mm512_castps_pd(a), _mm512_castps_pd(b)))
-            };
-            let hi = |a: __m512, b: __m512| {
-                _mm512_castpd_ps(_mm512_unpackhi_pd(_mm512_castps_pd(a), _mm512_castps_pd(b)))
-            };
-            for g in 0..4 {
-                let (t0, t1, t2, t3) = (t[4 * g], t[4 * g + 1], t[4 * g + 2], t[4 * g + 3]);
-                u[4 * g] = lo(t0, t2);
-                u[4 * g + 1] = hi(t0, t2);
-                u[4 * g + 2] = lo(t1, t3);
-                u[4 * g + 3] = hi(t1, t3);
-            }
-            // 0x88 takes 128-bit lanes (a0, a2, b0, b2), 0xdd takes (a1, a3, b1, b3)
-            for c in 0..4 {
-                let v0 = _mm512_shuffle_f32x4::<0x88>(u[c], u[4 + c]);
-                let v1 = _mm512_shuffle_f32x4::<0xdd>(u[c], u[4 + c]);
-                let w0 = _mm512_shuffle_f32x4::<0x88>(u[8 + c], u[12 + c]);
-                let w1 = _mm512_shuffle_f32x4::<0xdd>(u[8 + c], u[12 + c]);
-                _mm512_storeu_ps(dst.add(c * ld_dst), _mm512_shuffle_f32x4::<0x88>(v0, w0));
-                _mm512_storeu_ps(
-                    dst.add((c + 8) * ld_dst),
-                    _mm512_shuffle_f32x4::<0xdd>(v0, w0),
-                );
-                _mm512_storeu_ps(
-                    dst.add((c + 4) * ld_dst),
-                    _mm512_shuffle_f32x4::<0x88>(v1, w1),
-                );
-                _mm512_storeu_ps(
-                    dst.add((c + 12) * ld_dst),
-                    _mm512_shuffle_f32x4::<0xdd>(v1, w1),
-                );
+            for (q, v) in transposed16(r).into_iter().enumerate() {
+                _mm512_storeu_ps(dst.add(q * ld_dst), v);
             }
         }
+    }
+
+    /// Packs `blocks` x 16 columns of 12 rows of A into a 12-row A panel (column p's 12 entries at `dst + 12·p`),
+    /// each scaled by `alpha`: per 16 columns, 12 row loads, a register transpose (four zero rows below) and 16
+    /// stores of 12 lanes. Row i's columns are the floats at `rows[i]`, `rows[i] + 1`, ...
+    ///
+    /// # Safety
+    /// The CPU supports AVX-512F; `rows[i] .. + 16·blocks` is readable for i < 12 and `dst .. + 12·16·blocks`
+    /// writable, not overlapping any row.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn pack_a12(rows: &[*const f32; 12], blocks: usize, alpha: f32, dst: *mut f32) {
+        let a = _mm512_set1_ps(alpha);
+        // SAFETY (whole body): block t reads columns 16t..16t + 16 of each row and writes floats
+        // 192t..192t + 192 of dst (the last store's 16 lanes end at 192t + 15·12 + 16 ≤ 192t + 196, but only
+        // its first 12 are written: the mask), inside the extents the contract names.
+        unsafe {
+            for t in 0..blocks {
+                let mut r = [_mm512_setzero_ps(); 16];
+                for (i, row) in rows.iter().enumerate() {
+                    r[i] = _mm512_mul_ps(a, _mm512_loadu_ps(row.add(16 * t)));
+                }
+                for (q, v) in transposed16(r).into_iter().enumerate() {
+                    _mm512_mask_storeu_ps(dst.add(192 * t + 12 * q), 0x0fff, v);
+                }
+            }
+        }
+    }
+
+    /// The transpose of 16 rows of 16 floats held in registers (row q of the result is column q of `r`), by
+    /// three shuffle stages (32-bit, 64-bit and 128-bit interleaves).
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    fn transposed16(r: [__m512; 16]) -> [__m512; 16] {
+        // per 128-bit lane: t[2i] = (a0 b0 a1 b1), t[2i + 1] = (a2 b2 a3 b3) of rows a = 2i, b = 2i + 1
+        let mut t = [_mm512_setzero_ps(); 16];
+        for i in 0..8 {
+            t[2 * i] = _mm512_unpacklo_ps(r[2 * i], r[2 * i + 1]);
+            t[2 * i + 1] = _mm512_unpackhi_ps(r[2 * i], r[2 * i + 1]);
+        }
+        // u[4g + c], lane l: rows 4g..4g + 4 at column 4l + c
+        let mut u = [_mm512_setzero_ps(); 16];
+        let lo = |a: __m512, b: __m512| {
+            _mm512_castpd_ps(_mm512_unpacklo_pd(_mm512_castps_pd(a), _mm512_castps_pd(b)))
+        };
+        let hi = |a: __m512, b: __m512| {
+            _mm512_castpd_ps(_mm512_unpackhi_pd(_mm512_castps_pd(a), _mm512_castps_pd(b)))
+        };
+        for g in 0..4 {
+            let (t0, t1, t2, t3) = (t[4 * g], t[4 * g + 1], t[4 * g + 2], t[4 * g + 3]);
+            u[4 * g] = lo(t0, t2);
+            u[4 * g + 1] = hi(t0, t2);
+            u[4 * g + 2] = lo(t1, t3);
+            u[4 * g + 3] = hi(t1, t3);
+        }
+        // 0x88 takes 128-bit lanes (a0, a2, b0, b2), 0xdd takes (a1, a3, b1, b3)
+        let mut out = [_mm512_setzero_ps(); 16];
+        for c in 0..4 {
+            let v0 = _mm512_shuffle_f32x4::<0x88>(u[c], u[4 + c]);
+            let v1 = _mm512_shuffle_f32x4::<0xdd>(u[c], u[4 + c]);
+            let w0 = _mm512_shuffle_f32x4::<0x88>(u[8 + c], u[12 + c]);
+            let w1 = _mm512_shuffle_f32x4::<0xdd>(u[8 + c], u[12 + c]);
+            out[c] = _mm512_shuffle_f32x4::<0x88>(v0, w0);
+            out[c + 8] = _mm512_shuffle_f32x4::<0xdd>(v0, w0);
+            out[c + 4] = _mm512_shuffle_f32x4::<0x88>(v1, w1);
+            out[c + 12] = _mm512_shuffle_f32x4::<0xdd>(v1, w1);
+        }
+        out
     }
 }
