@@ -823,6 +823,23 @@ impl Phases {
         phase * vol + ((i[0] / s[0]) * hq + i[1] / s[1]) * wq + i[2] / s[2]
     }
 
+    /// Where each im2col row starts for output position 0 ([`Phases::row_offset`]), and where each output row
+    /// (oz, oy) starts past that, `(oz·Hq + oy)·Wq`: row r at output (oz, oy, ox) is `rows[r] + starts[oz·Ho +
+    /// oy] + ox` (a [`Shifted`]'s offsets).
+    fn windows(&self, g: &ConvGeom) -> (Vec<usize>, Vec<usize>) {
+        let ([od, oh, _], [_, hq, wq]) = (g.outs, self.dims);
+        let rows = (0..g.kdim())
+            .map(|r| {
+                let (kz, ky, kx) = kernel_offsets(g, r % g.kk());
+                self.row_offset(r / g.kk(), [kz, ky, kx])
+            })
+            .collect();
+        let starts = (0..od * oh)
+            .map(|r| ((r / oh) * hq + r % oh) * wq)
+            .collect();
+        (rows, starts)
+    }
+
     /// Where im2col row (c, kz, ky, kx) starts for output position 0: padded position k of channel c.
     fn row_offset(&self, c: usize, k: [usize; 3]) -> usize {
         c * self.channel + self.offset(k)
@@ -847,23 +864,14 @@ fn conv_direct<T: Float>(
     if !runs_direct(g) || !lhs.is_packed() {
         return None;
     }
-    let (p, kd) = (g.p_out(), g.kdim());
+    let p = g.p_out();
     let [od, oh, wo] = g.outs;
     // output rows of whole vectors: `pitch` columns each, of which the first wo are kept
     let pitch = direct_pitch(wo, kernel.nr());
     // the last tile may read half a tile past the last item's last row, and that row's dropped columns past
     // its end (see Shifted)
     let xq = Phases::new(x32, g, kernel.nr() + pitch - wo);
-    let [_, hq, wq] = xq.dims;
-    let rows: Vec<usize> = (0..kd)
-        .map(|r| {
-            let (kz, ky, kx) = kernel_offsets(g, r % g.kk());
-            xq.row_offset(r / g.kk(), [kz, ky, kx])
-        })
-        .collect();
-    let starts: Vec<usize> = (0..od * oh)
-        .map(|r| ((r / oh) * hq + r % oh) * wq)
-        .collect();
+    let (rows, starts) = xq.windows(g);
     let mut y = vec![T::zero(); g.n * g.cout * p];
     let par = gemm_par();
     // with padded rows, each item's product goes to `wide` (cout x od·oh·pitch) and its rows are compacted
@@ -1043,6 +1051,9 @@ pub fn conv_backward_weight<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Vec<T>
     if let Some(g1) = g.strided_pointwise() {
         return conv_backward_weight(&subsample(x, g), dy, &g1);
     }
+    if let Some(dw) = conv_backward_weight_direct(x, dy, g) {
+        return dw;
+    }
     let (p, pin, kd) = (g.p_out(), g.p_in(), g.kdim());
     let mut dw = vec![T::zero(); g.cout * kd];
     let par = gemm_par();
@@ -1089,6 +1100,47 @@ pub fn conv_backward_weight<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Vec<T>
         );
     }
     dw
+}
+
+/// The weight gradient of a conv that runs direct ([`runs_direct`]), on the AVX-512 kernel: dW = Σ_b dY_b ·
+/// col(x_b)ᵀ, one product per item, whose B (colᵀ) is packed straight from the zero-padded input split into
+/// phases (`Rhs::ShiftedTransposed`: 16 positions x 16 im2col rows per register transpose), with no im2col row
+/// written first (docs/architecture.md "The packed GEMM", direct convolutions). The items add into dW in order.
+/// The values are im2col's, but the k blocks start at each item's first position rather than at each im2col
+/// tile's, so the sums are grouped differently and the bits differ from the im2col path's (they do not depend
+/// on the thread count). None when the conv does not run direct, on AVX2, or for f64.
+fn conv_backward_weight_direct<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Option<Vec<T>> {
+    let (kernel, x32, dy32) = (Kernel::detected()?, as_f32(x)?, as_f32(dy)?);
+    if kernel != Kernel::Avx512 || !runs_direct(g) {
+        return None;
+    }
+    let (p, kd) = (g.p_out(), g.kdim());
+    // every window lies inside its channel's padded volume: no slack
+    let xq = Phases::new(x32, g, 0);
+    let (rows, starts) = xq.windows(g);
+    let mut dw = vec![T::zero(); g.cout * kd];
+    let par = gemm_par();
+    for b in 0..g.n {
+        let src = Shifted {
+            data: &xq.data[b * g.cin * xq.channel..],
+            rows: &rows,
+            run: g.outs[2],
+            starts: &starts,
+        };
+        let dyb = &dy32[b * g.cout * p..(b + 1) * g.cout * p];
+        let lhs = Lhs::new(Operand::rows(dyb, p), g.cout, p);
+        let rhs = Rhs::ShiftedTransposed(&src);
+        lhs.mul_generated(
+            kd,
+            rhs,
+            as_f32_mut(&mut dw)?,
+            kd,
+            true,
+            RowEpilogue::NONE,
+            par,
+        );
+    }
+    Some(dw)
 }
 
 /// Per-channel sums of dy (n, c, p) -> (c), in a fixed order (the bias gradient).

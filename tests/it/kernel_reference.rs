@@ -267,6 +267,96 @@ fn direct_conv_matches_im2col_bit_for_bit() {
     }
 }
 
+/// The weight gradient of a conv that runs direct (on AVX-512: colᵀ packed straight from the zero-padded input,
+/// one product per item) against its definition in f64, and bit for bit on 1 and 2 threads: output rows of 16
+/// (register transposes) and of 20 (one position at a time), several k blocks per item, partial column panels,
+/// two items, strides of 2, a 2D conv. On AVX2 and f64 the im2col path runs, and this checks that.
+#[test]
+fn direct_weight_gradient_matches_its_definition() {
+    let cases = [
+        // (n, cin, cout, ins, k, stride, pad)
+        (2, 5, 7, [4, 6, 16], [3, 3, 3], [1, 1, 1], [1, 1, 1]),
+        (1, 3, 4, [6, 8, 32], [3, 3, 3], [2, 2, 2], [1, 1, 1]),
+        (1, 4, 6, [3, 5, 20], [3, 3, 3], [1, 1, 1], [1, 1, 1]),
+        (2, 6, 5, [1, 9, 16], [1, 3, 3], [1, 1, 1], [0, 1, 1]),
+    ];
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    for (i, &(n, cin, cout, ins, k, s, p)) in cases.iter().enumerate() {
+        let g = ConvGeom::new(n, cin, cout, ins, k, s, p);
+        let x = rt(
+            &[n, cin, ins[0], ins[1], ins[2]],
+            -1.0,
+            1.0,
+            1200 + i as u64,
+        );
+        let dy = rt(&[n * cout * g.p_out()], -1.0, 1.0, 1300 + i as u64);
+        let (x32, dy32) = (x.cast::<f32>(), dy.cast::<f32>());
+        let run = |threads| {
+            in_pool(threads, || {
+                set_thread_direct_conv(Some(true));
+                let dw = conv_backward_weight(x32.data(), dy32.data(), &g);
+                set_thread_direct_conv(None);
+                dw
+            })
+        };
+        let (dw2, dw1) = (run(2), run(1));
+        assert_eq!(bits(&dw1), bits(&dw2), "case {i}: 1 vs 2 threads");
+        // dW[o][c][kz][ky][kx] = Σ dy[b][o][oz][oy][ox] · x[b][c][oz·s + kz - p][...] over positions inside x
+        let ([d, h, w], [od, oh, ow]) = (ins, g.outs);
+        let mut want = vec![0.0f64; cout * g.kdim()];
+        for b in 0..n {
+            for o in 0..cout {
+                for c in 0..cin {
+                    for kz in 0..k[0] {
+                        for ky in 0..k[1] {
+                            for kx in 0..k[2] {
+                                let mut acc = 0.0;
+                                for (oz, oy, ox) in
+                                    (0..od * oh * ow).map(|q| (q / (oh * ow), q / ow % oh, q % ow))
+                                {
+                                    let iz = (oz * s[0] + kz) as isize - p[0] as isize;
+                                    let iy = (oy * s[1] + ky) as isize - p[1] as isize;
+                                    let ix = (ox * s[2] + kx) as isize - p[2] as isize;
+                                    if iz < 0
+                                        || iy < 0
+                                        || ix < 0
+                                        || iz >= d as isize
+                                        || iy >= h as isize
+                                        || ix >= w as isize
+                                    {
+                                        continue;
+                                    }
+                                    let xi = (((b * cin + c) * d + iz as usize) * h + iy as usize)
+                                        * w
+                                        + ix as usize;
+                                    let yi = (((b * cout + o) * od + oz) * oh + oy) * ow + ox;
+                                    acc += dy.data()[yi] * x.data()[xi];
+                                }
+                                want[((o * cin + c) * k[0] + kz) * k[1] * k[2] + ky * k[2] + kx] +=
+                                    acc;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        let reduction = (n * g.p_out()) as f64;
+        let err = want
+            .iter()
+            .zip(&dw2)
+            .map(|(a, &b)| (a - b as f64).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            err < 1e-6 * reduction,
+            "case {i}: error {err} over {reduction} terms"
+        );
+        assert!(
+            dw2.iter().any(|v| v.abs() > 1.0),
+            "case {i}: a gradient that is all small"
+        );
+    }
+}
+
 /// A same-size conv's input gradient on the packed kernel packs its adjoint's weights (channels swapped, kernel
 /// offsets reversed) straight from the conv's weights; the bits are those of the forward conv of the stored
 /// flipped, transposed weights: input channels that fill no whole row panel, several k blocks, a weight matrix
