@@ -158,7 +158,7 @@ impl ResNet {
                     Some((c, n)) => c.forward_bn(ctx, &h, n, false),
                     None => h.clone(),
                 };
-                h = y.add(&id).relu();
+                h = y.add_relu(&id);
             }
             outs.push(h.clone());
         }

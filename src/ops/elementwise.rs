@@ -376,6 +376,39 @@ impl<T: Float> Tensor<T> {
             Reads::OUTPUT,
         )
     }
+    /// `relu(self + o)` for two tensors of one shape, in one pass: a residual block's join (docs/architecture.md
+    /// "Eval-mode BN and ReLU in the conv's store", the residual join). The same values as `add` then `relu`,
+    /// and the same gradient, `g` where the output is positive, for both inputs (computed once).
+    pub fn add_relu(&self, o: &Tensor<T>) -> Tensor<T> {
+        assert_eq!(
+            self.shape(),
+            o.shape(),
+            "add_relu: shapes {:?} and {:?} differ",
+            self.shape(),
+            o.shape()
+        );
+        let relu = |s: T| if s > T::zero() { s } else { T::zero() };
+        let y = std::sync::Arc::new(par_zip_map(self.data(), o.data(), |a, b| relu(a + b)));
+        let kept = y.clone();
+        Tensor::from_op_shared(
+            y,
+            self.shape().to_vec(),
+            "add_relu",
+            vec![self.clone(), o.clone()],
+            move |g, needs| {
+                let masked = (needs[0] || needs[1]).then(|| {
+                    let m = par_zip_map(
+                        g.data(),
+                        &kept,
+                        |g, y| if y > T::zero() { g } else { T::zero() },
+                    );
+                    Tensor::from_vec(m, g.shape())
+                });
+                let first = needs[0].then(|| masked.clone().expect("made above"));
+                vec![first, if needs[1] { masked } else { None }]
+            },
+        )
+    }
     /// 1 / (1 + e^-x), computed stably.
     pub fn sigmoid(&self) -> Tensor<T> {
         self.unary_op("sigmoid", sigmoid, |_, y| y * (T::one() - y), Reads::OUTPUT)

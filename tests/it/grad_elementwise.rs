@@ -74,6 +74,11 @@ proptest! {
         check(|t| t[0].maximum(&t[1]), vec![a.clone(), b.clone()]);
         check(|t| t[0].minimum(&t[1]), vec![a.clone(), b.clone()]);
         check(|t| t[0].abs().add_scalar(0.5).pow(&t[1]), vec![a.clone(), b.clone()]);
+        // add_relu takes two tensors of one shape, kept away from the kink at a + b = 0
+        let c = away_from_zero(&sa, seed ^ 0x3333);
+        let c: Vec<f64> = a.data().iter().zip(c.data()).map(|(&x, &y)| if (x + y).abs() < 0.05 { y + 0.2 } else { y }).collect();
+        let c = Tensor::from_vec(c, &sa);
+        check(|t| t[0].add_relu(&t[1]), vec![a.clone(), c]);
         let cond = rt(&sa, -1.0, 1.0, seed ^ 7).gt_mask(&Tensor::scalar(0.0));
         check(|t| Tensor::where_cond(&cond, &t[0], &t[1]), vec![a.clone(), b.clone()]);
     }
