@@ -10,8 +10,41 @@ use go_n3rdet::kernels::conv::{
 use go_n3rdet::kernels::gemm::{gemm, gemm_into_strided, gemm_matrixmultiply};
 use go_n3rdet::kernels::packed::Kernel;
 
+/// Every tap of a conv over x of shape `xs` that falls inside x: `f(b, c, q, r, xi)` for item b, input channel c,
+/// output position q (row-major over the output's D x H x W), kernel offset r (row-major over k) and input
+/// index xi. Returns the output's spatial size.
+fn for_each_tap(
+    xs: [usize; 5],
+    k: [usize; 3],
+    s: [usize; 3],
+    p: [usize; 3],
+    mut f: impl FnMut(usize, usize, usize, usize, usize),
+) -> [usize; 3] {
+    let [n, ci, d, h, wd] = xs;
+    let out = [0, 1, 2].map(|i| (xs[i + 2] + 2 * p[i] - k[i]) / s[i] + 1);
+    let [od, oh, ow] = out;
+    for b in 0..n {
+        for c in 0..ci {
+            for q in 0..od * oh * ow {
+                let o = [q / (oh * ow), q / ow % oh, q % ow];
+                for r in 0..k.iter().product() {
+                    let t = [r / (k[1] * k[2]), r / k[2] % k[1], r % k[2]];
+                    let i = [0, 1, 2].map(|a| (o[a] * s[a] + t[a]) as isize - p[a] as isize);
+                    if i.iter()
+                        .zip([d, h, wd])
+                        .all(|(&i, size)| i >= 0 && i < size as isize)
+                    {
+                        let [iz, iy, ix] = i.map(|v| v as usize);
+                        f(b, c, q, r, (((b * ci + c) * d + iz) * h + iy) * wd + ix);
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
 /// Direct 3D convolution in f64 by its definition.
-#[allow(clippy::too_many_arguments)]
 fn naive_conv3d(
     x: &[f64],
     xs: [usize; 5],
@@ -21,50 +54,19 @@ fn naive_conv3d(
     s: [usize; 3],
     p: [usize; 3],
 ) -> (Vec<f64>, [usize; 5]) {
-    let [n, ci, d, h, wd] = xs;
-    let [co, _, kd, kh, kw] = ws;
-    let od = (d + 2 * p[0] - kd) / s[0] + 1;
-    let oh = (h + 2 * p[1] - kh) / s[1] + 1;
-    let ow = (wd + 2 * p[2] - kw) / s[2] + 1;
-    let mut y = vec![0.0; n * co * od * oh * ow];
-    for b_ in 0..n {
-        for o in 0..co {
-            for z in 0..od {
-                for yy in 0..oh {
-                    for xx in 0..ow {
-                        let mut acc = b.map_or(0.0, |b| b[o]);
-                        for c in 0..ci {
-                            for a in 0..kd {
-                                for bb in 0..kh {
-                                    for cc in 0..kw {
-                                        let iz = (z * s[0] + a) as isize - p[0] as isize;
-                                        let iy = (yy * s[1] + bb) as isize - p[1] as isize;
-                                        let ix = (xx * s[2] + cc) as isize - p[2] as isize;
-                                        if iz < 0
-                                            || iy < 0
-                                            || ix < 0
-                                            || iz >= d as isize
-                                            || iy >= h as isize
-                                            || ix >= wd as isize
-                                        {
-                                            continue;
-                                        }
-                                        acc += x[(((b_ * ci + c) * d + iz as usize) * h
-                                            + iy as usize)
-                                            * wd
-                                            + ix as usize]
-                                            * w[(((o * ci + c) * kd + a) * kh + bb) * kw + cc];
-                                    }
-                                }
-                            }
-                        }
-                        y[(((b_ * co + o) * od + z) * oh + yy) * ow + xx] = acc;
-                    }
-                }
-            }
-        }
+    let [n, ci, co] = [xs[0], xs[1], ws[0]];
+    let (k, kk) = ([ws[2], ws[3], ws[4]], ws[2] * ws[3] * ws[4]);
+    let out = [0, 1, 2].map(|i| (xs[i + 2] + 2 * p[i] - k[i]) / s[i] + 1);
+    let np = out.iter().product::<usize>();
+    let mut y: Vec<f64> = (0..n * co * np)
+        .map(|i| b.map_or(0.0, |b| b[i / np % co]))
+        .collect();
+    for o in 0..co {
+        for_each_tap(xs, k, s, p, |bi, c, q, r, xi| {
+            y[(bi * co + o) * np + q] += x[xi] * w[(o * ci + c) * kk + r];
+        });
     }
-    (y, [n, co, od, oh, ow])
+    (y, [n, co, out[0], out[1], out[2]])
 }
 
 #[test]
@@ -301,44 +303,20 @@ fn direct_weight_gradient_matches_its_definition() {
         };
         let (dw2, dw1) = (run(2), run(1));
         assert_eq!(bits(&dw1), bits(&dw2), "case {i}: 1 vs 2 threads");
-        // dW[o][c][kz][ky][kx] = Σ dy[b][o][oz][oy][ox] · x[b][c][oz·s + kz - p][...] over positions inside x
-        let ([d, h, w], [od, oh, ow]) = (ins, g.outs);
+        // dW[o][c][r] = Σ dy[b][o][q] · x[b][c][the tap of q and r] over the taps inside x
+        let (np, kk) = (g.p_out(), k.iter().product::<usize>());
         let mut want = vec![0.0f64; cout * g.kdim()];
-        for b in 0..n {
-            for o in 0..cout {
-                for c in 0..cin {
-                    for kz in 0..k[0] {
-                        for ky in 0..k[1] {
-                            for kx in 0..k[2] {
-                                let mut acc = 0.0;
-                                for (oz, oy, ox) in
-                                    (0..od * oh * ow).map(|q| (q / (oh * ow), q / ow % oh, q % ow))
-                                {
-                                    let iz = (oz * s[0] + kz) as isize - p[0] as isize;
-                                    let iy = (oy * s[1] + ky) as isize - p[1] as isize;
-                                    let ix = (ox * s[2] + kx) as isize - p[2] as isize;
-                                    if iz < 0
-                                        || iy < 0
-                                        || ix < 0
-                                        || iz >= d as isize
-                                        || iy >= h as isize
-                                        || ix >= w as isize
-                                    {
-                                        continue;
-                                    }
-                                    let xi = (((b * cin + c) * d + iz as usize) * h + iy as usize)
-                                        * w
-                                        + ix as usize;
-                                    let yi = (((b * cout + o) * od + oz) * oh + oy) * ow + ox;
-                                    acc += dy.data()[yi] * x.data()[xi];
-                                }
-                                want[((o * cin + c) * k[0] + kz) * k[1] * k[2] + ky * k[2] + kx] +=
-                                    acc;
-                            }
-                        }
-                    }
-                }
-            }
+        for o in 0..cout {
+            for_each_tap(
+                [n, cin, ins[0], ins[1], ins[2]],
+                k,
+                s,
+                p,
+                |b, c, q, r, xi| {
+                    want[(o * cin + c) * kk + r] +=
+                        dy.data()[(b * cout + o) * np + q] * x.data()[xi];
+                },
+            );
         }
         let reduction = (n * g.p_out()) as f64;
         let err = want
