@@ -1119,6 +1119,7 @@ fn conv_backward_weight_direct<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Opt
     let xq = Phases::new(x32, g, 0);
     let (rows, starts) = xq.windows(g);
     let mut dw = vec![T::zero(); g.cout * kd];
+    let dw32 = as_f32_mut(&mut dw)?;
     let par = gemm_par();
     for b in 0..g.n {
         let src = Shifted {
@@ -1130,15 +1131,7 @@ fn conv_backward_weight_direct<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Opt
         let dyb = &dy32[b * g.cout * p..(b + 1) * g.cout * p];
         let lhs = Lhs::new(Operand::rows(dyb, p), g.cout, p);
         let rhs = Rhs::ShiftedTransposed(&src);
-        lhs.mul_generated(
-            kd,
-            rhs,
-            as_f32_mut(&mut dw)?,
-            kd,
-            true,
-            RowEpilogue::NONE,
-            par,
-        );
+        lhs.mul_generated(kd, rhs, dw32, kd, true, RowEpilogue::NONE, par);
     }
     Some(dw)
 }

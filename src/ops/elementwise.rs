@@ -396,16 +396,16 @@ impl<T: Float> Tensor<T> {
             "add_relu",
             vec![self.clone(), o.clone()],
             move |g, needs| {
-                let masked = (needs[0] || needs[1]).then(|| {
-                    let m = par_zip_map(
-                        g.data(),
-                        &kept,
-                        |g, y| if y > T::zero() { g } else { T::zero() },
-                    );
-                    Tensor::from_vec(m, g.shape())
-                });
-                let first = needs[0].then(|| masked.clone().expect("made above"));
-                vec![first, if needs[1] { masked } else { None }]
+                if !needs[0] && !needs[1] {
+                    return vec![None, None];
+                }
+                let m = par_zip_map(
+                    g.data(),
+                    &kept,
+                    |g, y| if y > T::zero() { g } else { T::zero() },
+                );
+                let m = Tensor::from_vec(m, g.shape());
+                vec![needs[0].then(|| m.clone()), needs[1].then_some(m)]
             },
         )
     }

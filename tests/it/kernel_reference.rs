@@ -44,6 +44,11 @@ fn for_each_tap(
     out
 }
 
+/// The bit patterns of f32 values, for comparisons that must be exact.
+fn bits(v: &[f32]) -> Vec<u32> {
+    v.iter().map(|x| x.to_bits()).collect()
+}
+
 /// Direct 3D convolution in f64 by its definition.
 fn naive_conv3d(
     x: &[f64],
@@ -237,7 +242,6 @@ fn direct_conv_matches_im2col_bit_for_bit() {
                 (y, dx)
             })
         };
-        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
         let (y0, dx0) = run(false, 2);
         let (y1, dx1) = run(true, 2);
         let (y2, dx2) = run(true, 1);
@@ -272,7 +276,7 @@ fn direct_conv_matches_im2col_bit_for_bit() {
 /// The weight gradient of a conv that runs direct (on AVX-512: colᵀ packed straight from the zero-padded input,
 /// one product per item) against its definition in f64, and bit for bit on 1 and 2 threads: output rows of 16
 /// (register transposes) and of 20 (one position at a time), several k blocks per item, partial column panels,
-/// two items, strides of 2, a 2D conv. On AVX2 and f64 the im2col path runs, and this checks that.
+/// two items, strides of 2, a 2D conv. On AVX2 the im2col path runs, checked the same way.
 #[test]
 fn direct_weight_gradient_matches_its_definition() {
     let cases = [
@@ -282,7 +286,6 @@ fn direct_weight_gradient_matches_its_definition() {
         (1, 4, 6, [3, 5, 20], [3, 3, 3], [1, 1, 1], [1, 1, 1]),
         (2, 6, 5, [1, 9, 16], [1, 3, 3], [1, 1, 1], [0, 1, 1]),
     ];
-    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
     for (i, &(n, cin, cout, ins, k, s, p)) in cases.iter().enumerate() {
         let g = ConvGeom::new(n, cin, cout, ins, k, s, p);
         let x = rt(
@@ -347,7 +350,6 @@ fn same_size_input_gradient_packs_the_adjoint_weights_in_place() {
         (1, 70, 420, [1, 4, 5], [1, 3, 3], [0, 1, 1]),
         (1, 7, 11, [3, 4, 5], [3, 3, 3], [1, 1, 1]),
     ];
-    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
     for (i, &(n, cin, cout, ins, k, p)) in cases.iter().enumerate() {
         let g = ConvGeom::new(n, cin, cout, ins, k, [1, 1, 1], p);
         let kk = k.iter().product::<usize>();
