@@ -199,9 +199,10 @@ fn implicit_im2col_matches_stored_and_gradients_are_adjoints() {
 /// Direct convolutions (B read in place from the zero-padded input, split into the stride's phases) give the
 /// same bits as implicit im2col, forward (with a bias) and for the input gradient of same-size convs (the
 /// forward of the flipped weights), and match the definition: rows of a tile's width and of an odd number of
-/// half tiles (8, 24, 40: tiles whose halves lie in two rows), rows of no whole number of half tiles (20, 7:
-/// padded, the extra columns dropped), an odd number of halves in all (a last tile of one half), several k blocks, partial row panels, two items, a 5x5 kernel, an unpadded 3x3x3, and strides
-/// of 2 (a 7x7 stem, a 3x3x3, x only); on 1 and 2 threads.
+/// half tiles (8, 24, 40: tiles whose halves lie in two rows), rows of no whole number of half tiles (20, 7,
+/// and 5, 3, 2, shorter than a half: padded, the extra columns dropped), an odd number of halves in all (a
+/// last tile of one half), several k blocks, partial row panels, several items, a 5x5 kernel, an unpadded
+/// 3x3x3, and strides of 2 (a 7x7 stem, a 3x3x3, x only); on 1 and 2 threads.
 #[test]
 fn direct_conv_matches_im2col_bit_for_bit() {
     let cases = [
@@ -219,6 +220,11 @@ fn direct_conv_matches_im2col_bit_for_bit() {
         // whole vectors, the extra columns dropped), stride 1 and 2
         (2, 6, 5, [1, 6, 20], [1, 3, 3], [1, 1, 1], [0, 1, 1]),
         (1, 3, 4, [1, 9, 13], [1, 3, 3], [1, 2, 2], [0, 1, 1]),
+        // rows shorter than a half (5, 3 and 2 columns), several items, stride 1 and 2, 2D and 3D
+        (3, 5, 7, [1, 4, 5], [1, 3, 3], [1, 1, 1], [0, 1, 1]),
+        (4, 4, 6, [1, 3, 3], [1, 3, 3], [1, 1, 1], [0, 1, 1]),
+        (2, 3, 4, [1, 8, 10], [1, 3, 3], [1, 2, 2], [0, 1, 1]),
+        (2, 3, 4, [3, 4, 2], [3, 3, 3], [1, 1, 1], [1, 1, 1]),
     ];
     for (i, &(n, cin, cout, ins, k, s, p)) in cases.iter().enumerate() {
         let g = ConvGeom::new(n, cin, cout, ins, k, s, p);
