@@ -561,6 +561,15 @@ fn pack_a_panels<const MR: usize>(m: usize, k: usize, a: &ASource) -> Vec<f32> {
     let len = panels * MR * k;
     let mut out: Vec<f32> = Vec::with_capacity(len);
     let spare = &mut out.spare_capacity_mut()[..len];
+    if let ASource::View(alpha, v) = a
+        && v.rs == 1
+        && v.cs != 1
+    {
+        pack_a_transposed::<MR>(m, k, *alpha, v, spare);
+        // SAFETY: pack_a_transposed writes every one of the first len elements (see there).
+        unsafe { out.set_len(len) };
+        return out;
+    }
     // block pc starts at pc·panels·MR (blocks are kc·panels·MR long, kc = KC except the last)
     let mut off = 0;
     for pc in (0..k).step_by(KC) {
@@ -635,6 +644,44 @@ fn pack_a_panels<const MR: usize>(m: usize, k: usize, a: &ASource) -> Vec<f32> {
     // kc·MR entries of its panel, so every one of the first len elements is initialised.
     unsafe { out.set_len(len) };
     out
+}
+
+/// [`pack_a_panels`] for a transposed A (`rs == 1`: column p of A, all m rows, is contiguous; a linear layer's
+/// dYᵀ in its weight gradient). Each column is read once, in order, and dealt out to the panels, MR floats to
+/// each, instead of each panel walking all of A at a stride (a 64 x 33213 dYᵀ read that way was 8.5 MB in
+/// lines of 24 useful bytes, once per panel). k blocks are packed in parallel when A is large; each is written
+/// by one task, so the result does not depend on the thread count.
+fn pack_a_transposed<const MR: usize>(
+    m: usize,
+    k: usize,
+    alpha: f32,
+    v: &View,
+    spare: &mut [std::mem::MaybeUninit<f32>],
+) {
+    let panels = m.div_ceil(MR);
+    let block_len = KC * panels * MR;
+    let pack_block = |(b, block): (usize, &mut [std::mem::MaybeUninit<f32>])| {
+        let pc = b * KC;
+        let kc = block.len() / (panels * MR);
+        for p in 0..kc {
+            let col = &v.data[(pc + p) * v.cs..][..m];
+            for (ip, rows) in col.chunks(MR).enumerate() {
+                let d = &mut block[(ip * kc + p) * MR..][..MR];
+                for (dv, &x) in d.iter_mut().zip(rows) {
+                    dv.write(alpha * x);
+                }
+                zero_rest(&mut d[rows.len()..]);
+            }
+        }
+    };
+    // every block but the last is KC deep, so the chunks of block_len are the k blocks, and their panels
+    // (kc·MR each) and rows cover each chunk: all of spare is written
+    assert_eq!(spare.len(), panels * MR * k);
+    if m * k >= PARALLEL_PACK {
+        spare.par_chunks_mut(block_len).enumerate().for_each(pack_block);
+    } else {
+        spare.chunks_mut(block_len).enumerate().for_each(pack_block);
+    }
 }
 
 /// Packs the first columns of a whole panel (`rows`, each kc long) into `dst` (kc x MR) by register transposes
