@@ -249,11 +249,19 @@ fn run_span(
     let (t_lo, t_hi) = if sx == 1 {
         ((-ix0).max(0) as usize, (wi as isize - ix0).max(0) as usize)
     } else {
-        let lo = if ix0 >= 0 { 0 } else { (-ix0 + sx - 1) / sx };
+        // ceil(a / sx) for a > 0; stride 2 (every strided conv of the presets) by a shift
+        let up = |a: isize| {
+            if sx == 2 {
+                (a + 1) >> 1
+            } else {
+                (a + sx - 1) / sx
+            }
+        };
+        let lo = if ix0 >= 0 { 0 } else { up(-ix0) };
         let hi = if ix0 >= wi as isize {
             0
         } else {
-            (wi as isize - ix0 + sx - 1) / sx
+            up(wi as isize - ix0)
         };
         (lo as usize, hi as usize)
     };
@@ -507,11 +515,13 @@ impl<'a, T: Float> Im2col<'a, T> {
                         out[hi - ta..].fill(T::zero());
                         let start = (base as isize + ix0 + (lo * sx) as isize) as usize;
                         let out = &mut out[lo - ta..hi - ta];
-                        if sx == 1 {
-                            out.copy_from_slice(&xc[start..start + (hi - lo)]);
-                        } else {
-                            for (k, v) in out.iter_mut().enumerate() {
-                                *v = xc[start + k * sx];
+                        match sx {
+                            1 => out.copy_from_slice(&xc[start..start + (hi - lo)]),
+                            2 if !out.is_empty() => copy_stride2(&xc[start..], out),
+                            _ => {
+                                for (k, v) in out.iter_mut().enumerate() {
+                                    *v = xc[start + k * sx];
+                                }
                             }
                         }
                     }
@@ -526,6 +536,52 @@ impl<'a, T: Float> Im2col<'a, T> {
             .par_chunks_mut(width)
             .enumerate()
             .for_each(|(r, row)| self.fill_row(r, 0..width, row));
+    }
+}
+
+/// `out[k] = src[2k]` (an im2col row of a stride-2 conv): in f32 on AVX2, 8 outputs from each 16 floats of
+/// src by one shuffle and one lane permute ([`deinterleave_avx2`]), then the rest one by one.
+fn copy_stride2<T: Float>(src: &[T], out: &mut [T]) {
+    let blocks = (out.len() / 8).min(src.len() / 16);
+    let mut done = 0;
+    #[cfg(target_arch = "x86_64")]
+    if blocks > 0
+        && Kernel::detected().is_some()
+        && let (Some(s), Some(o)) = (
+            as_f32(&src[..16 * blocks]),
+            as_f32_mut(&mut out[..8 * blocks]),
+        )
+    {
+        // SAFETY: a packed kernel is detected, so the CPU has AVX2; s holds 16 floats per 8 of o.
+        unsafe { deinterleave_avx2(s, o) };
+        done = 8 * blocks;
+    }
+    for k in done..out.len() {
+        out[k] = src[2 * k];
+    }
+}
+
+/// `o[k] = s[2k]` for whole blocks of 8 outputs.
+///
+/// # Safety
+/// The CPU supports AVX2, and `s.len() == 2 * o.len()`, a multiple of 16.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn deinterleave_avx2(s: &[f32], o: &mut [f32]) {
+    use std::arch::x86_64::*;
+    assert!(s.len() == 2 * o.len() && o.len().is_multiple_of(8));
+    for (o, s) in o.chunks_exact_mut(8).zip(s.chunks_exact(16)) {
+        // SAFETY: each load reads 8 of s's 16 floats and the store writes o's 8.
+        unsafe {
+            let (a, b) = (
+                _mm256_loadu_ps(s.as_ptr()),
+                _mm256_loadu_ps(s.as_ptr().add(8)),
+            );
+            // (a0 a2 b0 b2 | a4 a6 b4 b6), then the 64-bit pairs reordered to (a0 a2 a4 a6 b0 b2 b4 b6)
+            let even = _mm256_shuffle_ps::<0x88>(a, b);
+            let v = _mm256_castpd_ps(_mm256_permute4x64_pd::<0xd8>(_mm256_castps_pd(even)));
+            _mm256_storeu_ps(o.as_mut_ptr(), v);
+        }
     }
 }
 

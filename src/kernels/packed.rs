@@ -678,7 +678,10 @@ fn pack_a_transposed<const MR: usize>(
     // (kc·MR each) and rows cover each chunk: all of spare is written
     assert_eq!(spare.len(), panels * MR * k);
     if m * k >= PARALLEL_PACK {
-        spare.par_chunks_mut(block_len).enumerate().for_each(pack_block);
+        spare
+            .par_chunks_mut(block_len)
+            .enumerate()
+            .for_each(pack_block);
     } else {
         spare.chunks_mut(block_len).enumerate().for_each(pack_block);
     }
