@@ -546,13 +546,13 @@ fn copy_stride2<T: Float>(src: &[T], out: &mut [T]) {
     let mut done = 0;
     #[cfg(target_arch = "x86_64")]
     if blocks > 0
-        && Kernel::detected().is_some()
+        && std::arch::is_x86_feature_detected!("avx2")
         && let (Some(s), Some(o)) = (
             as_f32(&src[..16 * blocks]),
             as_f32_mut(&mut out[..8 * blocks]),
         )
     {
-        // SAFETY: a packed kernel is detected, so the CPU has AVX2; s holds 16 floats per 8 of o.
+        // SAFETY: the CPU has AVX2 (checked above); s holds 16 floats per 8 of o.
         unsafe { deinterleave_avx2(s, o) };
         done = 8 * blocks;
     }
