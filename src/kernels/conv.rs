@@ -515,14 +515,10 @@ impl<'a, T: Float> Im2col<'a, T> {
                         out[hi - ta..].fill(T::zero());
                         let start = (base as isize + ix0 + (lo * sx) as isize) as usize;
                         let out = &mut out[lo - ta..hi - ta];
-                        match sx {
-                            1 => out.copy_from_slice(&xc[start..start + (hi - lo)]),
-                            2 if !out.is_empty() => copy_stride2(&xc[start..], out),
-                            _ => {
-                                for (k, v) in out.iter_mut().enumerate() {
-                                    *v = xc[start + k * sx];
-                                }
-                            }
+                        if sx == 1 {
+                            out.copy_from_slice(&xc[start..start + (hi - lo)]);
+                        } else if !out.is_empty() {
+                            copy_strided(&xc[start..], sx, out);
                         }
                     }
                 }
@@ -539,10 +535,14 @@ impl<'a, T: Float> Im2col<'a, T> {
     }
 }
 
-/// `out[k] = src[2k]` (an im2col row of a stride-2 conv): in f32 on AVX2, 8 outputs from each 16 floats of
-/// src by one shuffle and one lane permute ([`deinterleave_avx2`]), then the rest one by one.
-fn copy_stride2<T: Float>(src: &[T], out: &mut [T]) {
-    let blocks = (out.len() / 8).min(src.len() / 16);
+/// `out[k] = src[k·sx]` (an im2col row of a strided conv): for stride 2 in f32 on AVX2, 8 outputs from each 16
+/// floats of src by one shuffle and one lane permute ([`deinterleave_avx2`]); the rest one by one.
+fn copy_strided<T: Float>(src: &[T], sx: usize, out: &mut [T]) {
+    let blocks = if sx == 2 {
+        (out.len() / 8).min(src.len() / 16)
+    } else {
+        0
+    };
     let mut done = 0;
     #[cfg(target_arch = "x86_64")]
     if blocks > 0
@@ -556,8 +556,8 @@ fn copy_stride2<T: Float>(src: &[T], out: &mut [T]) {
         unsafe { deinterleave_avx2(s, o) };
         done = 8 * blocks;
     }
-    for k in done..out.len() {
-        out[k] = src[2 * k];
+    for (k, v) in out.iter_mut().enumerate().skip(done) {
+        *v = src[k * sx];
     }
 }
 
