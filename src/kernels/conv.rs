@@ -347,10 +347,72 @@ struct Im2col<'a, T> {
     segs: &'a [Seg],
     /// Each segment's runs along output rows, in increasing column order.
     runs: Vec<Vec<Run>>,
-    /// For a chunk of whole small items ([`GATHER_MAX_POSITIONS`]): per kernel offset and output position,
-    /// the input position it reads in its channel, or `u32::MAX` for the padding. Each item is then one
-    /// indexed copy per row instead of runs and padding passes of a few floats each.
+    /// For a chunk of whole small items ([`GATHER_MAX_POSITIONS`]): per kernel offset and chunk column, the
+    /// element of x read for input channel 0 (channel c reads c·p_in further on), or `u32::MAX` for the
+    /// padding (`kk × width`). Each row is then one indexed copy instead of runs and padding passes of a few
+    /// floats each.
     gather: Option<Vec<u32>>,
+    /// The chunk's width (its columns).
+    width: usize,
+    /// The chunk's columns in tap order ([`TapOrder`]), or None: in segment order.
+    order: Option<&'a TapOrder>,
+}
+
+/// The columns of a chunk of whole small items sorted by the kernel offsets that read inside the input, so
+/// that a GEMM tile of neighbouring columns shares its padding taps and skips them ([`RowSource::live_rows`]):
+/// at the 4 x 5 views of ResNet-18's layer4, 28% of a 3x3 conv's taps read padding, and a tile of unsorted
+/// columns (spanning whole views) has none to skip (docs/architecture.md "The packed GEMM", padding taps
+/// skipped).
+struct TapOrder {
+    /// Per column: its segment and the output position it holds.
+    cols: Vec<(u32, u32)>,
+    /// Per column: bit r set when kernel offset r reads inside the input.
+    taps: Vec<u64>,
+}
+
+/// The tap order of a chunk over an input of `len` elements, or None when the chunk is not gathered
+/// ([`gathered`]), has more than 64 kernel offsets, or reads no padding. Columns sort by tap count (most first), then tap set, segment and
+/// position: a fixed order that depends only on the geometry.
+fn tap_order(g: &ConvGeom, segs: &[Seg], len: usize) -> Option<TapOrder> {
+    let (p, kk) = (g.p_out(), g.kk());
+    if !gathered(g, segs, len) || kk > 64 {
+        return None;
+    }
+    let table = gather_table(g);
+    let taps: Vec<u64> = (0..p)
+        .map(|q| {
+            (0..kk)
+                .filter(|&r| table[r * p + q] != u32::MAX)
+                .fold(0, |m, r| m | 1 << r)
+        })
+        .collect();
+    if taps.iter().all(|&t| t == all_taps(kk)) {
+        return None;
+    }
+    let mut cols: Vec<(u32, u32)> = (0..segs.len() as u32)
+        .flat_map(|s| (0..p as u32).map(move |q| (s, q)))
+        .collect();
+    cols.sort_by_key(|&(s, q)| {
+        let t = taps[q as usize];
+        (std::cmp::Reverse(t.count_ones()), t, s, q)
+    });
+    let taps = cols.iter().map(|&(_, q)| taps[q as usize]).collect();
+    Some(TapOrder { cols, taps })
+}
+
+/// The mask of all `kk` (≤ 64) kernel offsets.
+fn all_taps(kk: usize) -> u64 {
+    if kk == 64 { u64::MAX } else { (1 << kk) - 1 }
+}
+
+/// Whether a chunk over an input of `len` elements is filled through a gather table: several whole items of
+/// at most [`GATHER_MAX_POSITIONS`] output positions, and the table's offsets (into all of x) fit a u32.
+fn gathered(g: &ConvGeom, segs: &[Seg], len: usize) -> bool {
+    let p = g.p_out();
+    segs.len() > 1
+        && p <= GATHER_MAX_POSITIONS
+        && segs.iter().all(|s| s.p0 == 0 && s.cols == p)
+        && len < u32::MAX as usize
 }
 
 /// Items with at most this many output positions (a ResNet's layer3 and layer4 views) are filled through a
@@ -445,10 +507,35 @@ fn zero_padding<T: Float>(g: &ConvGeom, q0: usize, k: [usize; 3], dst: &mut [T])
 }
 
 impl<'a, T: Float> Im2col<'a, T> {
-    fn new(x: &'a [T], g: &'a ConvGeom, segs: &'a [Seg]) -> Self {
-        let p = g.p_out();
-        let whole_items = segs.len() > 1 && segs.iter().all(|s| s.p0 == 0 && s.cols == p);
-        let gather = (whole_items && p <= GATHER_MAX_POSITIONS).then(|| gather_table(g));
+    /// The chunk `segs` of x's im2col matrix, its columns in segment order or, given one, in `order` (which
+    /// must be `tap_order(g, segs, x.len())`).
+    fn new(x: &'a [T], g: &'a ConvGeom, segs: &'a [Seg], order: Option<&'a TapOrder>) -> Self {
+        let (p, pin) = (g.p_out(), g.p_in());
+        let width = segs.iter().map(|s| s.off + s.cols).max().unwrap_or(0);
+        // the chunk's columns as (segment, output position)
+        let cols = |j: usize| match order {
+            Some(o) => (o.cols[j].0 as usize, o.cols[j].1 as usize),
+            None => (j / p, j % p),
+        };
+        // offsets from channel 0 of x
+        let gather = gathered(g, segs, x.len()).then(|| {
+            let table = gather_table(g);
+            let mut t = Vec::with_capacity(g.kk() * width);
+            for rem in 0..g.kk() {
+                t.extend((0..width).map(|j| {
+                    let (s, q) = cols(j);
+                    match table[rem * p + q] {
+                        u32::MAX => u32::MAX,
+                        i => (segs[s].b * g.cin * pin) as u32 + i,
+                    }
+                }));
+            }
+            t
+        });
+        debug_assert!(
+            order.is_none() || gather.is_some(),
+            "a tap order needs a gathered chunk"
+        );
         // the runs are only read when there is no gather table
         let runs = match gather {
             Some(_) => Vec::new(),
@@ -460,6 +547,8 @@ impl<'a, T: Float> Im2col<'a, T> {
             segs,
             runs,
             gather,
+            width,
+            order,
         }
     }
 
@@ -469,7 +558,17 @@ impl<'a, T: Float> Im2col<'a, T> {
         let (kk, pin, sx) = (g.kk(), g.p_in(), g.stride[2]);
         let (c, rem) = (r / kk, r % kk);
         let (kz, ky, kx) = kernel_offsets(g, rem);
-        let p = g.p_out();
+        if let Some(t) = &self.gather {
+            let (xc, w) = (&self.x[c * pin..], self.width);
+            let idx = &t[rem * w + cols.start..rem * w + cols.end];
+            if !gather_avx512(xc, idx, dst) {
+                for (v, &i) in dst.iter_mut().zip(idx) {
+                    // u32::MAX is past every channel: the padding reads as zero
+                    *v = xc.get(i as usize).copied().unwrap_or(T::zero());
+                }
+            }
+            return;
+        }
         for (si, seg) in self.segs.iter().enumerate() {
             // the part of cols in this segment, in the segment's own columns
             let (a, b) = (
@@ -481,17 +580,6 @@ impl<'a, T: Float> Im2col<'a, T> {
             }
             let xc = &self.x[(seg.b * g.cin + c) * pin..(seg.b * g.cin + c + 1) * pin];
             let dst = &mut dst[seg.off + a - cols.start..seg.off + b - cols.start];
-            if let Some(t) = &self.gather {
-                let idx = &t[rem * p + a..rem * p + b];
-                if gather_avx512(xc, idx, dst) {
-                    continue;
-                }
-                for (v, &i) in dst.iter_mut().zip(idx) {
-                    // u32::MAX is past every channel: the padding reads as zero
-                    *v = xc.get(i as usize).copied().unwrap_or(T::zero());
-                }
-                continue;
-            }
             if g.same_size() {
                 // one contiguous copy, then the padding cleared
                 let (c0, i0, i1) = same_size_span(g, seg.p0 + a, dst.len(), [kz, ky, kx]);
@@ -588,6 +676,31 @@ unsafe fn deinterleave_avx2(s: &[f32], o: &mut [f32]) {
 impl RowSource for Im2col<'_, f32> {
     fn row(&self, r: usize, cols: std::ops::Range<usize>, dst: &mut [f32]) {
         self.fill_row(r, cols, dst)
+    }
+
+    /// In tap order, row (c, r) is zero in every column whose taps lack r: the rows whose kernel offset no
+    /// column of `cols` reads inside the input are left out.
+    fn live_rows(
+        &self,
+        cols: std::ops::Range<usize>,
+        rows: std::ops::Range<usize>,
+        live: &mut Vec<u32>,
+    ) -> bool {
+        let Some(o) = self.order else {
+            return false;
+        };
+        let kk = self.g.kk();
+        let taps = o.taps[cols].iter().fold(0, |m, &t| m | t);
+        if taps == all_taps(kk) {
+            return false;
+        }
+        live.clear();
+        live.extend(
+            rows.enumerate()
+                .filter(|&(_, r)| taps >> (r % kk) & 1 == 1)
+                .map(|(i, _)| i as u32),
+        );
+        true
     }
 }
 
@@ -739,6 +852,39 @@ fn scatter_segments<T: Float>(
     }
 }
 
+/// [`scatter_segments`] for a chunk whose columns are in tap order: column j of `buf` (rows × width) goes to
+/// its segment's item at its output position. The chunk's items are consecutive ([`chunks`]), so their planes
+/// (item, row) of `t` are written in one parallel pass.
+fn scatter_columns<T: Float>(
+    buf: &[T],
+    rows: usize,
+    p: usize,
+    segs: &[Seg],
+    order: &TapOrder,
+    width: usize,
+    t: &mut [T],
+) {
+    // per segment, its (chunk column, output position) pairs
+    let mut cols = vec![Vec::new(); segs.len()];
+    for (j, &(s, q)) in order.cols.iter().enumerate() {
+        cols[s as usize].push((j, q as usize));
+    }
+    let b0 = segs[0].b;
+    assert!(
+        segs.iter().enumerate().all(|(i, s)| s.b == b0 + i),
+        "scatter_columns: a chunk's items are consecutive"
+    );
+    t[b0 * rows * p..(b0 + segs.len()) * rows * p]
+        .par_chunks_mut(p)
+        .enumerate()
+        .for_each(|(plane, out)| {
+            let src = &buf[(plane % rows) * width..][..width];
+            for &(j, q) in &cols[plane / rows] {
+                out[q] = src[j];
+            }
+        });
+}
+
 /// The input (n, cin, p_in) at the output positions of a strided 1x1 conv: (n, cin, p_out).
 fn subsample<T: Float>(x: &[T], g: &ConvGeom) -> Vec<T> {
     let mut out = vec![T::zero(); g.n * g.cin * g.p_out()];
@@ -777,8 +923,8 @@ fn single(segs: &[Seg]) -> Option<&Seg> {
     (segs.len() == 1).then(|| &segs[0])
 }
 
-/// `C (+)= A · col` (or `A · colᵀ` when `transposed`) for the chunk's im2col matrix `col` of `x`, `epi` (bias,
-/// ReLU) applied in the store. For f32 on the packed kernel the im2col rows go straight into the GEMM's B panels;
+/// `C (+)= A · col` (or `A · colᵀ` when `transposed`) for the chunk's im2col matrix `col` of `x` (its columns
+/// in `order` if given), `epi` (bias, ReLU) applied in the store. For f32 on the packed kernel the im2col rows go straight into the GEMM's B panels;
 /// otherwise `col` is stored in `buf` first. Both give the same bits.
 #[allow(clippy::too_many_arguments)]
 fn mul_im2col<T: Float>(
@@ -793,11 +939,12 @@ fn mul_im2col<T: Float>(
     ldc: usize,
     acc: bool,
     epi: RowEpilogue<T>,
+    order: Option<&TapOrder>,
 ) {
     let par = gemm_par();
     let n = if transposed { g.kdim() } else { width };
     if let (true, Some(x32)) = (lhs.is_packed(), as_f32(x)) {
-        let src = Im2col::new(x32, g, segs);
+        let src = Im2col::new(x32, g, segs, order);
         let rhs = if transposed {
             Rhs::RowsTransposed(&src)
         } else {
@@ -806,7 +953,7 @@ fn mul_im2col<T: Float>(
         lhs.mul_generated(n, rhs, c, ldc, acc, epi, par);
     } else {
         buf.resize(g.kdim() * width, T::zero());
-        Im2col::new(x, g, segs).store(width, buf);
+        Im2col::new(x, g, segs, order).store(width, buf);
         let rhs = if transposed {
             Operand::transposed(buf, width)
         } else {
@@ -1006,13 +1153,22 @@ fn conv_forward_lhs<T: Float>(x: &[T], lhs: &Lhs<T>, epi: RowEpilogue<T>, g: &Co
                     let xb = &x[s.b * g.cin * pin + s.p0..(s.b + 1) * g.cin * pin];
                     lhs.mul(width, Operand::rows(xb, p), yb, p, false, epi, par);
                 } else {
-                    mul_im2col(lhs, x, g, segs, width, false, &mut col, yb, p, false, epi);
+                    mul_im2col(
+                        lhs, x, g, segs, width, false, &mut col, yb, p, false, epi, None,
+                    );
                 }
             }
             None => {
                 let (c, ldc) = (&mut out[..], width);
-                mul_im2col(lhs, x, g, segs, width, false, &mut col, c, ldc, false, epi);
-                scatter_segments(&out, g.cout, p, segs, width, &mut y);
+                let order = tap_order(g, segs, x.len());
+                let o = order.as_ref();
+                mul_im2col(
+                    lhs, x, g, segs, width, false, &mut col, c, ldc, false, epi, o,
+                );
+                match o {
+                    Some(o) => scatter_columns(&out, g.cout, p, segs, o, width, &mut y),
+                    None => scatter_segments(&out, g.cout, p, segs, width, &mut y),
+                }
             }
         }
     }
@@ -1153,6 +1309,7 @@ pub fn conv_backward_weight<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Vec<T>
             kd,
             true,
             RowEpilogue::NONE,
+            None,
         );
     }
     dw

@@ -105,35 +105,36 @@ impl Kernel {
     }
 
     /// Runs the microkernel on the first `h` rows (1..=MR) of one tile; `IND`: B's rows are read in place
-    /// through `t.rows` (see [`Tile`]).
+    /// through `t.rows`; `SKIP`: only the k steps listed in `t.ks` are summed (see [`Tile`]).
     ///
     /// # Safety
-    /// `t` must satisfy the contract documented on [`Tile`] for `h` rows (with `t.rows` non-null iff `IND`),
+    /// `t` must satisfy the contract documented on [`Tile`] for `h` rows (with `t.rows` non-null iff `IND`, `t.ks`
+    /// non-null iff `SKIP`, not both),
     /// and the CPU must support `self`.
-    unsafe fn run<const IND: bool>(self, t: &Tile, h: usize) {
+    unsafe fn run<const IND: bool, const SKIP: bool>(self, t: &Tile, h: usize) {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: forwarded from this function's contract.
         unsafe {
             use x86::{tile_avx2 as t2, tile_avx512 as t5};
             match (self, h) {
-                (Kernel::Avx512, 12) => t5::<12, IND>(t),
-                (Kernel::Avx512, 11) => t5::<11, IND>(t),
-                (Kernel::Avx512, 10) => t5::<10, IND>(t),
-                (Kernel::Avx512, 9) => t5::<9, IND>(t),
-                (Kernel::Avx512, 8) => t5::<8, IND>(t),
-                (Kernel::Avx512, 7) => t5::<7, IND>(t),
-                (Kernel::Avx512, 6) => t5::<6, IND>(t),
-                (Kernel::Avx512, 5) => t5::<5, IND>(t),
-                (Kernel::Avx512, 4) => t5::<4, IND>(t),
-                (Kernel::Avx512, 3) => t5::<3, IND>(t),
-                (Kernel::Avx512, 2) => t5::<2, IND>(t),
-                (Kernel::Avx512, 1) => t5::<1, IND>(t),
-                (Kernel::Avx2, 6) => t2::<6, IND>(t),
-                (Kernel::Avx2, 5) => t2::<5, IND>(t),
-                (Kernel::Avx2, 4) => t2::<4, IND>(t),
-                (Kernel::Avx2, 3) => t2::<3, IND>(t),
-                (Kernel::Avx2, 2) => t2::<2, IND>(t),
-                (Kernel::Avx2, 1) => t2::<1, IND>(t),
+                (Kernel::Avx512, 12) => t5::<12, IND, SKIP>(t),
+                (Kernel::Avx512, 11) => t5::<11, IND, SKIP>(t),
+                (Kernel::Avx512, 10) => t5::<10, IND, SKIP>(t),
+                (Kernel::Avx512, 9) => t5::<9, IND, SKIP>(t),
+                (Kernel::Avx512, 8) => t5::<8, IND, SKIP>(t),
+                (Kernel::Avx512, 7) => t5::<7, IND, SKIP>(t),
+                (Kernel::Avx512, 6) => t5::<6, IND, SKIP>(t),
+                (Kernel::Avx512, 5) => t5::<5, IND, SKIP>(t),
+                (Kernel::Avx512, 4) => t5::<4, IND, SKIP>(t),
+                (Kernel::Avx512, 3) => t5::<3, IND, SKIP>(t),
+                (Kernel::Avx512, 2) => t5::<2, IND, SKIP>(t),
+                (Kernel::Avx512, 1) => t5::<1, IND, SKIP>(t),
+                (Kernel::Avx2, 6) => t2::<6, IND, SKIP>(t),
+                (Kernel::Avx2, 5) => t2::<5, IND, SKIP>(t),
+                (Kernel::Avx2, 4) => t2::<4, IND, SKIP>(t),
+                (Kernel::Avx2, 3) => t2::<3, IND, SKIP>(t),
+                (Kernel::Avx2, 2) => t2::<2, IND, SKIP>(t),
+                (Kernel::Avx2, 1) => t2::<1, IND, SKIP>(t),
                 _ => unreachable!("tile height {h} out of range for {self:?}"),
             }
         }
@@ -189,6 +190,21 @@ impl<'a> View<'a> {
 pub trait RowSource: Sync {
     /// Writes elements `cols` of row `r` into `dst` (`dst.len() == cols.len()`).
     fn row(&self, r: usize, cols: std::ops::Range<usize>, dst: &mut [f32]);
+
+    /// Which of the rows `rows` may be non-zero somewhere in the columns `cols`: true with their offsets from
+    /// `rows.start`, increasing, in `live`; false when all of them may be (`live` is then not read). A row left
+    /// out must be exactly zero in every one of `cols`, and the product skips it. With finite A that gives the
+    /// same bits as summing it: each skipped step would add an exact ±0 to a sum that started at +0
+    /// (docs/architecture.md "The packed GEMM", padding taps skipped).
+    fn live_rows(
+        &self,
+        cols: std::ops::Range<usize>,
+        rows: std::ops::Range<usize>,
+        live: &mut Vec<u32>,
+    ) -> bool {
+        let _ = (cols, rows, live);
+        false
+    }
 }
 
 /// The right operand B (k x n) of a packed product.
@@ -251,6 +267,10 @@ impl Epilogue<'_> {
 /// (packed), or, when `rows` is non-null (read in place, [`Shifted`]), its first NR/2 lanes are at
 /// `b + rows[p]` and its last NR/2 at `b1 + rows[p]`.
 ///
+/// With `ks` non-null, the tile sums only the `nks` k steps `ks[0] < ks[1] < … < kc` of its k block (the
+/// other rows of B are zero in the tile's columns: the padding taps of a convolution), reading A's and B's
+/// packed rows at those steps.
+///
 /// Contract: `a` points to `kc * MR` readable floats; `b` to `kc * NR` (packed), or `b + rows[p]` and
 /// `b1 + rows[p]` each to NR/2 readable floats for every p < kc, `rows` to kc offsets; `c` to an `h x NR`
 /// block with row stride `ldc` that is writable and not accessed by anyone else during the call; `bias` is
@@ -262,6 +282,9 @@ struct Tile {
     rows: *const usize,
     /// With `rows`: the base of the tile's second half (lanes L..2L of B's rows).
     b1: *const f32,
+    /// Null, or the `nks` k steps (increasing, each below kc) the tile sums.
+    ks: *const u32,
+    nks: usize,
     c: *mut f32,
     ldc: usize,
     load: bool,
@@ -964,6 +987,12 @@ impl Block<'_> {
             return unsafe { self.run_shifted(c, s) };
         }
         let nr = self.kernel.nr();
+        // a generated B may say which of its rows are zero in a panel's columns: the tiles skip those
+        let source = match self.b {
+            Rhs::Rows(s) => Some(*s),
+            _ => None,
+        };
+        let mut live = Vec::new();
         PACK_B.with(|buf| {
             let (pb, tmp) = &mut *buf.borrow_mut();
             for kb in self.k_blocks() {
@@ -988,12 +1017,21 @@ impl Block<'_> {
                         // columns, and `pb`, which owns it, is not touched again in this k block.
                         unsafe { block.add(jp * kc * nr) }
                     };
+                    let skip =
+                        source.is_some_and(|s| s.live_rows(j0..j0 + w, pc..pc + kc, &mut live));
                     let b = TileB {
                         b,
                         rows: std::ptr::null(),
                         b1: std::ptr::null(),
+                        ks: if skip {
+                            live.as_ptr()
+                        } else {
+                            std::ptr::null()
+                        },
+                        nks: live.len(),
                     };
-                    // SAFETY: forwarded; b holds a packed kc x NR panel.
+                    // SAFETY: forwarded; b holds a packed kc x NR panel, and `live` (kept until the tiles are
+                    // done) lists increasing steps below kc (RowSource::live_rows).
                     unsafe { self.column_tiles(c, kb, j0, w, b) };
                 }
             }
@@ -1024,6 +1062,8 @@ impl Block<'_> {
                     b: s.data[base(j0)..].as_ptr(),
                     rows: s.rows[kb.pc..kb.pc + kb.kc].as_ptr(),
                     b1: s.data[b1..].as_ptr(),
+                    ks: std::ptr::null(),
+                    nks: 0,
                 };
                 // SAFETY: forwarded; check_shifted bounds every row's two halves.
                 unsafe { self.column_tiles(c, kb, j0, w, b) };
@@ -1090,6 +1130,8 @@ impl Block<'_> {
                 b: t.b.b,
                 rows: t.b.rows,
                 b1: t.b.b1,
+                ks: t.b.ks,
+                nks: t.b.nks,
                 c,
                 ldc: self.ldc,
                 load: t.load,
@@ -1117,6 +1159,8 @@ impl Block<'_> {
             b: t.b.b,
             rows: t.b.rows,
             b1: t.b.b1,
+            ks: t.b.ks,
+            nks: t.b.nks,
             c: buf.as_mut_ptr(),
             ldc: nr,
             load: t.load,
@@ -1134,17 +1178,18 @@ impl Block<'_> {
     }
 }
 
-/// [`Kernel::run`] with B packed, or read in place when `t.rows` is non-null.
+/// [`Kernel::run`] with B packed, read in place when `t.rows` is non-null, or at the k steps `t.ks` when that is
+/// non-null.
 ///
 /// # Safety
 /// As [`Kernel::run`].
 unsafe fn run_tile(kernel: Kernel, t: &Tile, h: usize) {
     // SAFETY: forwarded.
     unsafe {
-        if t.rows.is_null() {
-            kernel.run::<false>(t, h)
-        } else {
-            kernel.run::<true>(t, h)
+        match (t.rows.is_null(), t.ks.is_null()) {
+            (true, true) => kernel.run::<false, false>(t, h),
+            (true, false) => kernel.run::<false, true>(t, h),
+            _ => kernel.run::<true, false>(t, h),
         }
     }
 }
@@ -1171,6 +1216,10 @@ struct TileB {
     rows: *const usize,
     /// The second half's base for a [`Shifted`] B.
     b1: *const f32,
+    /// Null, or the k steps of the block the panel's tiles sum (the rest of B's rows are zero there).
+    ks: *const u32,
+    /// How many steps `ks` lists.
+    nks: usize,
 }
 
 /// The per-tile arguments that vary inside a block.
@@ -1200,12 +1249,13 @@ mod x86 {
             /// # Safety
             /// The CPU supports the target features, and `t` satisfies [`Tile`]'s contract.
             #[target_feature(enable = $feature)]
-            pub unsafe fn $name<const H: usize, const IND: bool>(t: &Tile) {
+            pub unsafe fn $name<const H: usize, const IND: bool, const SKIP: bool>(t: &Tile) {
                 const MR: usize = $mr;
                 const { assert!(H >= 1 && H <= MR) };
                 const L: usize = $lanes;
                 // SAFETY (whole body): every pointer offset stays inside the extents Tile's contract
-                // guarantees: a + p·MR + i < kc·MR (i < H ≤ MR), b + p·2L + 2L ≤ kc·2L (packed) or
+                // guarantees: a + q·MR + i < kc·MR (i < H ≤ MR; q is p < kc, or ks[p] < kc for p < nks),
+                // b + q·2L + 2L ≤ kc·2L (packed) or
                 // b + rows[p] + L and b1 + rows[p] + L readable (IND, rows + p < kc), c + i·ldc + 2L ≤ the tile's H rows,
                 // bias + i < H.
                 unsafe {
@@ -1219,30 +1269,30 @@ mod x86 {
                             _mm_prefetch::<_MM_HINT_T0>(t.c.add(i * t.ldc + L) as *const i8);
                         }
                     }
-                    let (mut a, mut b) = (t.a, t.b);
                     // the next row panel's A (the next tile's, kc·MR floats on in the packed A), one line per
                     // step into L2: the first pass over a k block's A panels then does not wait on memory.
                     // Prefetches never fault, so the address past the last panel is harmless (wrapping_add:
                     // it is never dereferenced)
                     let next = t.a.wrapping_add(t.kc * MR);
-                    for p in 0..t.kc {
+                    let steps = if SKIP { t.nks } else { t.kc };
+                    for p in 0..steps {
+                        // the packed row this step reads: p, or the p-th listed step when skipping
+                        let q = if SKIP { *t.ks.add(p) as usize } else { p };
                         if $prefetch_next {
-                            _mm_prefetch::<_MM_HINT_T1>(next.wrapping_add(p * MR) as *const i8);
+                            _mm_prefetch::<_MM_HINT_T1>(next.wrapping_add(q * MR) as *const i8);
                         }
                         let (b0, b1) = if IND {
                             let r = *t.rows.add(p);
                             ($load(t.b.add(r)), $load(t.b1.add(r)))
                         } else {
+                            let b = t.b.add(q * 2 * L);
                             ($load(b), $load(b.add(L)))
                         };
+                        let a = t.a.add(q * MR);
                         for i in 0..H {
                             let av = $set1(*a.add(i));
                             c0[i] = $fma(av, b0, c0[i]);
                             c1[i] = $fma(av, b1, c1[i]);
-                        }
-                        a = a.add(MR);
-                        if !IND {
-                            b = b.add(2 * L);
                         }
                     }
                     if t.load {

@@ -324,3 +324,83 @@ fn generated_b_gives_the_bits_of_the_stored_b() {
         }
     }
 }
+
+/// A stored B whose column groups have zero rows, served with the rows each range of columns needs
+/// (`RowSource::live_rows`): exactly the rows with a non-zero entry in those columns.
+struct Sparse<'a> {
+    data: &'a [f32],
+    cols: usize,
+}
+
+impl RowSource for Sparse<'_> {
+    fn row(&self, r: usize, cols: std::ops::Range<usize>, dst: &mut [f32]) {
+        dst.copy_from_slice(&self.data[r * self.cols + cols.start..r * self.cols + cols.end]);
+    }
+
+    fn live_rows(
+        &self,
+        cols: std::ops::Range<usize>,
+        rows: std::ops::Range<usize>,
+        live: &mut Vec<u32>,
+    ) -> bool {
+        live.clear();
+        for (i, r) in rows.enumerate() {
+            let row = &self.data[r * self.cols + cols.start..r * self.cols + cols.end];
+            if row.iter().any(|&v| v != 0.0) {
+                live.push(i as u32);
+            }
+        }
+        true
+    }
+}
+
+#[test]
+fn skipped_zero_rows_give_the_bits_of_the_full_sum() {
+    // B's columns fall in groups of 7 (not a tile's width, so most tiles mix groups); group g has zeros in
+    // the rows r with r % 9 in a set that depends on g (a conv's padding taps), and the columns of group 5
+    // are zero throughout (a tile of only those columns sums nothing). k crosses k blocks; n ends in a
+    // partial tile; m in a partial row panel.
+    let zero = |g: usize, r: usize| {
+        g % 6 == 5 || (g % 3 == 1 && r % 9 < 3) || (g % 3 == 2 && r.is_multiple_of(3))
+    };
+    for (m, n, k) in [(37, 300, KC + 21), (12, 33, 17), (64, 97, 2 * KC + 9)] {
+        for &kernel in &Kernel::supported() {
+            let mut b = values(k * n, 21);
+            for r in 0..k {
+                for j in 0..n {
+                    if zero(j / 7, r) {
+                        b[r * n + j] = 0.0;
+                    }
+                }
+            }
+            let a = values(m * k, 22);
+            let pa = PackedA::new(kernel, m, k, 1.0, View::row_major(&a, m, k, false));
+            let src = Sparse { data: &b, cols: n };
+            for (acc, threads) in [(false, 1), (true, 2)] {
+                let bias = values(m, 23);
+                let run = |rhs: Rhs| {
+                    let mut c = values(m * n, 24);
+                    let epi = Epilogue {
+                        bias: Some(&bias),
+                        relu: true,
+                    };
+                    in_pool(threads, || {
+                        gemm_prepacked(&pa, n, rhs, &mut c, n, acc, epi, threads > 1)
+                    });
+                    c
+                };
+                let view = View::row_major(&b, k, n, false);
+                let (want, got) = (run(Rhs::View(view)), run(Rhs::Rows(&src)));
+                let differ = want
+                    .iter()
+                    .zip(&got)
+                    .filter(|(x, y)| x.to_bits() != y.to_bits())
+                    .count();
+                assert_eq!(
+                    differ, 0,
+                    "{kernel:?} {m}x{n}x{k}, acc {acc}, {threads} threads"
+                );
+            }
+        }
+    }
+}
