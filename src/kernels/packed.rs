@@ -1019,6 +1019,12 @@ impl Block<'_> {
                     };
                     let skip =
                         source.is_some_and(|s| s.live_rows(j0..j0 + w, pc..pc + kc, &mut live));
+                    // the kernel reads A's and B's packed rows at these steps: each must lie in the k block
+                    // (a safe trait's answer is checked, not trusted)
+                    assert!(
+                        !skip || live.iter().all(|&q| (q as usize) < kc),
+                        "packed GEMM: RowSource::live_rows listed a step past its k block"
+                    );
                     let b = TileB {
                         b,
                         rows: std::ptr::null(),
@@ -1031,7 +1037,7 @@ impl Block<'_> {
                         nks: live.len(),
                     };
                     // SAFETY: forwarded; b holds a packed kc x NR panel, and `live` (kept until the tiles are
-                    // done) lists increasing steps below kc (RowSource::live_rows).
+                    // done) lists steps below kc (asserted above).
                     unsafe { self.column_tiles(c, kb, j0, w, b) };
                 }
             }

@@ -404,3 +404,46 @@ fn skipped_zero_rows_give_the_bits_of_the_full_sum() {
         }
     }
 }
+
+/// A source that lists a step past the k block it is asked about.
+struct Lying;
+
+impl RowSource for Lying {
+    fn row(&self, _r: usize, _cols: std::ops::Range<usize>, dst: &mut [f32]) {
+        dst.fill(1.0);
+    }
+
+    fn live_rows(
+        &self,
+        _cols: std::ops::Range<usize>,
+        rows: std::ops::Range<usize>,
+        live: &mut Vec<u32>,
+    ) -> bool {
+        live.clear();
+        live.push(rows.len() as u32);
+        true
+    }
+}
+
+#[test]
+fn a_live_step_past_the_k_block_is_refused() {
+    // the microkernel would read A and B past their panels: the GEMM checks the safe trait's answer
+    let (m, n, k) = (12, 32, 40);
+    let a = values(m * k, 31);
+    for &kernel in &Kernel::supported() {
+        let pa = PackedA::new(kernel, m, k, 1.0, View::row_major(&a, m, k, false));
+        let run = std::panic::catch_unwind(|| {
+            let mut c = vec![0.0; m * n];
+            let epi = Epilogue::default();
+            gemm_prepacked(&pa, n, Rhs::Rows(&Lying), &mut c, n, false, epi, false);
+        });
+        let msg = run.expect_err("a step past the k block was accepted");
+        let msg = (msg.downcast_ref::<&str>().copied())
+            .or_else(|| msg.downcast_ref::<String>().map(String::as_str))
+            .unwrap_or("");
+        assert!(
+            msg.contains("live_rows listed a step past its k block"),
+            "{kernel:?}: {msg}"
+        );
+    }
+}
