@@ -924,8 +924,8 @@ fn single(segs: &[Seg]) -> Option<&Seg> {
 }
 
 /// `C (+)= A · col` (or `A · colᵀ` when `transposed`) for the chunk's im2col matrix `col` of `x` (its columns
-/// in `order` if given), `epi` (bias, ReLU) applied in the store. For f32 on the packed kernel the im2col rows go straight into the GEMM's B panels;
-/// otherwise `col` is stored in `buf` first. Both give the same bits.
+/// in `order` if given), `epi` (bias, ReLU) applied in the store. For f32 on the packed kernel the im2col rows
+/// go straight into the GEMM's B panels; otherwise `col` is stored in `buf` first. Both give the same bits.
 #[allow(clippy::too_many_arguments)]
 fn mul_im2col<T: Float>(
     lhs: &Lhs<T>,
