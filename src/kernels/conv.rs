@@ -364,6 +364,8 @@ struct Im2col<'a, T> {
 /// columns (spanning whole views) has none to skip (docs/architecture.md "The packed GEMM", padding taps
 /// skipped).
 struct TapOrder {
+    /// The conv's [`gather_table`], from which the order was made (the chunk's gather index is built from it).
+    table: Vec<u32>,
     /// Per column: its segment and the output position it holds.
     cols: Vec<(u32, u32)>,
     /// Per column: bit r set when kernel offset r reads inside the input.
@@ -371,8 +373,8 @@ struct TapOrder {
 }
 
 /// The tap order of a chunk over an input of `len` elements, or None when the chunk is not gathered
-/// ([`gathered`]), has more than 64 kernel offsets, or reads no padding. Columns sort by tap count (most first), then tap set, segment and
-/// position: a fixed order that depends only on the geometry.
+/// ([`gathered`]), has more than 64 kernel offsets, or reads no padding. Columns sort by tap count (most
+/// first), then tap set, segment and position: a fixed order that depends only on the geometry.
 fn tap_order(g: &ConvGeom, segs: &[Seg], len: usize) -> Option<TapOrder> {
     let (p, kk) = (g.p_out(), g.kk());
     if !gathered(g, segs, len) || kk > 64 {
@@ -397,7 +399,7 @@ fn tap_order(g: &ConvGeom, segs: &[Seg], len: usize) -> Option<TapOrder> {
         (std::cmp::Reverse(t.count_ones()), t, s, q)
     });
     let taps = cols.iter().map(|&(_, q)| taps[q as usize]).collect();
-    Some(TapOrder { cols, taps })
+    Some(TapOrder { table, cols, taps })
 }
 
 /// The mask of all `kk` (≤ 64) kernel offsets.
@@ -519,7 +521,15 @@ impl<'a, T: Float> Im2col<'a, T> {
         };
         // offsets from channel 0 of x
         let gather = gathered(g, segs, x.len()).then(|| {
-            let table = gather_table(g);
+            // the tap order's table, or the same one made here
+            let own;
+            let table = match order {
+                Some(o) => &o.table,
+                None => {
+                    own = gather_table(g);
+                    &own
+                }
+            };
             let mut t = Vec::with_capacity(g.kk() * width);
             for rem in 0..g.kk() {
                 t.extend((0..width).map(|j| {
