@@ -50,27 +50,36 @@ pub fn set_thread_direct_conv(on: Option<bool>) {
 /// to spread over the threads (im2col batches small items side by side).
 const DIRECT_MIN_POSITIONS: usize = 1024;
 
+/// Columns a direct conv may compute and drop ([`DirectGrid`]), as a share of its outputs, for the rule of
+/// [`direct_applies`] to choose it.
+const DIRECT_MAX_EXTRA: f64 = 0.1;
+
+/// Largest Cout · Wo for which [`direct_applies`] chooses a direct conv that drops columns: beyond it, implicit
+/// im2col, whose cost per output falls with Cout (the rows it makes are shared by all output channels) and with
+/// Wo (its runs are longer), was as fast or faster (docs/architecture.md "The packed GEMM", direct
+/// convolutions).
+const DIRECT_MAX_COUT_WO: usize = 64 * 64;
+
 /// Whether a conv runs direct: not pointwise, on the packed kernel (tile width `nr`), and, unless forced (by
-/// [`set_thread_direct_conv`] or `GO_N3RDET_DIRECT_CONV`), output rows of whole vectors (a multiple of NR/2 =
-/// 8 on AVX2, 16 on AVX-512: each half of a tile then lies in one row) and at least [`DIRECT_MIN_POSITIONS`]
-/// output positions per item. A forced conv whose rows are not whole vectors computes them padded
-/// ([`direct_pitch`]); on the AVX-512 Xeon that was 6–20% slower than im2col even at 7% padding (ResNet-50's
-/// 60-wide rows), so the rule does not choose it. Any stride (strided 1x1 convs never get here: they are
-/// subsampled pointwise convs). See docs/architecture.md "The packed GEMM" for what was measured.
+/// [`set_thread_direct_conv`] or `GO_N3RDET_DIRECT_CONV`), at least [`DIRECT_MIN_POSITIONS`] output positions
+/// per item, and either output rows of whole vectors (a multiple of NR/2 = 8 on AVX2, 16 on AVX-512: every
+/// computed column is kept) or a [`DirectGrid`] that computes at most [`DIRECT_MAX_EXTRA`] more columns than
+/// outputs with Cout · Wo at most [`DIRECT_MAX_COUT_WO`]. Any stride (strided 1x1 convs never get here: they
+/// are subsampled pointwise convs). See docs/architecture.md "The packed GEMM" for what was measured.
 fn direct_applies(g: &ConvGeom, nr: usize) -> bool {
     let possible = !g.pointwise() && g.kdim() > 0 && g.p_out() > 0;
-    let [_, _, wo] = g.outs;
     possible
         && DIRECT_OVERRIDE
             .with(|d| d.get())
             .or_else(direct_env)
-            .unwrap_or_else(|| g.p_out() >= DIRECT_MIN_POSITIONS && direct_pitch(wo, nr) == wo)
-}
-
-/// Columns a direct conv computes per output row of `wo`: rounded up to whole vectors (NR/2 floats), so that
-/// each half of a tile lies in one row. The columns past `wo` are computed and dropped.
-fn direct_pitch(wo: usize, nr: usize) -> usize {
-    wo.next_multiple_of(nr / 2)
+            .unwrap_or_else(|| {
+                let grid = DirectGrid::new(g, nr);
+                let extra = grid.columns(g) - g.p_out();
+                g.p_out() >= DIRECT_MIN_POSITIONS
+                    && (grid.exact(g)
+                        || (extra as f64 <= DIRECT_MAX_EXTRA * g.p_out() as f64
+                            && g.cout * g.outs[2] <= DIRECT_MAX_COUT_WO))
+            })
 }
 
 /// `GO_N3RDET_DIRECT_CONV=on|off`: every conv that could run direct does, or none does (for comparing the two
@@ -989,17 +998,30 @@ struct Phases {
 }
 
 impl Phases {
+    /// The phases of `x` for `g`, with `slack` zeros after the last item (the reads of a direct conv's last
+    /// tiles past its last run).
     fn new(x: &[f32], g: &ConvGeom, slack: usize) -> Self {
+        Self::shape(g).filled(x, g, slack)
+    }
+
+    /// The layout alone (no data yet): enough for [`Phases::windows`] and [`Phases::offset`].
+    fn shape(g: &ConvGeom) -> Self {
         let dims = [0, 1, 2].map(|i| (g.ins[i] + 2 * g.pad[i]).div_ceil(g.stride[i]));
         let channel = dims.iter().chain(&g.stride).product::<usize>();
-        let mut xq = Phases {
-            data: vec![0.0f32; g.n * g.cin * channel + slack],
+        Phases {
+            data: Vec::new(),
             dims,
             stride: g.stride,
             channel,
-        };
+        }
+    }
+
+    /// Writes x into the layout of [`Phases::shape`], the padding and `slack` zeros after it.
+    fn filled(mut self, x: &[f32], g: &ConvGeom, slack: usize) -> Self {
+        let channel = self.channel;
+        let mut data = vec![0.0f32; g.n * g.cin * channel + slack];
         let ([_, h, w], [pd, ph, pw]) = (g.ins, g.pad);
-        let mut data = std::mem::take(&mut xq.data);
+        let xq = &self;
         data[..g.n * g.cin * channel]
             .par_chunks_mut(channel)
             .zip(x.par_chunks(g.p_in()))
@@ -1024,8 +1046,8 @@ impl Phases {
                     }
                 }
             });
-        xq.data = data;
-        xq
+        self.data = data;
+        self
     }
 
     /// Offset of padded position i inside its channel: phase i % s at index i / s.
@@ -1036,10 +1058,11 @@ impl Phases {
         phase * vol + ((i[0] / s[0]) * hq + i[1] / s[1]) * wq + i[2] / s[2]
     }
 
-    /// Where each im2col row starts for output position 0 ([`Phases::row_offset`]), and where each output row
-    /// (oz, oy) starts past that, `(oz·Hq + oy)·Wq`: row r at output (oz, oy, ox) is `rows[r] + starts[oz·Ho +
-    /// oy] + ox` (a [`Shifted`]'s offsets).
-    fn windows(&self, g: &ConvGeom) -> (Vec<usize>, Vec<usize>) {
+    /// Where each im2col row starts for output position 0 ([`Phases::row_offset`]), and where each run of
+    /// `rows_per_run` output rows starts past that: the run holding output row (oz, oy) (oy a multiple of
+    /// `rows_per_run`, which is 1 or Ho) at `(oz·Hq + oy)·Wq`. Row r at output (oz, oy, ox) is then `rows[r] +
+    /// starts[run] + (oy % rows_per_run)·Wq + ox` (a [`Shifted`]'s offsets).
+    fn windows(&self, g: &ConvGeom, rows_per_run: usize) -> (Vec<usize>, Vec<usize>) {
         let ([od, oh, _], [_, hq, wq]) = (g.outs, self.dims);
         let rows = (0..g.kdim())
             .map(|r| {
@@ -1048,6 +1071,7 @@ impl Phases {
             })
             .collect();
         let starts = (0..od * oh)
+            .step_by(rows_per_run)
             .map(|r| ((r / oh) * hq + r % oh) * wq)
             .collect();
         (rows, starts)
@@ -1059,14 +1083,79 @@ impl Phases {
     }
 }
 
+/// Where a direct conv puts its output columns (docs/architecture.md "The packed GEMM", direct convolutions).
+/// The GEMM's B is read in runs of whole vectors (NR/2 floats, see [`Shifted`]), so unless Wo is a multiple of a
+/// vector some columns are computed and dropped. Two layouts, whichever computes fewer columns:
+/// - a run per output row, Wo rounded up to a vector (`pitch` = `run`);
+/// - a run per output plane: Ho rows of the phase's padded width Wq (`pitch` = Wq), the run rounded up to a
+///   vector. Column `oy·Wq + ox` of a run reads the same input as output (oy, ox) would, so the kept columns
+///   (ox < Wo) are the conv's outputs, and the dropped ones read the padding and the next row (at 40x40 with
+///   a 3x3 kernel, 2 columns in 42; at 20x20, 48 in 448).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct DirectGrid {
+    /// Columns from one output row to the next inside a run.
+    pitch: usize,
+    /// Columns per run: a whole number of vectors.
+    run: usize,
+    /// Output rows per run: 1 or Ho.
+    rows_per_run: usize,
+}
+
+impl DirectGrid {
+    /// The layout of the two that computes fewer columns for vectors of `nr / 2` floats.
+    fn new(g: &ConvGeom, nr: usize) -> Self {
+        let lanes = nr / 2;
+        let [_, oh, wo] = g.outs;
+        let wq = (g.ins[2] + 2 * g.pad[2]).div_ceil(g.stride[2]);
+        let row = DirectGrid {
+            pitch: wo.next_multiple_of(lanes),
+            run: wo.next_multiple_of(lanes),
+            rows_per_run: 1,
+        };
+        let plane = DirectGrid {
+            pitch: wq,
+            run: (oh * wq).next_multiple_of(lanes),
+            rows_per_run: oh,
+        };
+        if plane.columns(g) < row.columns(g) {
+            plane
+        } else {
+            row
+        }
+    }
+
+    /// Columns computed per item.
+    fn columns(&self, g: &ConvGeom) -> usize {
+        g.outs[0] * g.outs[1] / self.rows_per_run * self.run
+    }
+
+    /// Every computed column is an output: the product writes the output itself.
+    fn exact(&self, g: &ConvGeom) -> bool {
+        self.columns(g) == g.p_out()
+    }
+
+    /// Copies one item's kept columns from `wide` (rows of [`DirectGrid::columns`]) to `y` (rows of P_out).
+    fn compact<T: Float>(&self, g: &ConvGeom, wide: &[T], y: &mut [T]) {
+        let (wo, cols) = (g.outs[2], self.columns(g));
+        y.par_chunks_mut(g.p_out())
+            .zip(wide.par_chunks(cols))
+            .for_each(|(yc, wc)| {
+                for (r, out_row) in yc.chunks_exact_mut(wo).enumerate() {
+                    let (run, row) = (r / self.rows_per_run, r % self.rows_per_run);
+                    let o = run * self.run + row * self.pitch;
+                    out_row.copy_from_slice(&wc[o..o + wo]);
+                }
+            });
+    }
+}
+
 /// A convolution without im2col (docs/architecture.md "The packed GEMM", direct convolutions). The input is
 /// zero-padded once and split into its stride's phases ([`Phases`]): output position (oz, oy, ox) reads, for
 /// kernel offset (kz, ky, kx), padded position (oz·sz + kz, ...), which is phase (kz % sz, ...) at (oz + kz /
 /// sz, ...). Row (c, kz, ky, kx) of the im2col matrix is then a shifted window of one phase, the same for every
 /// output row, so the GEMM reads it in place ([`Shifted`]): one product per item, `rows` from
-/// [`Phases::row_offset`] and one run per output row starting at `(oz·Hq + oy)·Wq`. Same sums in the same
-/// order as im2col, so the same bits. None when the conv does not run direct ([`direct_applies`]) or T is not
-/// f32 on the packed kernel.
+/// [`Phases::row_offset`] and the runs of a [`DirectGrid`]. Same sums in the same order as im2col, so the same
+/// bits. None when the conv does not run direct ([`direct_applies`]) or T is not f32 on the packed kernel.
 fn conv_direct<T: Float>(
     x: &[T],
     lhs: &Lhs<T>,
@@ -1078,37 +1167,34 @@ fn conv_direct<T: Float>(
         return None;
     }
     let p = g.p_out();
-    let [od, oh, wo] = g.outs;
-    // output rows of whole vectors: `pitch` columns each, of which the first wo are kept
-    let pitch = direct_pitch(wo, kernel.nr());
-    // the last tile may read half a tile past the last item's last row, and that row's dropped columns past
-    // its end (see Shifted)
-    let xq = Phases::new(x32, g, kernel.nr() + pitch - wo);
-    let (rows, starts) = xq.windows(g);
+    let grid = DirectGrid::new(g, kernel.nr());
+    let shape = Phases::shape(g);
+    let (rows, starts) = shape.windows(g, grid.rows_per_run);
+    // the last run's dropped columns, and the half tile past it that a tile of one half reads, may reach past
+    // the last item's channels (see Shifted)
+    let reach = rows.iter().max().unwrap_or(&0)
+        + starts.iter().max().unwrap_or(&0)
+        + grid.run
+        + kernel.nr() / 2;
+    let slack = reach.saturating_sub(g.cin * shape.channel);
+    let xq = shape.filled(x32, g, slack);
     let mut y = vec![T::zero(); g.n * g.cout * p];
     let par = gemm_par();
-    // with padded rows, each item's product goes to `wide` (cout x od·oh·pitch) and its rows are compacted
-    let padded = od * oh * pitch;
-    let mut wide = vec![T::zero(); if pitch > wo { g.cout * padded } else { 0 }];
+    // unless every column is kept, each item's product goes to `wide` (cout x columns) and is compacted
+    let cols = grid.columns(g);
+    let exact = grid.exact(g);
+    let mut wide = vec![T::zero(); if exact { 0 } else { g.cout * cols }];
     for (b, yb) in y.chunks_exact_mut(g.cout * p).enumerate() {
         let src = Shifted {
             data: &xq.data[b * g.cin * xq.channel..],
             rows: &rows,
-            run: pitch,
+            run: grid.run,
             starts: &starts,
         };
-        // the product's columns (padded = p when the rows are whole vectors): the output itself, or the padded
-        // rows to compact into it
-        let c = if pitch == wo {
-            &mut yb[..]
-        } else {
-            &mut wide[..]
-        };
-        lhs.mul_generated(padded, Rhs::Shifted(&src), c, padded, false, epi, par);
-        if pitch > wo {
-            for (dst, src) in yb.chunks_exact_mut(wo).zip(wide.chunks_exact(pitch)) {
-                dst.copy_from_slice(&src[..wo]);
-            }
+        let c = if exact { &mut yb[..] } else { &mut wide[..] };
+        lhs.mul_generated(cols, Rhs::Shifted(&src), c, cols, false, epi, par);
+        if !exact {
+            grid.compact(g, &wide, yb);
         }
     }
     Some(y)
@@ -1340,7 +1426,7 @@ fn conv_backward_weight_direct<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Opt
     let (p, kd) = (g.p_out(), g.kdim());
     // every window lies inside its channel's padded volume: no slack
     let xq = Phases::new(x32, g, 0);
-    let (rows, starts) = xq.windows(g);
+    let (rows, starts) = xq.windows(g, 1);
     let mut dw = vec![T::zero(); g.cout * kd];
     let dw32 = as_f32_mut(&mut dw)?;
     let par = gemm_par();
@@ -1685,5 +1771,59 @@ mod tests {
         assert!(r18.p_out() < POINTWISE_PER_ITEM);
         let plan = chunks(&r18, r18.tile_cols::<f32>());
         assert!(plan.len() < 20 && plan.iter().all(|(_, segs)| segs.len() > 1));
+    }
+
+    /// The direct grid of the neck's and ResNet-18's convs on AVX-512 (vectors of 16): rows of 80 are whole
+    /// vectors; rows of 40 and 20 run a plane at a time over the padded width (42, and 21 for the stride-2
+    /// phases), and the rule takes them while the dropped columns are at most a tenth and Cout · Wo is small.
+    #[test]
+    fn direct_grids_drop_few_columns_and_the_rule_follows_them() {
+        let g = |n, cin, cout, ins: [usize; 3], k: usize, s: usize| {
+            let (kd, pd) = if ins[0] == 1 { (1, 0) } else { (k, k / 2) };
+            let sd = if ins[0] == 1 { 1 } else { s };
+            ConvGeom::new(
+                n,
+                cin,
+                cout,
+                ins,
+                [kd, k, k],
+                [sd, s, s],
+                [pd, k / 2, k / 2],
+            )
+        };
+        let stem = g(20, 3, 64, [1, 120, 160], 7, 2);
+        let grid = DirectGrid::new(&stem, 32);
+        assert_eq!((grid.pitch, grid.run, grid.rows_per_run), (80, 80, 1));
+        assert!(grid.exact(&stem) && direct_applies(&stem, 32));
+        // neck 64 -> 64 at 40x40x16: 40 rows of 42, 1680 columns a plane (105 vectors), 2 in 42 dropped
+        let neck = g(1, 64, 64, [16, 40, 40], 3, 1);
+        let grid = DirectGrid::new(&neck, 32);
+        assert_eq!((grid.pitch, grid.run, grid.rows_per_run), (42, 1680, 40));
+        assert_eq!(grid.columns(&neck), 16 * 1680);
+        assert!(direct_applies(&neck, 32));
+        // the stride-2 conv into 20x20x8: phases 21 wide, 420 columns rounded up to 432
+        let down = g(1, 64, 128, [16, 40, 40], 3, 2);
+        let grid = DirectGrid::new(&down, 32);
+        assert_eq!((grid.pitch, grid.run, grid.rows_per_run), (21, 432, 20));
+        assert!(direct_applies(&down, 32));
+        // 128 -> 128 at 20x20x8: 448 columns a plane for 400 outputs (12% dropped): im2col
+        let mid = g(1, 128, 128, [8, 20, 20], 3, 1);
+        assert_eq!(DirectGrid::new(&mid, 32).columns(&mid), 8 * 448);
+        assert!(!direct_applies(&mid, 32));
+        // ResNet-50's layer2 3x3 (45x60, Cout 128): 3.7% dropped, but Cout · Wo is past the bound
+        let r50 = g(8, 128, 128, [1, 45, 60], 3, 1);
+        assert!(DirectGrid::new(&r50, 32).columns(&r50) * 100 <= r50.p_out() * 104);
+        assert!(!direct_applies(&r50, 32));
+        // compacting keeps columns oy·42 + ox of each plane, ox < 40
+        let small = g(1, 1, 2, [2, 40, 40], 3, 1);
+        let grid = DirectGrid::new(&small, 32);
+        let cols = grid.columns(&small);
+        let wide: Vec<f32> = (0..2 * cols).map(|i| i as f32).collect();
+        let mut y = vec![0.0f32; 2 * small.p_out()];
+        grid.compact(&small, &wide, &mut y);
+        for (c, z, oy, ox) in [(0, 0, 0, 0), (0, 0, 1, 0), (1, 1, 39, 39), (1, 0, 7, 3)] {
+            let want = c * cols + z * grid.run + oy * 42 + ox;
+            assert_eq!(y[c * 3200 + z * 1600 + oy * 40 + ox], want as f32);
+        }
     }
 }

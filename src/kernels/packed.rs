@@ -224,7 +224,7 @@ pub enum Rhs<'a> {
 }
 
 /// A B operand whose rows are shifted windows of one buffer: `B[p, j] = data[rows[p] + base(j)]`, where the
-/// columns come in runs of `run` (an output row of a stride-1 conv) and `base(j) = starts[j / run] + j % run`.
+/// columns come in runs of `run` (an output row or plane of a direct conv) and `base(j) = starts[j / run] + j % run`.
 /// `run` is a multiple of NR/2 (a vector), so each half of a tile lies inside one run and the microkernel
 /// loads it straight from `data` as NR/2 contiguous floats (see docs/architecture.md "The packed GEMM", direct
 /// convolutions).

@@ -200,7 +200,8 @@ fn implicit_im2col_matches_stored_and_gradients_are_adjoints() {
 /// same bits as implicit im2col, forward (with a bias) and for the input gradient of same-size convs (the
 /// forward of the flipped weights), and match the definition: rows of a tile's width and of an odd number of
 /// half tiles (8, 24, 40: tiles whose halves lie in two rows), rows of no whole number of half tiles (20, 7,
-/// and 5, 3, 2, shorter than a half: padded, the extra columns dropped), an odd number of halves in all (a
+/// and 5, 3, 2, shorter than a half: computed a plane at a time over the padded width, or as rows padded to
+/// whole vectors, whichever computes fewer columns; the extra columns dropped), an odd number of halves in all (a
 /// last tile of one half), several k blocks, partial row panels, several items, a 5x5 kernel, an unpadded
 /// 3x3x3, and strides of 2 (a 7x7 stem, a 3x3x3, x only); on 1 and 2 threads.
 #[test]
@@ -216,8 +217,8 @@ fn direct_conv_matches_im2col_bit_for_bit() {
         (2, 3, 5, [1, 21, 32], [1, 7, 7], [1, 2, 2], [0, 3, 3]),
         (1, 4, 6, [6, 9, 16], [3, 3, 3], [2, 2, 2], [1, 1, 1]),
         (1, 3, 4, [1, 5, 31], [1, 3, 3], [1, 1, 2], [0, 1, 1]),
-        // rows that are no whole number of vectors on either kernel (20 and 7 columns: computed padded to
-        // whole vectors, the extra columns dropped), stride 1 and 2
+        // rows that are no whole number of vectors on either kernel (20 and 7 columns: computed over a padded
+        // grid, the extra columns dropped), stride 1 and 2
         (2, 6, 5, [1, 6, 20], [1, 3, 3], [1, 1, 1], [0, 1, 1]),
         (1, 3, 4, [1, 9, 13], [1, 3, 3], [1, 2, 2], [0, 1, 1]),
         // rows shorter than a half (5, 3 and 2 columns), several items, stride 1 and 2, 2D and 3D
