@@ -54,18 +54,13 @@ const DIRECT_MIN_POSITIONS: usize = 1024;
 /// [`direct_applies`] to choose it.
 const DIRECT_MAX_EXTRA: f64 = 0.1;
 
-/// Largest Cout · Wo for which [`direct_applies`] chooses a direct conv that drops columns: beyond it, implicit
-/// im2col, whose cost per output falls with Cout (the rows it makes are shared by all output channels) and with
-/// Wo (its runs are longer), was as fast or faster (docs/architecture.md "The packed GEMM", direct
-/// convolutions).
-const DIRECT_MAX_COUT_WO: usize = 64 * 64;
-
 /// Whether a conv runs direct: not pointwise, on the packed kernel (tile width `nr`), and, unless forced (by
 /// [`set_thread_direct_conv`] or `GO_N3RDET_DIRECT_CONV`), at least [`DIRECT_MIN_POSITIONS`] output positions
 /// per item, and either output rows of whole vectors (a multiple of NR/2 = 8 on AVX2, 16 on AVX-512: every
-/// computed column is kept) or a [`DirectGrid`] that computes at most [`DIRECT_MAX_EXTRA`] more columns than
-/// outputs with Cout · Wo at most [`DIRECT_MAX_COUT_WO`]. Any stride (strided 1x1 convs never get here: they
-/// are subsampled pointwise convs). See docs/architecture.md "The packed GEMM" for what was measured.
+/// computed column is kept), or a 3D kernel at stride 1 whose [`DirectGrid`] computes at most
+/// [`DIRECT_MAX_EXTRA`] more columns than outputs. Dropping columns paid for the 3D convs at stride 1 and not
+/// for 2D or strided ones. Any stride (strided 1x1 convs never get here: they are subsampled pointwise convs).
+/// See docs/architecture.md "The packed GEMM" for what was measured.
 fn direct_applies(g: &ConvGeom, nr: usize) -> bool {
     let possible = !g.pointwise() && g.kdim() > 0 && g.p_out() > 0;
     possible
@@ -75,10 +70,10 @@ fn direct_applies(g: &ConvGeom, nr: usize) -> bool {
             .unwrap_or_else(|| {
                 let grid = DirectGrid::new(g, nr);
                 let extra = grid.columns(g) - g.p_out();
+                let volume_stride_1 = g.k[0] > 1 && g.stride == [1, 1, 1];
                 g.p_out() >= DIRECT_MIN_POSITIONS
                     && (grid.exact(g)
-                        || (extra as f64 <= DIRECT_MAX_EXTRA * g.p_out() as f64
-                            && g.cout * g.outs[2] <= DIRECT_MAX_COUT_WO))
+                        || (volume_stride_1 && extra as f64 <= DIRECT_MAX_EXTRA * g.p_out() as f64))
             })
 }
 
@@ -1775,7 +1770,8 @@ mod tests {
 
     /// The direct grid of the neck's and ResNet-18's convs on AVX-512 (vectors of 16): rows of 80 are whole
     /// vectors; rows of 40 and 20 run a plane at a time over the padded width (42, and 21 for the stride-2
-    /// phases), and the rule takes them while the dropped columns are at most a tenth and Cout · Wo is small.
+    /// phases), and the rule takes a grid that drops columns for 3D kernels at stride 1 that drop at most a
+    /// tenth.
     #[test]
     fn direct_grids_drop_few_columns_and_the_rule_follows_them() {
         let g = |n, cin, cout, ins: [usize; 3], k: usize, s: usize| {
@@ -1795,25 +1791,30 @@ mod tests {
         let grid = DirectGrid::new(&stem, 32);
         assert_eq!((grid.pitch, grid.run, grid.rows_per_run), (80, 80, 1));
         assert!(grid.exact(&stem) && direct_applies(&stem, 32));
-        // neck 64 -> 64 at 40x40x16: 40 rows of 42, 1680 columns a plane (105 vectors), 2 in 42 dropped
-        let neck = g(1, 64, 64, [16, 40, 40], 3, 1);
-        let grid = DirectGrid::new(&neck, 32);
-        assert_eq!((grid.pitch, grid.run, grid.rows_per_run), (42, 1680, 40));
-        assert_eq!(grid.columns(&neck), 16 * 1680);
-        assert!(direct_applies(&neck, 32));
-        // the stride-2 conv into 20x20x8: phases 21 wide, 420 columns rounded up to 432
+        // the neck's first level at 40x40x16: 40 rows of 42, 1680 columns a plane (105 vectors), 2 in 42
+        // dropped; any channel count
+        for (cin, cout) in [(64, 64), (256, 256), (256, 128)] {
+            let neck = g(1, cin, cout, [16, 40, 40], 3, 1);
+            let grid = DirectGrid::new(&neck, 32);
+            assert_eq!((grid.pitch, grid.run, grid.rows_per_run), (42, 1680, 40));
+            assert_eq!(grid.columns(&neck), 16 * 1680);
+            assert!(direct_applies(&neck, 32));
+        }
+        // the stride-2 conv into 20x20x8: phases 21 wide, 420 columns rounded up to 432; strided: im2col
         let down = g(1, 64, 128, [16, 40, 40], 3, 2);
         let grid = DirectGrid::new(&down, 32);
         assert_eq!((grid.pitch, grid.run, grid.rows_per_run), (21, 432, 20));
-        assert!(direct_applies(&down, 32));
+        assert!(!direct_applies(&down, 32));
         // 128 -> 128 at 20x20x8: 448 columns a plane for 400 outputs (12% dropped): im2col
         let mid = g(1, 128, 128, [8, 20, 20], 3, 1);
         assert_eq!(DirectGrid::new(&mid, 32).columns(&mid), 8 * 448);
         assert!(!direct_applies(&mid, 32));
-        // ResNet-50's layer2 3x3 (45x60, Cout 128): 3.7% dropped, but Cout · Wo is past the bound
+        // 2D rows of 40 (ResNet-18's layer1) and 60 (ResNet-50's layer2): few columns dropped, but 2D: im2col
+        let r18 = g(20, 64, 64, [1, 30, 40], 3, 1);
+        assert_eq!(DirectGrid::new(&r18, 32).columns(&r18), 1264);
         let r50 = g(8, 128, 128, [1, 45, 60], 3, 1);
         assert!(DirectGrid::new(&r50, 32).columns(&r50) * 100 <= r50.p_out() * 104);
-        assert!(!direct_applies(&r50, 32));
+        assert!(!direct_applies(&r18, 32) && !direct_applies(&r50, 32));
         // compacting keeps columns oy·42 + ox of each plane, ox < 40
         let small = g(1, 1, 2, [2, 40, 40], 3, 1);
         let grid = DirectGrid::new(&small, 32);
