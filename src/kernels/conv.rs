@@ -52,7 +52,9 @@ const DIRECT_MIN_POSITIONS: usize = 1024;
 
 /// Columns a direct conv may compute and drop ([`DirectGrid`]), as a share of its outputs, for the rule of
 /// [`direct_applies`] to choose it.
-const DIRECT_MAX_EXTRA: f64 = 0.1;
+/// 8%: the neck's 40x40x16 level drops 4.8% on either kernel; 20x20x8 drops 12% on AVX-512 (measured slower
+/// direct) and 10% on AVX2 (not measured).
+const DIRECT_MAX_EXTRA: f64 = 0.08;
 
 /// Whether a conv runs direct: not pointwise, on the packed kernel (tile width `nr`), and, unless forced (by
 /// [`set_thread_direct_conv`] or `GO_N3RDET_DIRECT_CONV`), at least [`DIRECT_MIN_POSITIONS`] output positions
@@ -1101,7 +1103,7 @@ impl DirectGrid {
     fn new(g: &ConvGeom, nr: usize) -> Self {
         let lanes = nr / 2;
         let [_, oh, wo] = g.outs;
-        let wq = (g.ins[2] + 2 * g.pad[2]).div_ceil(g.stride[2]);
+        let wq = Phases::shape(g).dims[2];
         let row = DirectGrid {
             pitch: wo.next_multiple_of(lanes),
             run: wo.next_multiple_of(lanes),
@@ -1770,8 +1772,8 @@ mod tests {
 
     /// The direct grid of the neck's and ResNet-18's convs on AVX-512 (vectors of 16): rows of 80 are whole
     /// vectors; rows of 40 and 20 run a plane at a time over the padded width (42, and 21 for the stride-2
-    /// phases), and the rule takes a grid that drops columns for 3D kernels at stride 1 that drop at most a
-    /// tenth.
+    /// phases), and the rule takes a grid that drops columns for 3D kernels at stride 1 that drop at most
+    /// 8%.
     #[test]
     fn direct_grids_drop_few_columns_and_the_rule_follows_them() {
         let g = |n, cin, cout, ins: [usize; 3], k: usize, s: usize| {
@@ -1809,6 +1811,9 @@ mod tests {
         let mid = g(1, 128, 128, [8, 20, 20], 3, 1);
         assert_eq!(DirectGrid::new(&mid, 32).columns(&mid), 8 * 448);
         assert!(!direct_applies(&mid, 32));
+        // on AVX2 (vectors of 8) the same level drops 10% (440 columns a plane): im2col too
+        assert_eq!(DirectGrid::new(&mid, 16).columns(&mid), 8 * 440);
+        assert!(!direct_applies(&mid, 16));
         // 2D rows of 40 (ResNet-18's layer1) and 60 (ResNet-50's layer2): few columns dropped, but 2D: im2col
         let r18 = g(20, 64, 64, [1, 30, 40], 3, 1);
         assert_eq!(DirectGrid::new(&r18, 32).columns(&r18), 1264);
