@@ -362,6 +362,50 @@ struct Im2col<'a, T> {
     width: usize,
     /// The chunk's columns in tap order ([`TapOrder`]), or None: in segment order.
     order: Option<&'a TapOrder>,
+    /// For a strided conv in f32 that is not gathered: its input split into phases, from which each output
+    /// row of an im2col row is one contiguous copy ([`Phased`]).
+    phased: Option<&'a Phased>,
+}
+
+/// A strided conv's zero-padded input split into its stride's phases ([`Phases`]), with the offsets of
+/// [`Phases::windows`] for runs of one output row: im2col row r at output (oz, oy, ox) of item b is
+/// `data[b·cin·channel + rows[r] + starts[oz·Ho + oy] + ox]`. Each output row of an im2col row is then one
+/// contiguous copy, with no padding to clear and no stride to follow (the strided rows were made a run of
+/// Wo at a time, element by element or by shuffles, and took half of a stride-2 3D conv's forward).
+struct Phased {
+    xq: Phases,
+    rows: Vec<usize>,
+    starts: Vec<usize>,
+}
+
+impl Phased {
+    /// The phases of x for a strided conv with a kernel of more than one tap, in f32, when some chunk of
+    /// `plan` is not gathered; None otherwise (the strided pointwise convs are subsampled instead).
+    fn new<T: Float>(x: &[T], g: &ConvGeom, plan: &[(usize, Vec<Seg>)]) -> Option<Self> {
+        let x = as_f32(x)?;
+        if g.stride == [1, 1, 1] || g.kk() == 1 || plan.iter().all(|(_, s)| gathered(g, s, x.len()))
+        {
+            return None;
+        }
+        let xq = Phases::new(x, g, 0);
+        let (rows, starts) = xq.windows(g, 1);
+        Some(Phased { xq, rows, starts })
+    }
+
+    /// Row r over output positions q0..q0 + dst.len() of item b.
+    fn fill(&self, g: &ConvGeom, b: usize, r: usize, q0: usize, dst: &mut [f32]) {
+        let wo = g.outs[2];
+        let base = b * g.cin * self.xq.channel + self.rows[r];
+        let mut o = 0;
+        while o < dst.len() {
+            let q = q0 + o;
+            let (row, ox) = (q / wo, q % wo);
+            let len = (wo - ox).min(dst.len() - o);
+            let src = base + self.starts[row] + ox;
+            dst[o..o + len].copy_from_slice(&self.xq.data[src..src + len]);
+            o += len;
+        }
+    }
 }
 
 /// The columns of a chunk of whole small items sorted by the kernel offsets that read inside the input, so
@@ -517,7 +561,13 @@ fn zero_padding<T: Float>(g: &ConvGeom, q0: usize, k: [usize; 3], dst: &mut [T])
 impl<'a, T: Float> Im2col<'a, T> {
     /// The chunk `segs` of x's im2col matrix, its columns in segment order or, given one, in `order` (which
     /// must be `tap_order(g, segs, x.len())`).
-    fn new(x: &'a [T], g: &'a ConvGeom, segs: &'a [Seg], order: Option<&'a TapOrder>) -> Self {
+    fn new(
+        x: &'a [T],
+        g: &'a ConvGeom,
+        segs: &'a [Seg],
+        order: Option<&'a TapOrder>,
+        phased: Option<&'a Phased>,
+    ) -> Self {
         let (p, pin) = (g.p_out(), g.p_in());
         let width = segs.iter().map(|s| s.off + s.cols).max().unwrap_or(0);
         // the chunk's columns as (segment, output position)
@@ -552,10 +602,12 @@ impl<'a, T: Float> Im2col<'a, T> {
             order.is_none() || gather.is_some(),
             "a tap order needs a gathered chunk"
         );
-        // the runs are only read when there is no gather table
-        let runs = match gather {
-            Some(_) => Vec::new(),
-            None => segs.iter().map(|s| runs(g, s.p0, s.cols)).collect(),
+        // phases only without a gather table (a chunk of small items is gathered, its taps skipped), and
+        // runs only without either
+        let phased = phased.filter(|_| gather.is_none());
+        let runs = match (&gather, phased) {
+            (None, None) => segs.iter().map(|s| runs(g, s.p0, s.cols)).collect(),
+            _ => Vec::new(),
         };
         Im2col {
             x,
@@ -565,6 +617,7 @@ impl<'a, T: Float> Im2col<'a, T> {
             gather,
             width,
             order,
+            phased,
         }
     }
 
@@ -594,8 +647,12 @@ impl<'a, T: Float> Im2col<'a, T> {
             if a >= b {
                 continue;
             }
-            let xc = &self.x[(seg.b * g.cin + c) * pin..(seg.b * g.cin + c + 1) * pin];
             let dst = &mut dst[seg.off + a - cols.start..seg.off + b - cols.start];
+            if let (Some(ph), Some(d)) = (self.phased, as_f32_mut(dst)) {
+                ph.fill(g, seg.b, r, seg.p0 + a, d);
+                continue;
+            }
+            let xc = &self.x[(seg.b * g.cin + c) * pin..(seg.b * g.cin + c + 1) * pin];
             if g.same_size() {
                 // one contiguous copy, then the padding cleared
                 let (c0, i0, i1) = same_size_span(g, seg.p0 + a, dst.len(), [kz, ky, kx]);
@@ -956,11 +1013,12 @@ fn mul_im2col<T: Float>(
     acc: bool,
     epi: RowEpilogue<T>,
     order: Option<&TapOrder>,
+    phased: Option<&Phased>,
 ) {
     let par = gemm_par();
     let n = if transposed { g.kdim() } else { width };
     if let (true, Some(x32)) = (lhs.is_packed(), as_f32(x)) {
-        let src = Im2col::new(x32, g, segs, order);
+        let src = Im2col::new(x32, g, segs, order, phased);
         let rhs = if transposed {
             Rhs::RowsTransposed(&src)
         } else {
@@ -969,7 +1027,7 @@ fn mul_im2col<T: Float>(
         lhs.mul_generated(n, rhs, c, ldc, acc, epi, par);
     } else {
         buf.resize(g.kdim() * width, T::zero());
-        Im2col::new(x, g, segs, order).store(width, buf);
+        Im2col::new(x, g, segs, order, phased).store(width, buf);
         let rhs = if transposed {
             Operand::transposed(buf, width)
         } else {
@@ -1030,14 +1088,16 @@ impl Phases {
                         let o = xq.offset([iz, iy, pw]);
                         dst[o..o + w].copy_from_slice(row);
                     } else {
-                        // phase q of the row holds padded x = q, q + s, ... at indices 0, 1, ...
+                        // phase q of the row holds padded x = q, q + s, ... at indices 0, 1, ...: those
+                        // inside the row, from index t0 on, are row[first], row[first + s], ...
                         let s = g.stride[2];
                         for q in 0..s {
-                            let o = xq.offset([iz, iy, q]);
-                            for (t, ix) in (q..pw + w).step_by(s).enumerate() {
-                                if ix >= pw {
-                                    dst[o + t] = row[ix - pw];
-                                }
+                            let t0 = pw.saturating_sub(q).div_ceil(s);
+                            let first = q + t0 * s - pw;
+                            if first < w {
+                                let o = xq.offset([iz, iy, q]) + t0;
+                                let count = (w - first).div_ceil(s);
+                                copy_strided(&row[first..], s, &mut dst[o..o + count]);
                             }
                         }
                     }
@@ -1230,6 +1290,8 @@ fn conv_forward_lhs<T: Float>(x: &[T], lhs: &Lhs<T>, epi: RowEpilogue<T>, g: &Co
     let par = gemm_par();
     let tile = g.tile_cols::<T>();
     let plan = chunks(g, tile);
+    let phased = Phased::new(x, g, &plan);
+    let ph = phased.as_ref();
     let wide = plan.iter().map(|(w, _)| *w).max().unwrap_or(0);
     let mut col = Vec::new();
     let mut out = if plan.iter().any(|(_, s)| s.len() > 1) {
@@ -1247,7 +1309,7 @@ fn conv_forward_lhs<T: Float>(x: &[T], lhs: &Lhs<T>, epi: RowEpilogue<T>, g: &Co
                     lhs.mul(width, Operand::rows(xb, p), yb, p, false, epi, par);
                 } else {
                     mul_im2col(
-                        lhs, x, g, segs, width, false, &mut col, yb, p, false, epi, None,
+                        lhs, x, g, segs, width, false, &mut col, yb, p, false, epi, None, ph,
                     );
                 }
             }
@@ -1256,7 +1318,7 @@ fn conv_forward_lhs<T: Float>(x: &[T], lhs: &Lhs<T>, epi: RowEpilogue<T>, g: &Co
                 let order = tap_order(g, segs, x.len());
                 let o = order.as_ref();
                 mul_im2col(
-                    lhs, x, g, segs, width, false, &mut col, c, ldc, false, epi, o,
+                    lhs, x, g, segs, width, false, &mut col, c, ldc, false, epi, o, ph,
                 );
                 match o {
                     Some(o) => scatter_columns(&out, g.cout, p, segs, o, width, &mut y),
@@ -1364,6 +1426,7 @@ pub fn conv_backward_weight<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Vec<T>
     let par = gemm_par();
     let tile = g.tile_cols::<T>();
     let plan = chunks(g, tile);
+    let phased = Phased::new(x, g, &plan);
     let wide = plan.iter().map(|(w, _)| *w).max().unwrap_or(0);
     let mut col = Vec::new();
     let mut gathered = if plan.iter().any(|(_, s)| s.len() > 1) {
@@ -1403,6 +1466,7 @@ pub fn conv_backward_weight<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Vec<T>
             true,
             RowEpilogue::NONE,
             None,
+            phased.as_ref(),
         );
     }
     dw

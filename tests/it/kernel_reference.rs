@@ -119,7 +119,8 @@ fn tiled_conv_matches_direct_convolution() {
 
 /// f32 convolutions pack their im2col panels straight from the input (no stored im2col matrix); f64 stores
 /// it. At shapes whose im2col rows the packed GEMM asks for in pieces (kdim across k blocks, positions across
-/// panels, several items side by side, tiles inside one item, stride 2, large pointwise items one at a time),
+/// panels, several items side by side, tiles inside one item, strides of 2 and 3 (the rows read from the input
+/// split into phases), large pointwise items one at a time),
 /// both agree within f32 rounding, and the input and weight gradients are the forward's adjoints.
 #[test]
 fn implicit_im2col_matches_stored_and_gradients_are_adjoints() {
@@ -127,6 +128,8 @@ fn implicit_im2col_matches_stored_and_gradients_are_adjoints() {
         // (n, cin, cout, ins, k, stride, pad)
         (2, 12, 13, [5, 9, 13], [3, 3, 3], [1, 1, 1], [1, 1, 1]),
         (1, 7, 5, [4, 11, 37], [3, 3, 3], [2, 2, 2], [1, 1, 1]),
+        // a different stride per axis (x by 3: each input row dealt to three phases)
+        (2, 5, 3, [3, 20, 23], [3, 3, 3], [1, 2, 3], [1, 1, 1]),
         (3, 40, 9, [1, 6, 7], [1, 3, 3], [1, 1, 1], [0, 1, 1]),
         // strided 1x1 convs (downsamples): the pointwise conv of the subsampled input
         (2, 6, 5, [3, 7, 9], [1, 1, 1], [2, 2, 2], [0, 0, 0]),
