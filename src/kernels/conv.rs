@@ -367,35 +367,71 @@ struct Im2col<'a, T> {
     phased: Option<&'a Phased>,
 }
 
-/// A strided conv's zero-padded input split into its stride's phases ([`Phases`]), with the offsets of
-/// [`Phases::windows`] for runs of one output row: im2col row r at output (oz, oy, ox) of item b is
-/// `data[b·cin·channel + rows[r] + starts[oz·Ho + oy] + ox]`. Each output row of an im2col row is then one
-/// contiguous copy, with no padding to clear and no stride to follow (the strided rows were made a run of
-/// Wo at a time, element by element or by shuffles, and took half of a stride-2 3D conv's forward).
+/// A strided conv's zero-padded input split into its stride's phases ([`Phases`]), for the items of one
+/// chunk, with the offsets of [`Phases::windows`] for runs of one output row: im2col row r at output (oz, oy,
+/// ox) of item b is `data[(b - items.start)·cin·channel + rows[r] + starts[oz·Ho + oy] + ox]`. Each output row
+/// of an im2col row is then one contiguous copy, with no padding to clear and no stride to follow (the strided
+/// rows were made a run of Wo at a time, element by element or by shuffles, and took half of a stride-2 3D
+/// conv's forward). Only a chunk's items are split at a time, so the copy stays within the im2col budget's
+/// order of size (all items at once were 0.6 GB more at the peak of the paper-scale step).
 struct Phased {
     xq: Phases,
     rows: Vec<usize>,
     starts: Vec<usize>,
+    items: std::ops::Range<usize>,
+}
+
+/// The [`Phased`] input of the chunk being computed, made anew when a chunk reaches other items.
+struct PhasedChunks<'x> {
+    /// x in f32, for a strided conv with a kernel of more than one tap (None: rows made from x itself).
+    x: Option<&'x [f32]>,
+    cur: Option<Phased>,
+}
+
+impl<'x> PhasedChunks<'x> {
+    /// For conv `g` over `x`: phases only in f32, at a stride, and for a kernel of more than one tap (the
+    /// strided pointwise convs are subsampled instead).
+    fn new<T: Float>(x: &'x [T], g: &ConvGeom) -> Self {
+        let strided = g.stride != [1, 1, 1] && g.kk() > 1;
+        PhasedChunks {
+            x: as_f32(x).filter(|_| strided),
+            cur: None,
+        }
+    }
+
+    /// The phases of chunk `segs`'s items, or None when the chunk is gathered (its taps skipped) or the conv
+    /// takes no phases.
+    fn get(&mut self, g: &ConvGeom, segs: &[Seg]) -> Option<&Phased> {
+        let x = self.x?;
+        if gathered(g, segs, x.len()) {
+            return None;
+        }
+        let items = segs.first()?.b..segs.last()?.b + 1;
+        if self.cur.as_ref().is_none_or(|p| p.items != items) {
+            self.cur = None;
+            let per = g.cin * g.p_in();
+            let sub = ConvGeom {
+                n: items.len(),
+                ..*g
+            };
+            let xq = Phases::new(&x[items.start * per..items.end * per], &sub, 0);
+            let (rows, starts) = xq.windows(g, 1);
+            self.cur = Some(Phased {
+                xq,
+                rows,
+                starts,
+                items,
+            });
+        }
+        self.cur.as_ref()
+    }
 }
 
 impl Phased {
-    /// The phases of x for a strided conv with a kernel of more than one tap, in f32, when some chunk of
-    /// `plan` is not gathered; None otherwise (the strided pointwise convs are subsampled instead).
-    fn new<T: Float>(x: &[T], g: &ConvGeom, plan: &[(usize, Vec<Seg>)]) -> Option<Self> {
-        let x = as_f32(x)?;
-        if g.stride == [1, 1, 1] || g.kk() == 1 || plan.iter().all(|(_, s)| gathered(g, s, x.len()))
-        {
-            return None;
-        }
-        let xq = Phases::new(x, g, 0);
-        let (rows, starts) = xq.windows(g, 1);
-        Some(Phased { xq, rows, starts })
-    }
-
     /// Row r over output positions q0..q0 + dst.len() of item b.
     fn fill(&self, g: &ConvGeom, b: usize, r: usize, q0: usize, dst: &mut [f32]) {
         let wo = g.outs[2];
-        let base = b * g.cin * self.xq.channel + self.rows[r];
+        let base = (b - self.items.start) * g.cin * self.xq.channel + self.rows[r];
         let mut o = 0;
         while o < dst.len() {
             let q = q0 + o;
@@ -1290,8 +1326,7 @@ fn conv_forward_lhs<T: Float>(x: &[T], lhs: &Lhs<T>, epi: RowEpilogue<T>, g: &Co
     let par = gemm_par();
     let tile = g.tile_cols::<T>();
     let plan = chunks(g, tile);
-    let phased = Phased::new(x, g, &plan);
-    let ph = phased.as_ref();
+    let mut phased = PhasedChunks::new(x, g);
     let wide = plan.iter().map(|(w, _)| *w).max().unwrap_or(0);
     let mut col = Vec::new();
     let mut out = if plan.iter().any(|(_, s)| s.len() > 1) {
@@ -1308,6 +1343,7 @@ fn conv_forward_lhs<T: Float>(x: &[T], lhs: &Lhs<T>, epi: RowEpilogue<T>, g: &Co
                     let xb = &x[s.b * g.cin * pin + s.p0..(s.b + 1) * g.cin * pin];
                     lhs.mul(width, Operand::rows(xb, p), yb, p, false, epi, par);
                 } else {
+                    let ph = phased.get(g, segs);
                     mul_im2col(
                         lhs, x, g, segs, width, false, &mut col, yb, p, false, epi, None, ph,
                     );
@@ -1316,7 +1352,7 @@ fn conv_forward_lhs<T: Float>(x: &[T], lhs: &Lhs<T>, epi: RowEpilogue<T>, g: &Co
             None => {
                 let (c, ldc) = (&mut out[..], width);
                 let order = tap_order(g, segs, x.len());
-                let o = order.as_ref();
+                let (o, ph) = (order.as_ref(), phased.get(g, segs));
                 mul_im2col(
                     lhs, x, g, segs, width, false, &mut col, c, ldc, false, epi, o, ph,
                 );
@@ -1426,7 +1462,7 @@ pub fn conv_backward_weight<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Vec<T>
     let par = gemm_par();
     let tile = g.tile_cols::<T>();
     let plan = chunks(g, tile);
-    let phased = Phased::new(x, g, &plan);
+    let mut phased = PhasedChunks::new(x, g);
     let wide = plan.iter().map(|(w, _)| *w).max().unwrap_or(0);
     let mut col = Vec::new();
     let mut gathered = if plan.iter().any(|(_, s)| s.len() > 1) {
@@ -1466,7 +1502,7 @@ pub fn conv_backward_weight<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Vec<T>
             true,
             RowEpilogue::NONE,
             None,
-            phased.as_ref(),
+            phased.get(g, segs),
         );
     }
     dw
