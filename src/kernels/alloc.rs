@@ -14,12 +14,17 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::Mutex;
 
-/// Smallest block size that is cached (smaller ones go straight to the system allocator).
-pub const MIN_CACHED: usize = 1 << 20;
+/// Smallest block size that is cached (smaller ones go straight to the system allocator). 256 KiB: the
+/// activations of ResNet-18's layer4 and the buffers of its small downsample convs (0.4–0.8 MB) were below the
+/// earlier 1 MiB, and glibc mapped and unmapped them on every call; with them cached, the ResNet-18 piece took
+/// 2.3 times fewer page faults. The paper-scale step's peak rose from 9.06 to 9.62 GB with it, and stayed
+/// there with the cached blocks below 1 MiB capped at 64 MB, so the cache's blocks are not the rise
+/// (docs/performance-log.md, Zen 5, the afternoon of 2026-12-21).
+pub const MIN_CACHED: usize = 256 << 10;
 /// Most bytes kept in the cache at once.
 pub const MAX_CACHED_BYTES: usize = 1 << 30;
-/// Most blocks kept in the cache at once.
-pub const SLOTS: usize = 64;
+/// Most blocks kept in the cache at once (twice the 64 of a 1 MiB threshold, for the smaller blocks).
+pub const SLOTS: usize = 128;
 
 /// The size class of a large request: rounded up to a multiple of 1/16 of its power of two.
 fn size_class(size: usize) -> usize {
