@@ -373,7 +373,7 @@ struct Im2col<'a, T> {
 /// of an im2col row is then one contiguous copy, with no padding to clear and no stride to follow (the strided
 /// rows were made a run of Wo at a time, element by element or by shuffles, and took half of a stride-2 3D
 /// conv's forward). Only a chunk's items are split at a time, so the copy stays within the im2col budget's
-/// order of size (all items at once were 0.6 GB more at the peak of the paper-scale step).
+/// order of size rather than that of the whole input.
 struct Phased {
     xq: Phases,
     rows: Vec<usize>,
