@@ -8,7 +8,8 @@
 //! (chunks accumulate in a fixed order) and dX += col2im(Wᵀ · dY[:, chunk]) (col2im is parallel over input
 //! planes, which are disjoint). Pointwise convs (1x1x1, stride 1, no padding) of one item skip im2col. In f32
 //! on the packed kernel the im2col matrix is not stored: its rows are written straight into the GEMM's B
-//! panels (docs/architecture.md "The packed GEMM", implicit im2col). Where the output rows are whole vectors
+//! panels (docs/architecture.md "The packed GEMM", implicit im2col); a strided conv's rows are copied from its
+//! input split into the stride's phases (`Phased`, strided im2col rows). Where the output rows are whole vectors
 //! (a multiple of 8 on AVX2), the f32 forward does not make im2col rows at all: the GEMM reads them in place
 //! from the zero-padded input split into the stride's phases (`conv_direct`, direct convolutions), and a
 //! same-size conv's dX, a forward conv, does too.
