@@ -639,9 +639,12 @@ impl<'a, T: Float> Im2col<'a, T> {
             order.is_none() || gather.is_some(),
             "a tap order needs a gathered chunk"
         );
-        // phases only without a gather table (a chunk of small items is gathered, its taps skipped), and
-        // runs only without either
-        let phased = phased.filter(|_| gather.is_none());
+        // phases only without a gather table (a chunk of small items is gathered, its taps skipped:
+        // PhasedChunks::get gives it none), and runs only without either
+        debug_assert!(
+            phased.is_none() || gather.is_none(),
+            "a gathered chunk takes no phases"
+        );
         let runs = match (&gather, phased) {
             (None, None) => segs.iter().map(|s| runs(g, s.p0, s.cols)).collect(),
             _ => Vec::new(),
