@@ -17,7 +17,9 @@
 use rayon::prelude::*;
 
 use crate::kernels::gemm::{Lhs, Operand, RowEpilogue, as_f32, as_f32_mut, gemm_par, gemm_strided};
-use crate::kernels::packed::{Kernel, PackedA, Rhs, RowSource, Shifted};
+use crate::kernels::packed::{
+    ChannelPanels, Kernel, PackedA, Rhs, RowSource, Shifted, broadcast_conv,
+};
 use crate::ops::par_zip_map;
 use crate::tensor::{Float, Tensor};
 
@@ -84,11 +86,70 @@ fn direct_applies(g: &ConvGeom, nr: usize) -> bool {
 /// paths in one build); unset, [`direct_applies`]'s rule decides.
 fn direct_env() -> Option<bool> {
     static CHOICE: std::sync::OnceLock<Option<bool>> = std::sync::OnceLock::new();
-    *CHOICE.get_or_init(|| match std::env::var("GO_N3RDET_DIRECT_CONV").as_deref() {
+    *CHOICE.get_or_init(|| env_switch("GO_N3RDET_DIRECT_CONV"))
+}
+
+/// An on/off environment switch: `Some(true)` for "on", `Some(false)` for "off", None when unset or other.
+fn env_switch(var: &str) -> Option<bool> {
+    match std::env::var(var).as_deref() {
         Ok("on") => Some(true),
         Ok("off") => Some(false),
         _ => None,
-    })
+    }
+}
+
+thread_local! {
+    static BROADCAST_OVERRIDE: std::cell::Cell<Option<bool>> = const { std::cell::Cell::new(None) };
+}
+
+/// Forces (`Some(true)`) or forbids (`Some(false)`) broadcast convolutions (`conv_broadcast`) for every conv
+/// called from this thread that could run as one; `None` restores the rule of `broadcast_applies`. Tests use
+/// it to compare the broadcast and im2col paths at any shape.
+pub fn set_thread_broadcast_conv(on: Option<bool>) {
+    BROADCAST_OVERRIDE.with(|d| d.set(on));
+}
+
+/// `GO_N3RDET_BROADCAST_CONV=on|off`: every conv that could run as a broadcast product does, or none does;
+/// unset, [`broadcast_applies`]'s rule decides.
+fn broadcast_env() -> Option<bool> {
+    static CHOICE: std::sync::OnceLock<Option<bool>> = std::sync::OnceLock::new();
+    *CHOICE.get_or_init(|| env_switch("GO_N3RDET_BROADCAST_CONV"))
+}
+
+/// Output channels up to which a conv's forward runs as a broadcast product: each range of position tiles
+/// reads its inputs once per panel of 32 channels, where im2col's packed B serves all of them, so with many
+/// panels the broadcasts come from L3. Measured on the Zen 5 (docs/performance-log.md): every conv of at most
+/// 128 channels even or faster (ResNet-18's layer1 and layer2 1.3-1.7x, the neck's 20x20x8 level 1.2-1.35x),
+/// most of 256 and more slower (layer4 and a 256 -> 512 stride-2 3D conv 2x).
+const BROADCAST_MAX_CHANNELS: usize = 128;
+
+/// Whether the f32 forward of this conv (and so the input gradient of a same-size one) runs as a broadcast
+/// product on this CPU: the packed kernel is AVX-512, and `broadcast_applies` with the rule of
+/// [`BROADCAST_MAX_CHANNELS`].
+pub fn runs_broadcast(g: &ConvGeom) -> bool {
+    broadcast_applies(g, g.cout <= BROADCAST_MAX_CHANNELS)
+}
+
+/// Whether the weight gradient of this conv runs as a broadcast product on this CPU
+/// ([`conv_backward_weight_broadcast`]): the packed kernel is AVX-512 and `broadcast_applies`, at every size
+/// (measured even or faster at all of ResNet-18's and the necks' sizes but the 10x10x4 level's stride-1
+/// convs, within 10% there).
+pub fn runs_broadcast_weight_gradient(g: &ConvGeom) -> bool {
+    broadcast_applies(g, true)
+}
+
+/// Whether a conv runs as a broadcast product: on the AVX-512 kernel, not pointwise, and, unless forced (by
+/// [`set_thread_broadcast_conv`] or `GO_N3RDET_BROADCAST_CONV`), where `rule` says.
+fn broadcast_applies(g: &ConvGeom, rule: bool) -> bool {
+    let possible = Kernel::detected() == Some(Kernel::Avx512)
+        && !g.pointwise()
+        && g.kdim() > 0
+        && g.p_out() > 0;
+    possible
+        && BROADCAST_OVERRIDE
+            .with(|d| d.get())
+            .or_else(broadcast_env)
+            .unwrap_or(rule)
 }
 
 /// Whether the f32 forward of this conv (and so the input gradient of a same-size one) runs direct on this
@@ -1297,6 +1358,39 @@ fn conv_direct<T: Float>(
     Some(y)
 }
 
+/// A convolution as a broadcast product ([`broadcast_conv`]): the input zero-padded and split into its
+/// stride's phases ([`Phases`]) once, output position (oz, oy, ox) reading im2col row r at `rows[r] + (oz·Hq +
+/// oy)·Wq + ox` of its item's phases. No column is computed and dropped, and no im2col row is made. The same
+/// sums in the same order as im2col's packed GEMM. None unless the packed kernel is AVX-512, T is f32, A is
+/// packed and [`runs_broadcast`].
+fn conv_broadcast<T: Float>(
+    x: &[T],
+    lhs: &Lhs<T>,
+    epi: RowEpilogue<T>,
+    g: &ConvGeom,
+) -> Option<Vec<T>> {
+    let (x32, pa) = (as_f32(x)?, lhs.packed_a()?);
+    if !runs_broadcast(g) {
+        return None;
+    }
+    let wo = g.outs[2];
+    let xq = Phases::new(x32, g, 0);
+    let (rows, starts) = xq.windows(g, 1);
+    let pos: Vec<usize> = (0..g.p_out()).map(|o| starts[o / wo] + o % wo).collect();
+    let mut y = vec![T::zero(); g.n * g.cout * g.p_out()];
+    broadcast_conv(
+        &pa.channel_panels(),
+        &xq.data,
+        g.cin * xq.channel,
+        &rows,
+        &pos,
+        as_f32_mut(&mut y)?,
+        epi.packed(),
+        !matches!(gemm_par(), faer::Par::Seq),
+    );
+    Some(y)
+}
+
 /// Forward convolution: x (n, cin, p_in), w (cout, kdim), optional bias (cout) -> y (n, cout, p_out).
 /// Y[:, chunk] = W · col(x) per column chunk, W packed once for all chunks, the bias added in the GEMM's store.
 pub fn conv_forward<T: Float>(x: &[T], w: &[T], bias: Option<&[T]>, g: &ConvGeom) -> Vec<T> {
@@ -1322,6 +1416,9 @@ pub fn conv_forward_epilogue<T: Float>(
 
 /// [`conv_forward_epilogue`] with the weights already prepared as the product's left operand (cout x kdim).
 fn conv_forward_lhs<T: Float>(x: &[T], lhs: &Lhs<T>, epi: RowEpilogue<T>, g: &ConvGeom) -> Vec<T> {
+    if let Some(y) = conv_broadcast(x, lhs, epi, g) {
+        return y;
+    }
     if let Some(y) = conv_direct(x, lhs, epi, g) {
         return y;
     }
@@ -1458,6 +1555,9 @@ pub fn conv_backward_weight<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Vec<T>
     if let Some(g1) = g.strided_pointwise() {
         return conv_backward_weight(&subsample(x, g), dy, &g1);
     }
+    if let Some(dw) = conv_backward_weight_broadcast(x, dy, g) {
+        return dw;
+    }
     if let Some(dw) = conv_backward_weight_direct(x, dy, g) {
         return dw;
     }
@@ -1510,6 +1610,41 @@ pub fn conv_backward_weight<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Vec<T>
         );
     }
     dw
+}
+
+/// The weight gradient as a broadcast product ([`broadcast_conv`], docs/architecture.md "The packed GEMM",
+/// broadcast convolutions) with the roles of positions and taps exchanged: dWᵀ's tile is 12 im2col rows
+/// (taps) x 32 output channels, and the reduction runs over the output positions of all items. Step q (item
+/// b, position o) broadcasts, for each tap r of the tile, the input `rows[r] + b·item + (oz·Hq + oy)·Wq + ox`
+/// of the phases, and loads dY's 32 channels at q (dY repacked position-major once). Stored transposed, the
+/// tile is 32 channel rows of 12 taps: dW itself. The sums run over the k blocks of positions at multiples of
+/// KC, so the bits differ from the im2col path's (they do not depend on the thread count). None unless
+/// [`runs_broadcast_weight_gradient`] and T is f32.
+fn conv_backward_weight_broadcast<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Option<Vec<T>> {
+    let (x32, dy32) = (as_f32(x)?, as_f32(dy)?);
+    if !runs_broadcast_weight_gradient(g) {
+        return None;
+    }
+    let (p, wo) = (g.p_out(), g.outs[2]);
+    let xq = Phases::new(x32, g, 0);
+    let (rows, starts) = xq.windows(g, 1);
+    let item = g.cin * xq.channel;
+    let steps: Vec<usize> = (0..g.n * p)
+        .map(|q| (q / p) * item + starts[q % p / wo] + q % wo)
+        .collect();
+    let dyt = ChannelPanels::from_items(dy32, g.n, g.cout, p);
+    let mut dw = vec![T::zero(); g.cout * g.kdim()];
+    broadcast_conv(
+        &dyt,
+        &xq.data,
+        0,
+        &steps,
+        &rows,
+        as_f32_mut(&mut dw)?,
+        Default::default(),
+        !matches!(gemm_par(), faer::Par::Seq),
+    );
+    Some(dw)
 }
 
 /// The weight gradient of a conv that runs direct ([`runs_direct`]), on the AVX-512 kernel: dW = Σ_b dY_b ·

@@ -391,7 +391,7 @@ impl<'a, T: Float> RowEpilogue<'a, T> {
         RowEpilogue { bias, relu: false }
     }
 
-    fn packed(self) -> Epilogue<'a> {
+    pub(crate) fn packed(self) -> Epilogue<'a> {
         Epilogue {
             bias: self.bias.map(|x| as_f32(x).expect("T is f32")),
             relu: self.relu,
@@ -470,6 +470,11 @@ impl<'a, T: Float> Lhs<'a, T> {
     /// Whether A is packed for the f32 kernel (then [`Lhs::mul_generated`] applies).
     pub fn is_packed(&self) -> bool {
         self.packed.is_some()
+    }
+
+    /// A packed for the f32 kernel, if it is.
+    pub fn packed_a(&self) -> Option<&PackedA> {
+        self.packed.as_ref()
     }
 
     /// `C (+)= A·B`, then `epi`, on the packed kernel, with B stored or generated on the fly (an im2col

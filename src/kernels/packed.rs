@@ -300,6 +300,13 @@ struct SharedC(*mut f32);
 unsafe impl Send for SharedC {}
 unsafe impl Sync for SharedC {}
 
+impl SharedC {
+    /// The pointer `o` floats on (never dereferenced here).
+    fn at(self, o: usize) -> *mut f32 {
+        self.0.wrapping_add(o)
+    }
+}
+
 /// `C = alpha·A·B (+ C0 if acc)` with A (m x k) and B (k x n) strided, C (m x n) row-major with row stride
 /// `ldc`, then `epi` on every element. `parallel` spreads blocks of C over the rayon pool.
 #[allow(clippy::too_many_arguments)]
@@ -1238,9 +1245,287 @@ struct TileArgs<'a> {
     relu: bool,
 }
 
+/// Tile rows (output positions) of the broadcast product ([`broadcast_conv`]).
+const BR: usize = 12;
+/// Tile columns (output channels) of the broadcast product: two AVX-512 vectors.
+const BC: usize = 32;
+/// Most tiles one task of the broadcast product covers (their running sums: 1.5 KB each).
+const BROADCAST_TASK_TILES: usize = 64;
+
+/// A (m x k) as the broadcast product's right operand ([`broadcast_conv`]): panels of [`BC`] rows, each stored
+/// k-major (`[panel][k][BC]`, row j of a panel at lane j), zero past row m. The values are the packed A's.
+pub struct ChannelPanels {
+    m: usize,
+    k: usize,
+    data: Vec<f32>,
+}
+
+impl PackedA {
+    /// Element (i, p) of the packed matrix (alpha folded in): block `p / KC`, panel `i / MR`, step `p % KC`.
+    fn get(&self, i: usize, p: usize) -> f32 {
+        let mr = self.kernel.mr();
+        let panels = self.m.div_ceil(mr);
+        let pc = p - p % KC;
+        let kc = KC.min(self.k - pc);
+        self.data[pc * panels * mr + (i / mr) * kc * mr + (p - pc) * mr + i % mr]
+    }
+
+    /// The same matrix laid out for [`broadcast_conv`].
+    pub fn channel_panels(&self) -> ChannelPanels {
+        ChannelPanels::from_fn(self.m, self.k, |i, p| self.get(i, p))
+    }
+}
+
+impl ChannelPanels {
+    /// The panels of the m x (items·p) matrix whose column `b·p + o` is position o of item b in `a` (items, m,
+    /// p): element (i, b·p + o) is `a[(b·m + i)·p + o]` (a conv's output gradient, position-major). Blocks of
+    /// 16 channels x 16 positions go through a register transpose; the rest one by one.
+    pub fn from_items(a: &[f32], items: usize, m: usize, p: usize) -> Self {
+        assert_eq!(
+            a.len(),
+            items * m * p,
+            "channel panels: a is not items x m x p"
+        );
+        let k = items * p;
+        let mut data = vec![0.0f32; m.div_ceil(BC) * k * BC];
+        let simd = cfg!(target_arch = "x86_64") && Kernel::Avx512.is_supported();
+        if k > 0 {
+            data.par_chunks_mut(k * BC)
+                .enumerate()
+                .for_each(|(q, panel)| {
+                    for b in 0..items {
+                        let dst = &mut panel[b * p * BC..(b + 1) * p * BC];
+                        for half in 0..2 {
+                            let c0 = q * BC + 16 * half;
+                            let nch = 16.min(m.saturating_sub(c0));
+                            let row = |j: usize| &a[(b * m + c0 + j) * p..(b * m + c0 + j + 1) * p];
+                            let whole = if simd && nch == 16 { p / 16 * 16 } else { 0 };
+                            for o0 in (0..whole).step_by(16) {
+                                let src: [*const f32; 16] =
+                                    std::array::from_fn(|j| row(j)[o0..o0 + 16].as_ptr());
+                                let out = dst[o0 * BC + 16 * half..(o0 + 15) * BC + 16 * half + 16]
+                                    .as_mut_ptr();
+                                // SAFETY: each source row is a 16-float slice of a, and destination row r is
+                                // floats (o0 + r)·BC + 16·half .. + 16 of this panel's item block, inside the slice
+                                // `out` starts (row 15 ends at its end); a and the panels do not overlap. AVX-512F
+                                // was checked.
+                                #[cfg(target_arch = "x86_64")]
+                                unsafe {
+                                    x86::transpose16_rows(&src, out, BC)
+                                };
+                                #[cfg(not(target_arch = "x86_64"))]
+                                let _ = (src, out);
+                            }
+                            for j in 0..nch {
+                                for (o, &v) in row(j).iter().enumerate().skip(whole) {
+                                    dst[o * BC + 16 * half + j] = v;
+                                }
+                            }
+                        }
+                    }
+                });
+        }
+        ChannelPanels { m, k, data }
+    }
+
+    /// The panels of the m x k matrix whose element (i, p) is `a(i, p)`.
+    pub fn from_fn(m: usize, k: usize, a: impl Fn(usize, usize) -> f32 + Sync) -> Self {
+        let mut data = vec![0.0f32; m.div_ceil(BC) * k * BC];
+        if k > 0 {
+            data.par_chunks_mut(k * BC)
+                .enumerate()
+                .for_each(|(q, panel)| {
+                    for (p, lanes) in panel.chunks_exact_mut(BC).enumerate() {
+                        for (j, v) in lanes.iter_mut().enumerate().take(m.saturating_sub(q * BC)) {
+                            *v = a(q * BC + j, p);
+                        }
+                    }
+                });
+        }
+        ChannelPanels { m, k, data }
+    }
+}
+
+/// A convolution as `Y_b = W · col(x_b)` computed with the roles of the tile turned (docs/architecture.md "The
+/// packed GEMM", broadcast convolutions): each tile is [`BR`] output positions x [`BC`] output channels, the
+/// positions' inputs are broadcast straight from `x` and the weights are the vectors. Output position o of
+/// item b reads, at k step p, `x[b·item + pos[o] + rows[p]]`, so no im2col row is made and no B is packed; the
+/// positions of a tile need not be contiguous in x (they cross output rows and strides freely). y is (items, m,
+/// P = pos.len()), each tile stored transposed into its channels' rows, then `epi` per channel.
+///
+/// Bits: every element is `((S_0 + S_1) + …)` over the k blocks at multiples of [`KC`], each summed by FMA in
+/// increasing p from zero, then the epilogue: the sums and order of the packed GEMM of W with the im2col
+/// matrix, independent of the thread count.
+#[allow(clippy::too_many_arguments)]
+pub fn broadcast_conv(
+    w: &ChannelPanels,
+    x: &[f32],
+    item: usize,
+    rows: &[usize],
+    pos: &[usize],
+    y: &mut [f32],
+    epi: Epilogue,
+    parallel: bool,
+) {
+    let (m, k, p) = (w.m, w.k, pos.len());
+    assert!(
+        Kernel::Avx512.is_supported(),
+        "broadcast conv: AVX-512 not supported by this CPU"
+    );
+    assert_eq!(
+        rows.len(),
+        k,
+        "broadcast conv: {} rows for k = {k}",
+        rows.len()
+    );
+    if m == 0 || p == 0 {
+        return;
+    }
+    assert_eq!(
+        y.len() % (m * p),
+        0,
+        "broadcast conv: y is not items x m x P"
+    );
+    let items = y.len() / (m * p);
+    let reach =
+        (items - 1) * item + rows.iter().max().unwrap_or(&0) + pos.iter().max().unwrap_or(&0);
+    assert!(
+        k == 0 || reach < x.len(),
+        "broadcast conv: x is read past its end"
+    );
+    if let Some(bias) = epi.bias {
+        assert_eq!(bias.len(), m, "broadcast conv: bias length");
+    }
+    let tiles = p.div_ceil(BR);
+    let total = items * tiles;
+    let threads = if parallel {
+        rayon::current_num_threads()
+    } else {
+        1
+    };
+    // a task is a range of consecutive tiles (their running sums ≤ 96 KB) under one panel of channels: the
+    // panel's weights are read once per range, so ranges are as long as that allows
+    let per_task = total.min(BROADCAST_TASK_TILES);
+    let (ranges, panels) = (total.div_ceil(per_task), m.div_ceil(BC));
+    let yc = SharedC(y.as_mut_ptr());
+    let run = |task: usize| {
+        let (range, q) = (task / panels, task % panels);
+        let first = range * per_task;
+        let count = per_task.min(total - first);
+        // tile u of the task: item, first position, height, and where its positions' inputs are
+        let place = |u: usize| {
+            let t = first + u;
+            let (b, t0) = (t / tiles, (t % tiles) * BR);
+            let h = BR.min(p - t0);
+            let xb = &x[b * item..];
+            let px: [*const f32; BR] =
+                std::array::from_fn(|i| xb[pos[t0 + i.min(h - 1)]..].as_ptr());
+            (b, t0, h, px)
+        };
+        let places: Vec<_> = (0..count).map(place).collect();
+        let mut acc = vec![0.0f32; count * BR * BC];
+        {
+            let panel = &w.data[q * k * BC..(q + 1) * k * BC];
+            // one k block of the panel (≤ 32 KB) at a time, under every tile of the task
+            for pc in (0..k).step_by(KC) {
+                let kc = KC.min(k - pc);
+                for (u, &(_, _, h, px)) in places.iter().enumerate() {
+                    let tile = BroadcastTile {
+                        kc,
+                        px,
+                        rows: rows[pc..pc + kc].as_ptr(),
+                        w: panel[pc * BC..(pc + kc) * BC].as_ptr(),
+                        acc: acc[u * BR * BC..].as_mut_ptr(),
+                        load: pc > 0,
+                    };
+                    // SAFETY: the tile satisfies BroadcastTile's contract for h rows: px[i] + rows[p] is
+                    // inside x (checked above: reach < x.len()), w has kc·BC floats, acc BR·BC; AVX-512 is
+                    // supported.
+                    unsafe { run_broadcast(&tile, h) };
+                }
+            }
+            let nch = BC.min(m - q * BC);
+            let mut bias = [0.0f32; BC];
+            if let Some(b) = epi.bias {
+                bias[..nch].copy_from_slice(&b[q * BC..q * BC + nch]);
+            }
+            for (u, &(b, t0, h, _)) in places.iter().enumerate() {
+                let out = (b * m + q * BC) * p + t0;
+                // SAFETY: channel rows q·BC.. + nch of item b, columns t0..t0 + h, lie inside y
+                // (items·m·P floats); this task is the only writer of its tiles' columns (tiles are disjoint
+                // position ranges).
+                unsafe {
+                    x86::store_broadcast_tile(
+                        acc[u * BR * BC..].as_ptr(),
+                        h,
+                        bias.as_ptr(),
+                        epi.bias.is_some(),
+                        epi.relu,
+                        yc.at(out),
+                        p,
+                        nch,
+                    )
+                };
+            }
+        }
+    };
+    let tasks = ranges * panels;
+    if threads > 1 {
+        (0..tasks).into_par_iter().for_each(run);
+    } else {
+        (0..tasks).for_each(run);
+    }
+}
+
+/// One call of the broadcast kernel on the first h positions (h ≤ [`BR`]): for i < h, j < [`BC`],
+/// `acc[i·BC + j] (= or += if load) Σ_p px[i][rows[p]] · w[p·BC + j]`.
+///
+/// Contract: `px[i] + rows[p]` is readable for i < h, p < kc; `w` points to kc·BC readable floats; `acc` to
+/// BR·BC writable floats not accessed elsewhere during the call.
+struct BroadcastTile {
+    kc: usize,
+    px: [*const f32; BR],
+    rows: *const usize,
+    w: *const f32,
+    acc: *mut f32,
+    load: bool,
+}
+
+/// Runs the broadcast kernel for tile height h.
+///
+/// # Safety
+/// `t` satisfies [`BroadcastTile`]'s contract for h rows (1 ≤ h ≤ BR) and the CPU supports AVX-512F.
+unsafe fn run_broadcast(t: &BroadcastTile, h: usize) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: forwarded from this function's contract.
+    unsafe {
+        use x86::broadcast_avx512 as k;
+        match h {
+            12 => k::<12>(t),
+            11 => k::<11>(t),
+            10 => k::<10>(t),
+            9 => k::<9>(t),
+            8 => k::<8>(t),
+            7 => k::<7>(t),
+            6 => k::<6>(t),
+            5 => k::<5>(t),
+            4 => k::<4>(t),
+            3 => k::<3>(t),
+            2 => k::<2>(t),
+            1 => k::<1>(t),
+            _ => unreachable!("broadcast tile height {h}"),
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (t, h);
+        unreachable!("no broadcast kernel on this architecture")
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 mod x86 {
-    use super::Tile;
+    use super::{BroadcastTile, Tile};
     use std::arch::x86_64::*;
 
     /// One register-tile kernel: H ≤ MR rows (a panel's last tile may have fewer) x two vectors of LANES
@@ -1520,5 +1805,101 @@ mod x86 {
             out[c + 12] = _mm512_shuffle_f32x4::<0xdd>(v1, w1);
         }
         out
+    }
+
+    /// The broadcast conv kernel ([`super::broadcast_conv`]): H positions x 32 channels, 2·H zmm accumulators;
+    /// per k step one broadcast per position (each from its own place in x) and two weight vectors.
+    ///
+    /// # Safety
+    /// The CPU supports AVX-512F, and `t` satisfies [`BroadcastTile`]'s contract for H rows.
+    #[target_feature(enable = "avx512f")]
+    pub unsafe fn broadcast_avx512<const H: usize>(t: &BroadcastTile) {
+        const { assert!(H >= 1 && H <= 12) };
+        // SAFETY (whole body): px[i] + rows[p] (i < H, p < kc) and w + 32p .. + 32 are readable, acc + 32i .. +
+        // 32 (i < H ≤ 12) writable: the contract.
+        unsafe {
+            let mut c0 = [_mm512_setzero_ps(); H];
+            let mut c1 = [_mm512_setzero_ps(); H];
+            let px: [*const f32; H] = std::array::from_fn(|i| t.px[i]);
+            for p in 0..t.kc {
+                let r = *t.rows.add(p);
+                let w = t.w.add(p * 32);
+                let (b0, b1) = (_mm512_loadu_ps(w), _mm512_loadu_ps(w.add(16)));
+                for i in 0..H {
+                    // one asm block per position: the broadcast and its two FMAs stay together (left to
+                    // itself the compiler hoists all H broadcasts and spills accumulators to make room)
+                    std::arch::asm!(
+                        "vbroadcastss {a}, dword ptr [{p} + 4*{r}]",
+                        "vfmadd231ps {c0}, {a}, {b0}",
+                        "vfmadd231ps {c1}, {a}, {b1}",
+                        a = out(zmm_reg) _,
+                        p = in(reg) px[i],
+                        r = in(reg) r,
+                        b0 = in(zmm_reg) b0,
+                        b1 = in(zmm_reg) b1,
+                        c0 = inout(zmm_reg) c0[i],
+                        c1 = inout(zmm_reg) c1[i],
+                        options(readonly, nostack, preserves_flags),
+                    );
+                }
+            }
+            for i in 0..H {
+                let d = t.acc.add(32 * i);
+                if t.load {
+                    c0[i] = _mm512_add_ps(_mm512_loadu_ps(d), c0[i]);
+                    c1[i] = _mm512_add_ps(_mm512_loadu_ps(d.add(16)), c1[i]);
+                }
+                _mm512_storeu_ps(d, c0[i]);
+                _mm512_storeu_ps(d.add(16), c1[i]);
+            }
+        }
+    }
+
+    /// Stores a broadcast tile (`acc`: h rows of 32 channels) into its channels' rows of y, transposed: channel j
+    /// < nch gets `relu?(acc[i][j] + bias[j])` (bias if `add_bias`) at `y + j·ldy + i` for i < h.
+    ///
+    /// # Safety
+    /// The CPU supports AVX-512F; `acc` has 12·32 readable floats, `bias` 32, and `y + j·ldy .. + h` is writable
+    /// for j < nch ≤ 32 and h ≤ 12.
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::too_many_arguments)]
+    pub unsafe fn store_broadcast_tile(
+        acc: *const f32,
+        h: usize,
+        bias: *const f32,
+        add_bias: bool,
+        relu: bool,
+        y: *mut f32,
+        ldy: usize,
+        nch: usize,
+    ) {
+        let mask: __mmask16 = ((1u32 << h) - 1) as __mmask16;
+        // SAFETY (whole body): reads acc rows i < 12 and bias + 16·half .. + 16, writes h lanes of rows j < nch.
+        unsafe {
+            for half in 0..2 {
+                if 16 * half >= nch {
+                    break;
+                }
+                let bv = _mm512_loadu_ps(bias.add(16 * half));
+                let mut r = [_mm512_setzero_ps(); 16];
+                for (i, v) in r.iter_mut().enumerate().take(h) {
+                    let mut x = _mm512_loadu_ps(acc.add(32 * i + 16 * half));
+                    if add_bias {
+                        x = _mm512_add_ps(x, bv);
+                    }
+                    if relu {
+                        x = _mm512_max_ps(x, _mm512_setzero_ps());
+                    }
+                    *v = x;
+                }
+                for (q, v) in transposed16(r)
+                    .into_iter()
+                    .enumerate()
+                    .take(nch - 16 * half)
+                {
+                    _mm512_mask_storeu_ps(y.add((16 * half + q) * ldy), mask, v);
+                }
+            }
+        }
     }
 }

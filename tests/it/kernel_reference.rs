@@ -4,10 +4,11 @@
 use crate::common::*;
 use go_n3rdet::Tensor;
 use go_n3rdet::kernels::conv::{
-    ConvGeom, conv_backward_data, conv_backward_weight, conv_forward, runs_direct,
-    set_thread_direct_conv, set_thread_im2col_budget,
+    ConvGeom, conv_backward_data, conv_backward_weight, conv_forward, conv_forward_epilogue,
+    runs_broadcast, runs_direct, set_thread_broadcast_conv, set_thread_direct_conv,
+    set_thread_im2col_budget,
 };
-use go_n3rdet::kernels::gemm::{gemm, gemm_into_strided, gemm_matrixmultiply};
+use go_n3rdet::kernels::gemm::{RowEpilogue, gemm, gemm_into_strided, gemm_matrixmultiply};
 use go_n3rdet::kernels::packed::Kernel;
 
 /// Every tap of a conv over x of shape `xs` that falls inside x: `f(b, c, q, r, xi)` for item b, input channel c,
@@ -47,6 +48,25 @@ fn for_each_tap(
 /// The bit patterns of f32 values, for comparisons that must be exact.
 fn bits(v: &[f32]) -> Vec<u32> {
     v.iter().map(|x| x.to_bits()).collect()
+}
+
+/// A conv's weight gradient by its definition, in f64: dW[o][c][r] = Σ dy[b][o][q] · x[b][c][the tap of q and
+/// r] over the taps inside x.
+fn weight_gradient_by_definition(x: &[f64], dy: &[f64], g: &ConvGeom) -> Vec<f64> {
+    let (np, kk) = (g.p_out(), g.k.iter().product::<usize>());
+    let mut want = vec![0.0f64; g.cout * g.kdim()];
+    for o in 0..g.cout {
+        for_each_tap(
+            [g.n, g.cin, g.ins[0], g.ins[1], g.ins[2]],
+            g.k,
+            g.stride,
+            g.pad,
+            |b, c, q, r, xi| {
+                want[(o * g.cin + c) * kk + r] += dy[(b * g.cout + o) * np + q] * x[xi];
+            },
+        );
+    }
+    want
 }
 
 /// Direct 3D convolution in f64 by its definition.
@@ -244,11 +264,13 @@ fn direct_conv_matches_im2col_bit_for_bit() {
         );
         let run = |direct, threads| {
             in_pool(threads, || {
+                set_thread_broadcast_conv(Some(false));
                 set_thread_direct_conv(Some(direct));
                 assert_eq!(runs_direct(&g), direct && Kernel::detected().is_some());
                 let y = conv_forward(x32.data(), w32.data(), Some(b32.data()), &g);
                 let dx = conv_backward_data(dy32.data(), w32.data(), &g);
                 set_thread_direct_conv(None);
+                set_thread_broadcast_conv(None);
                 (y, dx)
             })
         };
@@ -283,6 +305,107 @@ fn direct_conv_matches_im2col_bit_for_bit() {
     }
 }
 
+/// Broadcast convolutions (tiles of 12 output positions x 32 output channels, each position's input broadcast
+/// from the zero-padded input split into the stride's phases) give the same bits as implicit im2col, forward
+/// with a bias and a ReLU in the store and for the input gradient of same-size convs (the forward of the
+/// flipped weights), and match the definition, as does the weight gradient (12 taps x 32 channels per tile, the
+/// reduction over the positions of all items); on 1 and 2 threads. Output channels of 1, 7, 32, 33 and 70
+/// (partial, whole, one-and-a-bit and three panels), output positions per item of 4 to 784 (tiles of 12 and a
+/// shorter last one, tiles whose positions cross output rows and items), several k blocks (k = 1728 and 324),
+/// 2D and 3D, a 7x7 and a 5x5 kernel, an unpadded 3x3x3, strides of 2 (a stem, a 3x3x3, x only).
+#[test]
+fn broadcast_conv_matches_im2col_bit_for_bit() {
+    let cases = [
+        // (n, cin, cout, ins, k, stride, pad)
+        (2, 12, 13, [5, 9, 16], [3, 3, 3], [1, 1, 1], [1, 1, 1]),
+        (1, 64, 33, [4, 6, 7], [3, 3, 3], [1, 1, 1], [1, 1, 1]),
+        (3, 5, 70, [1, 4, 5], [1, 3, 3], [1, 1, 1], [0, 1, 1]),
+        (1, 3, 32, [1, 28, 28], [1, 3, 3], [1, 1, 1], [0, 1, 1]),
+        (2, 4, 1, [1, 7, 9], [1, 3, 3], [1, 2, 2], [0, 1, 1]),
+        (2, 5, 7, [1, 7, 8], [1, 5, 5], [1, 1, 1], [0, 2, 2]),
+        (1, 4, 9, [3, 8, 26], [3, 3, 3], [1, 1, 1], [0, 0, 0]),
+        (2, 3, 5, [1, 21, 32], [1, 7, 7], [1, 2, 2], [0, 3, 3]),
+        (1, 4, 40, [6, 9, 16], [3, 3, 3], [2, 2, 2], [1, 1, 1]),
+        (1, 3, 4, [1, 5, 31], [1, 3, 3], [1, 1, 2], [0, 1, 1]),
+    ];
+    for (i, &(n, cin, cout, ins, k, s, p)) in cases.iter().enumerate() {
+        let g = ConvGeom::new(n, cin, cout, ins, k, s, p);
+        let x = rt(
+            &[n, cin, ins[0], ins[1], ins[2]],
+            -1.0,
+            1.0,
+            1600 + i as u64,
+        );
+        let w = rt(&[cout, cin, k[0], k[1], k[2]], -1.0, 1.0, 1700 + i as u64);
+        let b = rt(&[cout], -1.0, 1.0, 1800 + i as u64);
+        let dy = rt(&[n * cout * g.p_out()], -1.0, 1.0, 1900 + i as u64);
+        let (x32, w32, b32, dy32) = (
+            x.cast::<f32>(),
+            w.cast::<f32>(),
+            b.cast::<f32>(),
+            dy.cast::<f32>(),
+        );
+        let run = |broadcast, threads| {
+            in_pool(threads, || {
+                set_thread_broadcast_conv(Some(broadcast));
+                set_thread_direct_conv(Some(false));
+                assert_eq!(
+                    runs_broadcast(&g),
+                    broadcast && Kernel::detected() == Some(Kernel::Avx512)
+                );
+                let epi = RowEpilogue {
+                    bias: Some(b32.data()),
+                    relu: true,
+                };
+                let y = conv_forward(x32.data(), w32.data(), Some(b32.data()), &g);
+                let yr = conv_forward_epilogue(x32.data(), w32.data(), epi, &g);
+                let dx = conv_backward_data(dy32.data(), w32.data(), &g);
+                let dw = conv_backward_weight(x32.data(), dy32.data(), &g);
+                set_thread_direct_conv(None);
+                set_thread_broadcast_conv(None);
+                (y, yr, dx, dw)
+            })
+        };
+        let (y0, yr0, dx0, _) = run(false, 2);
+        let (y1, yr1, dx1, dw1) = run(true, 2);
+        let (y2, yr2, dx2, dw2) = run(true, 1);
+        assert_eq!(bits(&y0), bits(&y1), "case {i}: forward bits");
+        assert_eq!(bits(&yr0), bits(&yr1), "case {i}: forward + ReLU bits");
+        assert_eq!(bits(&dx0), bits(&dx1), "case {i}: input-gradient bits");
+        assert_eq!(bits(&y1), bits(&y2), "case {i}: forward, 1 vs 2 threads");
+        assert_eq!(bits(&yr1), bits(&yr2), "case {i}: ReLU, 1 vs 2 threads");
+        assert_eq!(bits(&dx1), bits(&dx2), "case {i}: dX, 1 vs 2 threads");
+        assert_eq!(bits(&dw1), bits(&dw2), "case {i}: dW, 1 vs 2 threads");
+        let want_dw = weight_gradient_by_definition(x.data(), dy.data(), &g);
+        let reduction = (n * g.p_out()) as f64;
+        let err = want_dw
+            .iter()
+            .zip(&dw1)
+            .map(|(a, &b)| (a - b as f64).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            err < 1e-6 * reduction,
+            "case {i}: broadcast dW error {err} over {reduction} terms"
+        );
+        assert!(dw1.iter().any(|v| v.abs() > 1.0));
+        let xs = [n, cin, ins[0], ins[1], ins[2]];
+        let ws = [cout, cin, k[0], k[1], k[2]];
+        let (want, _) = naive_conv3d(x.data(), xs, w.data(), ws, Some(b.data()), s, p);
+        let err = want
+            .iter()
+            .zip(&y1)
+            .map(|(a, &b)| (a - b as f64).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            err < 1e-5 * g.kdim() as f64,
+            "case {i}: broadcast forward error {err}"
+        );
+        assert!(yr1.iter().zip(&y1).all(|(&r, &y)| r == y.max(0.0)));
+        assert!(yr1.contains(&0.0) && yr1.iter().any(|&v| v > 0.5));
+        assert!(dx1.iter().any(|v| v.abs() > 0.5));
+    }
+}
+
 /// The weight gradient of a conv that runs direct (on AVX-512: colᵀ packed straight from the zero-padded input,
 /// one product per item) against its definition in f64, and bit for bit on 1 and 2 threads: output rows of 16
 /// (register transposes) and of 20 (one position at a time), several k blocks per item, partial column panels,
@@ -308,29 +431,17 @@ fn direct_weight_gradient_matches_its_definition() {
         let (x32, dy32) = (x.cast::<f32>(), dy.cast::<f32>());
         let run = |threads| {
             in_pool(threads, || {
+                set_thread_broadcast_conv(Some(false));
                 set_thread_direct_conv(Some(true));
                 let dw = conv_backward_weight(x32.data(), dy32.data(), &g);
                 set_thread_direct_conv(None);
+                set_thread_broadcast_conv(None);
                 dw
             })
         };
         let (dw2, dw1) = (run(2), run(1));
         assert_eq!(bits(&dw1), bits(&dw2), "case {i}: 1 vs 2 threads");
-        // dW[o][c][r] = Σ dy[b][o][q] · x[b][c][the tap of q and r] over the taps inside x
-        let (np, kk) = (g.p_out(), k.iter().product::<usize>());
-        let mut want = vec![0.0f64; cout * g.kdim()];
-        for o in 0..cout {
-            for_each_tap(
-                [n, cin, ins[0], ins[1], ins[2]],
-                k,
-                s,
-                p,
-                |b, c, q, r, xi| {
-                    want[(o * cin + c) * kk + r] +=
-                        dy.data()[(b * cout + o) * np + q] * x.data()[xi];
-                },
-            );
-        }
+        let want = weight_gradient_by_definition(x.data(), dy.data(), &g);
         let reduction = (n * g.p_out()) as f64;
         let err = want
             .iter()
