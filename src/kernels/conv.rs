@@ -1487,6 +1487,9 @@ pub fn conv_backward_data<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Vec<T> {
     if let Some(g1) = g.strided_pointwise() {
         return unsubsample(&conv_backward_data(dy, w, &g1), g);
     }
+    if let Some(dx) = conv_backward_data_broadcast(dy, w, g) {
+        return dx;
+    }
     let mut dx = vec![T::zero(); g.n * g.cin * pin];
     let par = gemm_par();
     let tile = g.tile_cols::<T>();
@@ -1529,6 +1532,94 @@ pub fn conv_backward_data<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Vec<T> {
         col2im_add(&mut dcol, g, segs, width, &mut dx);
     }
     dx
+}
+
+/// The input gradient of a conv that is not same-size (the strided convs, and so the forward of a transposed
+/// conv) as broadcast products ([`broadcast_conv`]), one per phase of the input, with no dcol buffer and no
+/// col2im (docs/architecture.md "The packed GEMM", broadcast convolutions). Along an axis of stride s, input
+/// position i (padded u = i + p = s·t + f) is reached only by the taps r = f + s·m, from output t - m:
+/// dX[c, i] = Σ_o Σ_m w[o, c, f + s·m] · dY[o, t - m]. For each phase f the positions of that phase are the
+/// tiles' positions (window origin t in dY zero-padded by `pad`), the rows (o, m) the reduction, the channels
+/// c the vectors; the result is scattered to the phase's places in dX. None unless both channel counts are at
+/// most [`BROADCAST_MAX_CHANNELS`] (cin the product's channels, cout·taps its reduction, over a dY that the
+/// tiles reread: with 256 output channels, ResNet-18's layer3.0.conv1 and the neck's down2.conv0 ran 1.2x and
+/// 1.7x slower than on col2im), on the AVX-512 kernel, T is f32, and `broadcast_applies`.
+fn conv_backward_data_broadcast<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Option<Vec<T>> {
+    let (dy32, w32) = (as_f32(dy)?, as_f32(w)?);
+    let rule = g.cin <= BROADCAST_MAX_CHANNELS && g.cout <= BROADCAST_MAX_CHANNELS;
+    if g.same_size() || !broadcast_applies(g, rule) {
+        return None;
+    }
+    let (s, k, p, ins) = (g.stride, g.k, g.pad, g.ins);
+    // enough zeros on each side of dY for the lowest tap (t - m ≥ -(⌈k/s⌉ - 1)) and the last input (t ≤ last)
+    let pad = [0, 1, 2].map(|a| {
+        let last = (ins[a] - 1 + p[a]) / s[a];
+        (k[a].div_ceil(s[a]) - 1).max((last + 1).saturating_sub(g.outs[a]))
+    });
+    let gy = ConvGeom::new(g.n, g.cout, g.cout, g.outs, [1, 1, 1], [1, 1, 1], pad);
+    let yq = Phases::new(dy32, &gy, 0);
+    let [_, hq, wq] = yq.dims;
+    let (kk, pin) = (g.kk(), g.p_in());
+    let mut dx = vec![T::zero(); g.n * g.cin * pin];
+    let dx32 = as_f32_mut(&mut dx)?;
+    let par = !matches!(gemm_par(), faer::Par::Seq);
+    for phase in 0..s.iter().product::<usize>() {
+        let f = [phase / (s[1] * s[2]), phase / s[2] % s[1], phase % s[2]];
+        // taps of the phase per axis, and its input indices
+        let taps = [0, 1, 2].map(|a| k[a].saturating_sub(f[a]).div_ceil(s[a]));
+        let idx = [0, 1, 2].map(|a| {
+            (0..ins[a])
+                .filter(|&i| (i + p[a]) % s[a] == f[a])
+                .collect::<Vec<_>>()
+        });
+        if taps.contains(&0) || idx.iter().any(Vec::is_empty) {
+            continue; // no tap reaches these inputs: their gradient stays zero
+        }
+        let (mut pos, mut dst) = (Vec::new(), Vec::new());
+        for &iz in &idx[0] {
+            for &iy in &idx[1] {
+                for &ix in &idx[2] {
+                    let t = [0, 1, 2].map(|a| ([iz, iy, ix][a] + p[a]) / s[a]);
+                    pos.push((t[0] * hq + t[1]) * wq + t[2]);
+                    dst.push((iz * ins[1] + iy) * ins[2] + ix);
+                }
+            }
+        }
+        let sub = taps.iter().product::<usize>();
+        let step = |q: usize| {
+            let r = q % sub;
+            (
+                q / sub,
+                [r / (taps[1] * taps[2]), r / taps[2] % taps[1], r % taps[2]],
+            )
+        };
+        let rows: Vec<usize> = (0..g.cout * sub)
+            .map(|q| {
+                let (o, m) = step(q);
+                o * yq.channel + ((pad[0] - m[0]) * hq + pad[1] - m[1]) * wq + pad[2] - m[2]
+            })
+            .collect();
+        let weights = ChannelPanels::from_fn(g.cin, g.cout * sub, |c, q| {
+            let (o, m) = step(q);
+            let r = [0, 1, 2].map(|a| f[a] + s[a] * m[a]);
+            w32[(o * g.cin + c) * kk + (r[0] * k[1] + r[1]) * k[2] + r[2]]
+        });
+        let mut y = vec![0.0f32; g.n * g.cin * pos.len()];
+        broadcast_conv(
+            &weights,
+            &yq.data,
+            g.cout * yq.channel,
+            &rows,
+            &pos,
+            &mut y,
+            Default::default(),
+            par,
+        );
+        dx32.par_chunks_mut(pin)
+            .zip(y.par_chunks(pos.len()))
+            .for_each(|(d, v)| dst.iter().zip(v).for_each(|(&i, &x)| d[i] = x));
+    }
+    Some(dx)
 }
 
 /// The weights of a same-size, stride-1 conv's adjoint: `v[c][o][kk - 1 - r] = w[o][c][r]` (input and output

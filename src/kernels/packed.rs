@@ -1249,7 +1249,7 @@ struct TileArgs<'a> {
 const BR: usize = 12;
 /// Tile columns (output channels) of the broadcast product: two AVX-512 vectors.
 const BC: usize = 32;
-/// Most tiles one task of the broadcast product covers (their running sums: 1.5 KB each).
+/// Most (tile, panel) pairs one task of the broadcast product covers (their running sums: 1.5 KB each).
 const BROADCAST_TASK_TILES: usize = 64;
 
 /// A (m x k) as the broadcast product's right operand ([`broadcast_conv`]): panels of [`BC`] rows, each stored
@@ -1403,13 +1403,14 @@ pub fn broadcast_conv(
     } else {
         1
     };
-    // a task is a range of consecutive tiles (their running sums ≤ 96 KB) under one panel of channels: the
-    // panel's weights are read once per range, so ranges are as long as that allows
-    let per_task = total.min(BROADCAST_TASK_TILES);
-    let (ranges, panels) = (total.div_ceil(per_task), m.div_ceil(BC));
+    // a task is a range of consecutive tiles under every panel of channels (their running sums ≤ 96 KB), k
+    // block by k block: the range's inputs for one k block are read from L1/L2 by all panels, each panel's
+    // block (32 KB) by all tiles
+    let panels = m.div_ceil(BC);
+    let per_task = total.min((BROADCAST_TASK_TILES / panels).max(1));
     let yc = SharedC(y.as_mut_ptr());
-    let run = |task: usize| {
-        let (range, q) = (task / panels, task % panels);
+    let run = |range: usize| {
+        let qs = 0..panels;
         let first = range * per_task;
         let count = per_task.min(total - first);
         // tile u of the task: item, first position, height, and where its positions' inputs are
@@ -1423,19 +1424,19 @@ pub fn broadcast_conv(
             (b, t0, h, px)
         };
         let places: Vec<_> = (0..count).map(place).collect();
-        let mut acc = vec![0.0f32; count * BR * BC];
-        {
-            let panel = &w.data[q * k * BC..(q + 1) * k * BC];
-            // one k block of the panel (≤ 32 KB) at a time, under every tile of the task
-            for pc in (0..k).step_by(KC) {
-                let kc = KC.min(k - pc);
+        let mut acc = vec![0.0f32; qs.len() * count * BR * BC];
+        // one k block (≤ 32 KB of each panel) at a time, under every tile of the task
+        for pc in (0..k).step_by(KC) {
+            let kc = KC.min(k - pc);
+            for (qi, q) in qs.clone().enumerate() {
+                let panel = &w.data[q * k * BC..(q + 1) * k * BC];
                 for (u, &(_, _, h, px)) in places.iter().enumerate() {
                     let tile = BroadcastTile {
                         kc,
                         px,
                         rows: rows[pc..pc + kc].as_ptr(),
                         w: panel[pc * BC..(pc + kc) * BC].as_ptr(),
-                        acc: acc[u * BR * BC..].as_mut_ptr(),
+                        acc: acc[(qi * count + u) * BR * BC..].as_mut_ptr(),
                         load: pc > 0,
                     };
                     // SAFETY: the tile satisfies BroadcastTile's contract for h rows: px[i] + rows[p] is
@@ -1444,6 +1445,8 @@ pub fn broadcast_conv(
                     unsafe { run_broadcast(&tile, h) };
                 }
             }
+        }
+        for (qi, q) in qs.enumerate() {
             let nch = BC.min(m - q * BC);
             let mut bias = [0.0f32; BC];
             if let Some(b) = epi.bias {
@@ -1456,7 +1459,7 @@ pub fn broadcast_conv(
                 // position ranges).
                 unsafe {
                     x86::store_broadcast_tile(
-                        acc[u * BR * BC..].as_ptr(),
+                        acc[(qi * count + u) * BR * BC..].as_ptr(),
                         h,
                         bias.as_ptr(),
                         epi.bias.is_some(),
@@ -1469,7 +1472,7 @@ pub fn broadcast_conv(
             }
         }
     };
-    let tasks = ranges * panels;
+    let tasks = total.div_ceil(per_task);
     if threads > 1 {
         (0..tasks).into_par_iter().for_each(run);
     } else {

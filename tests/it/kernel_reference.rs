@@ -50,6 +50,25 @@ fn bits(v: &[f32]) -> Vec<u32> {
     v.iter().map(|x| x.to_bits()).collect()
 }
 
+/// A conv's input gradient by its definition, in f64: dX[b][c][i] = Σ dy[b][o][q] · w[o][c][r] over the output
+/// positions q and taps r that read input i.
+fn input_gradient_by_definition(dy: &[f64], w: &[f64], g: &ConvGeom) -> Vec<f64> {
+    let (np, kk) = (g.p_out(), g.k.iter().product::<usize>());
+    let mut want = vec![0.0f64; g.n * g.cin * g.p_in()];
+    for o in 0..g.cout {
+        for_each_tap(
+            [g.n, g.cin, g.ins[0], g.ins[1], g.ins[2]],
+            g.k,
+            g.stride,
+            g.pad,
+            |b, c, q, r, xi| {
+                want[xi] += dy[(b * g.cout + o) * np + q] * w[(o * g.cin + c) * kk + r];
+            },
+        );
+    }
+    want
+}
+
 /// A conv's weight gradient by its definition, in f64: dW[o][c][r] = Σ dy[b][o][q] · x[b][c][the tap of q and
 /// r] over the taps inside x.
 fn weight_gradient_by_definition(x: &[f64], dy: &[f64], g: &ConvGeom) -> Vec<f64> {
@@ -308,11 +327,13 @@ fn direct_conv_matches_im2col_bit_for_bit() {
 /// Broadcast convolutions (tiles of 12 output positions x 32 output channels, each position's input broadcast
 /// from the zero-padded input split into the stride's phases) give the same bits as implicit im2col, forward
 /// with a bias and a ReLU in the store and for the input gradient of same-size convs (the forward of the
-/// flipped weights), and match the definition, as does the weight gradient (12 taps x 32 channels per tile, the
-/// reduction over the positions of all items); on 1 and 2 threads. Output channels of 1, 7, 32, 33 and 70
+/// flipped weights), and match the definition, as do the input gradient of strided convs (one broadcast product
+/// per phase of the input) and the weight gradient (12 taps x 32 channels per tile, the reduction over the
+/// positions of all items); on 1 and 2 threads. Output channels of 1, 7, 32, 33 and 70
 /// (partial, whole, one-and-a-bit and three panels), output positions per item of 4 to 784 (tiles of 12 and a
-/// shorter last one, tiles whose positions cross output rows and items), several k blocks (k = 1728 and 324),
-/// 2D and 3D, a 7x7 and a 5x5 kernel, an unpadded 3x3x3, strides of 2 (a stem, a 3x3x3, x only).
+/// shorter last one, tiles whose positions cross output rows), several k blocks (k = 1728 and 324), 2D and 3D,
+/// a 7x7 and a 5x5 kernel, an unpadded 3x3x3, strides of 2 (a stem, a 3x3x3, x only, a 2x2x2 with one tap per
+/// phase, odd input sizes), input channels over two panels.
 #[test]
 fn broadcast_conv_matches_im2col_bit_for_bit() {
     let cases = [
@@ -327,6 +348,9 @@ fn broadcast_conv_matches_im2col_bit_for_bit() {
         (2, 3, 5, [1, 21, 32], [1, 7, 7], [1, 2, 2], [0, 3, 3]),
         (1, 4, 40, [6, 9, 16], [3, 3, 3], [2, 2, 2], [1, 1, 1]),
         (1, 3, 4, [1, 5, 31], [1, 3, 3], [1, 1, 2], [0, 1, 1]),
+        // a transposed conv's adjoint (2x2x2/2, one tap per phase), and input channels over two panels
+        (2, 6, 5, [4, 6, 8], [2, 2, 2], [2, 2, 2], [0, 0, 0]),
+        (1, 40, 8, [1, 9, 10], [1, 3, 3], [1, 2, 2], [0, 1, 1]),
     ];
     for (i, &(n, cin, cout, ins, k, s, p)) in cases.iter().enumerate() {
         let g = ConvGeom::new(n, cin, cout, ins, k, s, p);
@@ -371,7 +395,20 @@ fn broadcast_conv_matches_im2col_bit_for_bit() {
         let (y2, yr2, dx2, dw2) = run(true, 1);
         assert_eq!(bits(&y0), bits(&y1), "case {i}: forward bits");
         assert_eq!(bits(&yr0), bits(&yr1), "case {i}: forward + ReLU bits");
-        assert_eq!(bits(&dx0), bits(&dx1), "case {i}: input-gradient bits");
+        // a same-size conv's dX is a forward conv (im2col's bits); a strided one sums per phase
+        if s == [1, 1, 1] && g.outs == ins {
+            assert_eq!(bits(&dx0), bits(&dx1), "case {i}: input-gradient bits");
+        }
+        let want_dx = input_gradient_by_definition(dy.data(), w.data(), &g);
+        let err = want_dx
+            .iter()
+            .zip(&dx1)
+            .map(|(a, &b)| (a - b as f64).abs())
+            .fold(0.0, f64::max);
+        assert!(
+            err < 1e-5 * (g.cout * g.k.iter().product::<usize>()) as f64,
+            "case {i}: broadcast dX error {err}"
+        );
         assert_eq!(bits(&y1), bits(&y2), "case {i}: forward, 1 vs 2 threads");
         assert_eq!(bits(&yr1), bits(&yr2), "case {i}: ReLU, 1 vs 2 threads");
         assert_eq!(bits(&dx1), bits(&dx2), "case {i}: dX, 1 vs 2 threads");
