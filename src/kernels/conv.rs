@@ -13,6 +13,13 @@
 //! (a multiple of 8 on AVX2), the f32 forward does not make im2col rows at all: the GEMM reads them in place
 //! from the zero-padded input split into the stride's phases (`conv_direct`, direct convolutions), and a
 //! same-size conv's dX, a forward conv, does too.
+//!
+//! On the AVX-512 kernel a broadcast product comes before both (`conv_broadcast`, broadcast convolutions):
+//! tiles of 12 output positions x 32 output channels, each position's input broadcast from the phase-split
+//! input. It runs the forward (and the same-size dX) of convs of at most 128 output channels, the dX of strided
+//! convs with at most 128 channels on both sides (one product per input phase,
+//! `conv_backward_data_broadcast`), and every weight gradient (taps x channels tiles over all positions,
+//! `conv_backward_weight_broadcast`).
 
 use rayon::prelude::*;
 
@@ -1649,9 +1656,6 @@ pub fn conv_backward_weight<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Vec<T>
     if let Some(dw) = conv_backward_weight_broadcast(x, dy, g) {
         return dw;
     }
-    if let Some(dw) = conv_backward_weight_direct(x, dy, g) {
-        return dw;
-    }
     let (p, pin, kd) = (g.p_out(), g.p_in(), g.kdim());
     let mut dw = vec![T::zero(); g.cout * kd];
     let par = gemm_par();
@@ -1735,40 +1739,6 @@ fn conv_backward_weight_broadcast<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> 
         Default::default(),
         !matches!(gemm_par(), faer::Par::Seq),
     );
-    Some(dw)
-}
-
-/// The weight gradient of a conv that runs direct ([`runs_direct`]), on the AVX-512 kernel: dW = Σ_b dY_b ·
-/// col(x_b)ᵀ, one product per item, whose B (colᵀ) is packed straight from the zero-padded input split into
-/// phases (`Rhs::ShiftedTransposed`: 16 positions x 16 im2col rows per register transpose), with no im2col row
-/// written first (docs/architecture.md "The packed GEMM", direct convolutions). The items add into dW in order.
-/// The values are im2col's, but the k blocks start at each item's first position rather than at each im2col
-/// tile's, so the sums are grouped differently and the bits differ from the im2col path's (they do not depend
-/// on the thread count). None when the conv does not run direct, on AVX2, or for f64.
-fn conv_backward_weight_direct<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Option<Vec<T>> {
-    let (kernel, x32, dy32) = (Kernel::detected()?, as_f32(x)?, as_f32(dy)?);
-    if kernel != Kernel::Avx512 || !runs_direct(g) {
-        return None;
-    }
-    let (p, kd) = (g.p_out(), g.kdim());
-    // every window lies inside its channel's padded volume: no slack
-    let xq = Phases::new(x32, g, 0);
-    let (rows, starts) = xq.windows(g, 1);
-    let mut dw = vec![T::zero(); g.cout * kd];
-    let dw32 = as_f32_mut(&mut dw)?;
-    let par = gemm_par();
-    for b in 0..g.n {
-        let src = Shifted {
-            data: &xq.data[b * g.cin * xq.channel..],
-            rows: &rows,
-            run: g.outs[2],
-            starts: &starts,
-        };
-        let dyb = &dy32[b * g.cout * p..(b + 1) * g.cout * p];
-        let lhs = Lhs::new(Operand::rows(dyb, p), g.cout, p);
-        let rhs = Rhs::ShiftedTransposed(&src);
-        lhs.mul_generated(kd, rhs, dw32, kd, true, RowEpilogue::NONE, par);
-    }
     Some(dw)
 }
 

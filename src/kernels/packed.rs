@@ -218,9 +218,6 @@ pub enum Rhs<'a> {
     RowsTransposed(&'a dyn RowSource),
     /// B read in place, never packed (a direct convolution over a zero-padded input).
     Shifted(&'a Shifted<'a>),
-    /// B is the transpose of a shifted source: `B[p, j] = data[rows[j] + base(p)]`, packed straight from
-    /// `data` (a direct weight gradient: k runs over output positions, n over im2col rows).
-    ShiftedTransposed(&'a Shifted<'a>),
 }
 
 /// A B operand whose rows are shifted windows of one buffer: `B[p, j] = data[rows[p] + base(j)]`, where the
@@ -448,9 +445,6 @@ pub fn gemm_prepacked(
     if let Rhs::Shifted(s) = &b {
         check_shifted(s, k, n, kernel.nr());
     }
-    if let Rhs::ShiftedTransposed(s) = &b {
-        check_shifted_transposed(s, k, n);
-    }
     if let Some(bias) = epi.bias {
         assert_eq!(bias.len(), m, "gemm_packed: bias length");
     }
@@ -560,19 +554,6 @@ fn check_shifted(s: &Shifted, k: usize, n: usize, nr: usize) {
     assert!(
         reach <= s.data.len(),
         "gemm_packed: shifted B reads past its buffer"
-    );
-}
-
-/// Checks a transposed shifted B (k positions x n rows) against its shape and its buffer.
-fn check_shifted_transposed(s: &Shifted, k: usize, n: usize) {
-    assert!(
-        s.rows.len() == n && s.run > 0 && s.starts.len() * s.run == k,
-        "gemm_packed: transposed shifted B does not have shape {k} x {n}"
-    );
-    let reach = s.rows.iter().max().unwrap_or(&0) + s.starts.iter().max().unwrap_or(&0) + s.run;
-    assert!(
-        reach <= s.data.len(),
-        "gemm_packed: transposed shifted B reads past its buffer"
     );
 }
 
@@ -810,65 +791,9 @@ fn pack_b<'b>(
                 pack(&v, 0, kc, 0..w, &mut out[jp * kc * nr..(jp + 1) * kc * nr]);
             }
         }
-        Rhs::ShiftedTransposed(s) => {
-            for (jp, j0) in cols.clone().step_by(nr).enumerate() {
-                let w = nr.min(cols.end - j0);
-                let dst = &mut out[jp * kc * nr..(jp + 1) * kc * nr];
-                pack_shifted_transposed(kernel, s, pc, kc, j0, w, dst);
-            }
-        }
         Rhs::Shifted(_) => unreachable!("a shifted B is read in place (Block::run_shifted)"),
     }
     out
-}
-
-/// One `kc x NR` panel of a transposed shifted B: rows pc..pc+kc (output positions), columns j0..j0+w (im2col
-/// rows), zero past w. On the AVX-512 kernel, a whole panel's positions go 16 at a time by register transposes
-/// of 16 windows each (16 positions inside one run are contiguous in every window); the rest one by one.
-fn pack_shifted_transposed(
-    kernel: Kernel,
-    s: &Shifted,
-    pc: usize,
-    kc: usize,
-    j0: usize,
-    w: usize,
-    dst: &mut [f32],
-) {
-    let nr = kernel.nr();
-    assert!(dst.len() == kc * nr && w <= nr);
-    let base = |p: usize| s.starts[p / s.run] + p % s.run;
-    let simd = cfg!(target_arch = "x86_64")
-        && kernel == Kernel::Avx512
-        && w == nr
-        && s.run.is_multiple_of(16)
-        && pc.is_multiple_of(16);
-    let p0 = if simd { kc / 16 * 16 } else { 0 };
-    for p in (0..p0).step_by(16) {
-        // positions pc + p .. + 16 start a group of 16 and runs are whole groups: one run, contiguous
-        let b = base(pc + p);
-        for h in (0..nr).step_by(16) {
-            let src: [*const f32; 16] =
-                std::array::from_fn(|jj| s.data[s.rows[j0 + h + jj] + b..][..16].as_ptr());
-            let d = dst[p * nr + h..(p + 15) * nr + h + 16].as_mut_ptr();
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: the AVX-512 kernel is in use, so the CPU has AVX-512F (PackedA::new asserts it); each
-            // source is 16 readable floats (the slices above) and the destination rows p..p + 16 at columns
-            // h..h + 16 lie inside the panel (the slice above), which is not `data`.
-            unsafe {
-                x86::transpose16_rows(&src, d, nr)
-            };
-            #[cfg(not(target_arch = "x86_64"))]
-            let _ = (src, d);
-        }
-    }
-    for p in p0..kc {
-        let b = base(pc + p);
-        let d = &mut dst[p * nr..(p + 1) * nr];
-        for (j, v) in d[..w].iter_mut().enumerate() {
-            *v = s.data[s.rows[j0 + j] + b];
-        }
-        d[w..].fill(0.0);
-    }
 }
 
 /// [`pack_b`] for a compile-time panel width (so that a full row of a panel is copied as a fixed-size array,

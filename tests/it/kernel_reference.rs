@@ -443,12 +443,11 @@ fn broadcast_conv_matches_im2col_bit_for_bit() {
     }
 }
 
-/// The weight gradient of a conv that runs direct (on AVX-512: colᵀ packed straight from the zero-padded input,
-/// one product per item) against its definition in f64, and bit for bit on 1 and 2 threads: output rows of 16
-/// (register transposes) and of 20 (one position at a time), several k blocks per item, partial column panels,
-/// two items, strides of 2, a 2D conv. On AVX2 the im2col path runs, checked the same way.
+/// The weight gradient on the im2col path (the broadcast path forbidden: colᵀ's rows made per tile and packed
+/// by register transposes) against its definition in f64, and bit for bit on 1 and 2 threads: output rows of
+/// 16 and of 20, several k blocks per item, partial column panels, two items, strides of 2, a 2D conv.
 #[test]
-fn direct_weight_gradient_matches_its_definition() {
+fn im2col_weight_gradient_matches_its_definition() {
     let cases = [
         // (n, cin, cout, ins, k, stride, pad)
         (2, 5, 7, [4, 6, 16], [3, 3, 3], [1, 1, 1], [1, 1, 1]),
@@ -469,9 +468,7 @@ fn direct_weight_gradient_matches_its_definition() {
         let run = |threads| {
             in_pool(threads, || {
                 set_thread_broadcast_conv(Some(false));
-                set_thread_direct_conv(Some(true));
                 let dw = conv_backward_weight(x32.data(), dy32.data(), &g);
-                set_thread_direct_conv(None);
                 set_thread_broadcast_conv(None);
                 dw
             })
