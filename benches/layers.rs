@@ -7,14 +7,16 @@
 //! Run: `cargo bench --bench layers` (under a minute; `-- resnet18` or `-- neck` for one piece, `-- "layer4 3x3"`
 //! for the convs whose name contains it; `-- resnet50` for ResNet-50's convs, not in the default run).
 //! Each figure is the median of at least 3 calls and 0.5 s, after one warm-up call. `-- --ab-direct` (with or
-//! without a filter) instead times each conv's forward and dX on the im2col and the direct path in turn.
+//! without a filter) instead times each conv's forward and dX on the im2col and the direct path in turn,
+//! `-- --ab-broadcast` its forward, dX and dW on the im2col and the broadcast path (the other special path
+//! forbidden in both).
 
 use std::hint::black_box;
 use std::time::Instant;
 
 use go_n3rdet::kernels::conv::{
-    ConvGeom, conv_backward_data, conv_backward_weight, conv_forward, runs_direct,
-    set_thread_direct_conv,
+    ConvGeom, conv_backward_data, conv_backward_weight, conv_forward,
+    runs_broadcast_weight_gradient, runs_direct, set_thread_broadcast_conv, set_thread_direct_conv,
 };
 use go_n3rdet::kernels::gemm::{gemm, gemm_par};
 use go_n3rdet::kernels::packed::Kernel;
@@ -314,45 +316,61 @@ fn setup(l: &Layer) -> (ConvGeom, Vec<f32>, Vec<f32>, Vec<f32>) {
     (g, x, w, dy)
 }
 
-/// `--ab-direct`: each conv's forward and dX with the direct path forbidden (A) and forced (B), one call of
-/// each in turn (A B B A ...) so that the host's swings fall on both alike; medians of 12 calls each.
-fn ab_direct(layers: &[&Layer]) {
-    println!("\n| conv | fwd im2col / direct ms | ratio | dX im2col / direct ms | ratio |");
-    println!("|---|---|---|---|---|");
+/// A path that `--ab-direct` or `--ab-broadcast` forbids (A) and forces (B): its name, its thread switch, and
+/// whether a conv can take it at all.
+struct Path {
+    name: &'static str,
+    switch: fn(Option<bool>),
+    possible: fn(&ConvGeom) -> bool,
+    /// The passes it changes: forward and dX, or also dW.
+    passes: usize,
+}
+
+/// `--ab-direct` / `--ab-broadcast`: each conv's forward and dX (and dW for the broadcast path) with the path
+/// forbidden (A) and forced (B), the other special path forbidden in both, one call of each in turn (A B B A ...) so that the host's
+/// swings fall on both alike; medians of 12 calls each.
+fn ab_path(layers: &[&Layer], path: &Path, other: fn(Option<bool>)) {
+    let n = path.name;
+    println!(
+        "\n| conv | fwd im2col / {n} ms | ratio | dX im2col / {n} ms | ratio | dW im2col / {n} ms | ratio |"
+    );
+    println!("|---|---|---|---|---|---|---|");
     for l in layers {
         let (g, x, w, dy) = setup(l);
-        set_thread_direct_conv(Some(true));
-        let possible = runs_direct(&g);
-        set_thread_direct_conv(None);
+        (path.switch)(Some(true));
+        let possible = (path.possible)(&g);
+        (path.switch)(None);
         if !possible {
-            println!("| {} | — (no direct path: pointwise) | | | |", l.name);
+            println!("| {} | — (no {n} path: pointwise) | | | | | |", l.name);
             continue;
         }
-        let pass = |direct: bool, fwd: bool| {
-            set_thread_direct_conv(Some(direct));
+        let pass = |on: bool, which: usize| {
+            other(Some(false));
+            (path.switch)(Some(on));
             let t = Instant::now();
-            if fwd {
-                black_box(conv_forward(&x, &w, None, &g));
-            } else {
-                black_box(conv_backward_data(&dy, &w, &g));
+            match which {
+                0 => drop(black_box(conv_forward(&x, &w, None, &g))),
+                1 => drop(black_box(conv_backward_data(&dy, &w, &g))),
+                _ => drop(black_box(conv_backward_weight(&x, &dy, &g))),
             }
-            set_thread_direct_conv(None);
+            (path.switch)(None);
+            other(None);
             t.elapsed().as_secs_f64() * 1e3
         };
         let mut cells = Vec::new();
-        for fwd in [true, false] {
+        for which in 0..path.passes {
             let (mut a, mut b) = (Vec::new(), Vec::new());
-            pass(false, fwd);
-            pass(true, fwd);
+            pass(false, which);
+            pass(true, which);
             for i in 0..12 {
                 let order = if i % 2 == 0 {
                     [false, true]
                 } else {
                     [true, false]
                 };
-                for direct in order {
-                    let t = pass(direct, fwd);
-                    if direct { b.push(t) } else { a.push(t) }
+                for on in order {
+                    let t = pass(on, which);
+                    if on { b.push(t) } else { a.push(t) }
                 }
             }
             let median = |v: &mut Vec<f64>| {
@@ -362,7 +380,11 @@ fn ab_direct(layers: &[&Layer]) {
             let (ma, mb) = (median(&mut a), median(&mut b));
             cells.push(format!("{ma:.2} / {mb:.2} | {:.2}", mb / ma));
         }
-        println!("| {} | {} | {} |", l.name, cells[0], cells[1]);
+        cells.resize(3, "— (same path) | ".to_string());
+        println!(
+            "| {} | {} | {} | {} |",
+            l.name, cells[0], cells[1], cells[2]
+        );
     }
 }
 
@@ -463,8 +485,22 @@ fn main() {
         if chosen.is_empty() {
             continue;
         }
+        let direct = Path {
+            name: "direct",
+            switch: set_thread_direct_conv,
+            possible: runs_direct,
+            passes: 2,
+        };
+        let broadcast = Path {
+            name: "broadcast",
+            switch: set_thread_broadcast_conv,
+            possible: runs_broadcast_weight_gradient,
+            passes: 3,
+        };
         if std::env::args().any(|a| a == "--ab-direct") {
-            ab_direct(&chosen);
+            ab_path(&chosen, &direct, set_thread_broadcast_conv);
+        } else if std::env::args().any(|a| a == "--ab-broadcast") {
+            ab_path(&chosen, &broadcast, set_thread_direct_conv);
         } else {
             piece(title, &chosen, peak);
         }
