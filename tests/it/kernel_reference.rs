@@ -88,6 +88,26 @@ fn weight_gradient_by_definition(x: &[f64], dy: &[f64], g: &ConvGeom) -> Vec<f64
     want
 }
 
+/// The largest |want - got| of an f32 result against its f64 reference.
+fn max_error(want: &[f64], got: &[f32]) -> f64 {
+    want.iter()
+        .zip(got)
+        .map(|(a, &b)| (a - b as f64).abs())
+        .fold(0.0, f64::max)
+}
+
+/// A conv's test data: x, w, a bias and dy in f64, uniform in ±1 from the seeds `seed`, `seed` + 100, + 200
+/// and + 300, and their f32 copies.
+fn conv_case_data(g: &ConvGeom, seed: u64) -> ([Tensor<f64>; 4], [Tensor<f32>; 4]) {
+    let ([d, h, w], k) = (g.ins, g.k);
+    let x = rt(&[g.n, g.cin, d, h, w], -1.0, 1.0, seed);
+    let wt = rt(&[g.cout, g.cin, k[0], k[1], k[2]], -1.0, 1.0, seed + 100);
+    let b = rt(&[g.cout], -1.0, 1.0, seed + 200);
+    let dy = rt(&[g.n * g.cout * g.p_out()], -1.0, 1.0, seed + 300);
+    let f32s = [&x, &wt, &b, &dy].map(|t| t.cast::<f32>());
+    ([x, wt, b, dy], f32s)
+}
+
 /// Direct 3D convolution in f64 by its definition.
 fn naive_conv3d(
     x: &[f64],
@@ -271,16 +291,7 @@ fn direct_conv_matches_im2col_bit_for_bit() {
     ];
     for (i, &(n, cin, cout, ins, k, s, p)) in cases.iter().enumerate() {
         let g = ConvGeom::new(n, cin, cout, ins, k, s, p);
-        let x = rt(&[n, cin, ins[0], ins[1], ins[2]], -1.0, 1.0, 600 + i as u64);
-        let w = rt(&[cout, cin, k[0], k[1], k[2]], -1.0, 1.0, 700 + i as u64);
-        let b = rt(&[cout], -1.0, 1.0, 800 + i as u64);
-        let dy = rt(&[n * cout * g.p_out()], -1.0, 1.0, 900 + i as u64);
-        let (x32, w32, b32, dy32) = (
-            x.cast::<f32>(),
-            w.cast::<f32>(),
-            b.cast::<f32>(),
-            dy.cast::<f32>(),
-        );
+        let ([x, w, b, _], [x32, w32, b32, dy32]) = conv_case_data(&g, 600 + i as u64);
         let run = |direct, threads| {
             in_pool(threads, || {
                 set_thread_broadcast_conv(Some(false));
@@ -311,11 +322,7 @@ fn direct_conv_matches_im2col_bit_for_bit() {
         let xs = [n, cin, ins[0], ins[1], ins[2]];
         let ws = [cout, cin, k[0], k[1], k[2]];
         let (want, _) = naive_conv3d(x.data(), xs, w.data(), ws, Some(b.data()), s, p);
-        let err = want
-            .iter()
-            .zip(&y1)
-            .map(|(a, &b)| (a - b as f64).abs())
-            .fold(0.0, f64::max);
+        let err = max_error(&want, &y1);
         assert!(
             err < 1e-5 * g.kdim() as f64,
             "case {i}: direct forward error {err}"
@@ -354,21 +361,7 @@ fn broadcast_conv_matches_im2col_bit_for_bit() {
     ];
     for (i, &(n, cin, cout, ins, k, s, p)) in cases.iter().enumerate() {
         let g = ConvGeom::new(n, cin, cout, ins, k, s, p);
-        let x = rt(
-            &[n, cin, ins[0], ins[1], ins[2]],
-            -1.0,
-            1.0,
-            1600 + i as u64,
-        );
-        let w = rt(&[cout, cin, k[0], k[1], k[2]], -1.0, 1.0, 1700 + i as u64);
-        let b = rt(&[cout], -1.0, 1.0, 1800 + i as u64);
-        let dy = rt(&[n * cout * g.p_out()], -1.0, 1.0, 1900 + i as u64);
-        let (x32, w32, b32, dy32) = (
-            x.cast::<f32>(),
-            w.cast::<f32>(),
-            b.cast::<f32>(),
-            dy.cast::<f32>(),
-        );
+        let ([x, w, b, dy], [x32, w32, b32, dy32]) = conv_case_data(&g, 1600 + i as u64);
         let run = |broadcast, threads| {
             in_pool(threads, || {
                 set_thread_broadcast_conv(Some(broadcast));
@@ -400,11 +393,7 @@ fn broadcast_conv_matches_im2col_bit_for_bit() {
             assert_eq!(bits(&dx0), bits(&dx1), "case {i}: input-gradient bits");
         }
         let want_dx = input_gradient_by_definition(dy.data(), w.data(), &g);
-        let err = want_dx
-            .iter()
-            .zip(&dx1)
-            .map(|(a, &b)| (a - b as f64).abs())
-            .fold(0.0, f64::max);
+        let err = max_error(&want_dx, &dx1);
         assert!(
             err < 1e-5 * (g.cout * g.k.iter().product::<usize>()) as f64,
             "case {i}: broadcast dX error {err}"
@@ -415,11 +404,7 @@ fn broadcast_conv_matches_im2col_bit_for_bit() {
         assert_eq!(bits(&dw1), bits(&dw2), "case {i}: dW, 1 vs 2 threads");
         let want_dw = weight_gradient_by_definition(x.data(), dy.data(), &g);
         let reduction = (n * g.p_out()) as f64;
-        let err = want_dw
-            .iter()
-            .zip(&dw1)
-            .map(|(a, &b)| (a - b as f64).abs())
-            .fold(0.0, f64::max);
+        let err = max_error(&want_dw, &dw1);
         assert!(
             err < 1e-6 * reduction,
             "case {i}: broadcast dW error {err} over {reduction} terms"
@@ -428,11 +413,7 @@ fn broadcast_conv_matches_im2col_bit_for_bit() {
         let xs = [n, cin, ins[0], ins[1], ins[2]];
         let ws = [cout, cin, k[0], k[1], k[2]];
         let (want, _) = naive_conv3d(x.data(), xs, w.data(), ws, Some(b.data()), s, p);
-        let err = want
-            .iter()
-            .zip(&y1)
-            .map(|(a, &b)| (a - b as f64).abs())
-            .fold(0.0, f64::max);
+        let err = max_error(&want, &y1);
         assert!(
             err < 1e-5 * g.kdim() as f64,
             "case {i}: broadcast forward error {err}"
@@ -477,11 +458,7 @@ fn im2col_weight_gradient_matches_its_definition() {
         assert_eq!(bits(&dw1), bits(&dw2), "case {i}: 1 vs 2 threads");
         let want = weight_gradient_by_definition(x.data(), dy.data(), &g);
         let reduction = (n * g.p_out()) as f64;
-        let err = want
-            .iter()
-            .zip(&dw2)
-            .map(|(a, &b)| (a - b as f64).abs())
-            .fold(0.0, f64::max);
+        let err = max_error(&want, &dw2);
         assert!(
             err < 1e-6 * reduction,
             "case {i}: error {err} over {reduction} terms"
