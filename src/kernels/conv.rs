@@ -1368,34 +1368,44 @@ fn conv_direct<T: Float>(
 /// A convolution as a broadcast product ([`broadcast_conv`]): the input zero-padded and split into its
 /// stride's phases ([`Phases`]) once, output position (oz, oy, ox) reading im2col row r at `rows[r] + (oz·Hq +
 /// oy)·Wq + ox` of its item's phases. No column is computed and dropped, and no im2col row is made. The same
-/// sums in the same order as im2col's packed GEMM. None unless the packed kernel is AVX-512, T is f32, A is
-/// packed and [`runs_broadcast`].
+/// sums in the same order as im2col's packed GEMM. `weights` lays the weights (cout x kdim) out as panels, only
+/// when the product runs. None unless T is f32 and [`runs_broadcast`].
 fn conv_broadcast<T: Float>(
     x: &[T],
-    lhs: &Lhs<T>,
+    weights: impl FnOnce() -> ChannelPanels,
     epi: RowEpilogue<T>,
     g: &ConvGeom,
 ) -> Option<Vec<T>> {
-    let (x32, pa) = (as_f32(x)?, lhs.packed_a()?);
+    let x32 = as_f32(x)?;
     if !runs_broadcast(g) {
         return None;
     }
-    let wo = g.outs[2];
     let xq = Phases::new(x32, g, 0);
     let (rows, starts) = xq.windows(g, 1);
-    let pos: Vec<usize> = (0..g.p_out()).map(|o| starts[o / wo] + o % wo).collect();
     let mut y = vec![T::zero(); g.n * g.cout * g.p_out()];
     broadcast_conv(
-        &pa.channel_panels(),
+        &weights(),
         &xq.data,
         g.cin * xq.channel,
         &rows,
-        &pos,
+        &output_origins(g, &starts),
         as_f32_mut(&mut y)?,
         epi.packed(),
-        !matches!(gemm_par(), faer::Par::Seq),
+        pool_is_parallel(),
     );
     Some(y)
+}
+
+/// Where each output position's window starts in its item's phases (`starts` of [`Phases::windows`] for runs
+/// of one output row): `(oz·Hq + oy)·Wq + ox`, in output order.
+fn output_origins(g: &ConvGeom, starts: &[usize]) -> Vec<usize> {
+    let wo = g.outs[2];
+    (0..g.p_out()).map(|o| starts[o / wo] + o % wo).collect()
+}
+
+/// Whether products spread over the rayon pool (it has more than one thread).
+fn pool_is_parallel() -> bool {
+    !matches!(gemm_par(), faer::Par::Seq)
 }
 
 /// Forward convolution: x (n, cin, p_in), w (cout, kdim), optional bias (cout) -> y (n, cout, p_out).
@@ -1418,14 +1428,17 @@ pub fn conv_forward_epilogue<T: Float>(
     if let Some(g1) = g.strided_pointwise() {
         return conv_forward_epilogue(&subsample(x, g), w, epi, &g1);
     }
+    if let Some(w32) = as_f32(w) {
+        let panels = || ChannelPanels::from_items(w32, 1, g.cout, kd);
+        if let Some(y) = conv_broadcast(x, panels, epi, g) {
+            return y;
+        }
+    }
     conv_forward_lhs(x, &Lhs::new(Operand::rows(w, kd), g.cout, kd), epi, g)
 }
 
 /// [`conv_forward_epilogue`] with the weights already prepared as the product's left operand (cout x kdim).
 fn conv_forward_lhs<T: Float>(x: &[T], lhs: &Lhs<T>, epi: RowEpilogue<T>, g: &ConvGeom) -> Vec<T> {
-    if let Some(y) = conv_broadcast(x, lhs, epi, g) {
-        return y;
-    }
     if let Some(y) = conv_direct(x, lhs, epi, g) {
         return y;
     }
@@ -1483,9 +1496,19 @@ pub fn conv_backward_data<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Vec<T> {
     assert_eq!(dy.len(), g.n * g.cout * p, "conv output-gradient size");
     if g.same_size() && !g.pointwise() {
         let adjoint = ConvGeom::new(g.n, g.cout, g.cin, g.ins, g.k, g.stride, g.pad);
-        // on the packed kernel the adjoint's weights are packed straight from w, not stored first
+        // on the packed kernel the adjoint's weights are packed straight from w, not stored first:
+        // A[c][o·kk + r] = w[o][c][kk - 1 - r]
         if let (Some(kernel), Some(w32)) = (Kernel::detected(), as_f32(w)) {
-            let pa = PackedA::flipped_transposed(kernel, w32, g.cout, g.cin, g.kk());
+            let kk = g.kk();
+            let panels = || {
+                ChannelPanels::from_fn(g.cin, g.cout * kk, |c, q| {
+                    w32[((q / kk) * g.cin + c) * kk + kk - 1 - q % kk]
+                })
+            };
+            if let Some(dx) = conv_broadcast(dy, panels, RowEpilogue::NONE, &adjoint) {
+                return dx;
+            }
+            let pa = PackedA::flipped_transposed(kernel, w32, g.cout, g.cin, kk);
             let lhs = Lhs::from_packed(pa);
             return conv_forward_lhs(dy, &lhs, RowEpilogue::NONE, &adjoint);
         }
@@ -1569,7 +1592,7 @@ fn conv_backward_data_broadcast<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Op
     let (kk, pin) = (g.kk(), g.p_in());
     let mut dx = vec![T::zero(); g.n * g.cin * pin];
     let dx32 = as_f32_mut(&mut dx)?;
-    let par = !matches!(gemm_par(), faer::Par::Seq);
+    let par = pool_is_parallel();
     for phase in 0..s.iter().product::<usize>() {
         let f = [phase / (s[1] * s[2]), phase / s[2] % s[1], phase % s[2]];
         // taps of the phase per axis, and its input indices
@@ -1720,12 +1743,12 @@ fn conv_backward_weight_broadcast<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> 
     if !runs_broadcast_weight_gradient(g) {
         return None;
     }
-    let (p, wo) = (g.p_out(), g.outs[2]);
+    let p = g.p_out();
     let xq = Phases::new(x32, g, 0);
     let (rows, starts) = xq.windows(g, 1);
-    let item = g.cin * xq.channel;
+    let (item, origins) = (g.cin * xq.channel, output_origins(g, &starts));
     let steps: Vec<usize> = (0..g.n * p)
-        .map(|q| (q / p) * item + starts[q % p / wo] + q % wo)
+        .map(|q| (q / p) * item + origins[q % p])
         .collect();
     let dyt = ChannelPanels::from_items(dy32, g.n, g.cout, p);
     let mut dw = vec![T::zero(); g.cout * g.kdim()];
@@ -1737,7 +1760,7 @@ fn conv_backward_weight_broadcast<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> 
         &rows,
         as_f32_mut(&mut dw)?,
         Default::default(),
-        !matches!(gemm_par(), faer::Par::Seq),
+        pool_is_parallel(),
     );
     Some(dw)
 }

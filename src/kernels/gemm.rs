@@ -472,11 +472,6 @@ impl<'a, T: Float> Lhs<'a, T> {
         self.packed.is_some()
     }
 
-    /// A packed for the f32 kernel, if it is.
-    pub fn packed_a(&self) -> Option<&PackedA> {
-        self.packed.as_ref()
-    }
-
     /// `C (+)= A·B`, then `epi`, on the packed kernel, with B stored or generated on the fly (an im2col
     /// matrix that is never stored whole).
     ///

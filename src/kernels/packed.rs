@@ -1178,27 +1178,11 @@ const BC: usize = 32;
 const BROADCAST_TASK_TILES: usize = 64;
 
 /// A (m x k) as the broadcast product's right operand ([`broadcast_conv`]): panels of [`BC`] rows, each stored
-/// k-major (`[panel][k][BC]`, row j of a panel at lane j), zero past row m. The values are the packed A's.
+/// k-major (`[panel][k][BC]`, row j of a panel at lane j), zero past row m.
 pub struct ChannelPanels {
     m: usize,
     k: usize,
     data: Vec<f32>,
-}
-
-impl PackedA {
-    /// Element (i, p) of the packed matrix (alpha folded in): block `p / KC`, panel `i / MR`, step `p % KC`.
-    fn get(&self, i: usize, p: usize) -> f32 {
-        let mr = self.kernel.mr();
-        let panels = self.m.div_ceil(mr);
-        let pc = p - p % KC;
-        let kc = KC.min(self.k - pc);
-        self.data[pc * panels * mr + (i / mr) * kc * mr + (p - pc) * mr + i % mr]
-    }
-
-    /// The same matrix laid out for [`broadcast_conv`].
-    pub fn channel_panels(&self) -> ChannelPanels {
-        ChannelPanels::from_fn(self.m, self.k, |i, p| self.get(i, p))
-    }
 }
 
 impl ChannelPanels {
