@@ -36,9 +36,6 @@ impl<T: Float> Tensor<T> {
             (start, lo, hi.max(lo))
         };
         let cols: Vec<(isize, usize, usize)> = (0..wo).map(|ox| taps(ox, w)).collect();
-        // the outputs ia..ib whose windows lie inside the input along x
-        let ia = pad.div_ceil(stride).min(wo);
-        let ib = ((w + pad).saturating_sub(k) / stride + 1).clamp(ia, wo);
         // the window in scan order, padding skipped (padding never wins): a later tap replaces the best only
         // when it is larger, or NaN while the best is not, so the result is the first maximum, and the first
         // NaN wins
@@ -49,7 +46,7 @@ impl<T: Float> Tensor<T> {
         };
         let plane = |pl: usize, o: &mut [T], mut a: Option<&mut [u32]>| {
             let xp = &x[pl * h * w..(pl + 1) * h * w];
-            let mut nan = vec![false; wo];
+            let mut cmax = vec![T::zero(); w];
             for (oy, orow) in o.chunks_exact_mut(wo).enumerate() {
                 let (y0, ky0, ky1) = taps(oy, h);
                 let row = |ky: usize| (y0 + ky as isize) as usize * w;
@@ -72,28 +69,20 @@ impl<T: Float> Tensor<T> {
                     }
                     continue;
                 }
-                // values only: the interior outputs tap by tap across the row, a plain running maximum (which
-                // compiles without a branch, unlike the offset's update: 31 -> 16 ms for the ResNet-18 stem's
-                // pool of 20x64x60x80) and a flag for a NaN; the few windows with one are rescanned, as are the
-                // edges
-                let r0 = row(ky0);
-                for ox in ia..ib {
-                    orow[ox] = xp[r0 + ox * stride - pad];
-                    nan[ox] = false;
-                }
-                for ky in (ky0..ky1).filter(|_| ia < ib) {
-                    for kx in 0..k {
-                        let src = &xp[row(ky) + kx + ia * stride - pad..];
-                        for (j, (b, f)) in orow[ia..ib].iter_mut().zip(&mut nan[ia..ib]).enumerate()
-                        {
-                            let v = src[j * stride];
-                            *b = if v > *b { v } else { *b };
-                            *f |= v.is_nan();
-                        }
+                // values only: separably, the window's rows first (a running maximum across whole input rows,
+                // which vectorises), then its columns from that row (5.5 -> 1.6 ms for the ResNet-18 stem's pool
+                // of 20x64x60x80, against a running maximum tap by tap across each output row). The maximum
+                // takes a NaN whenever it meets one, so a window with a NaN gives NaN.
+                let rows = &mut cmax;
+                rows.copy_from_slice(&xp[row(ky0)..row(ky0) + w]);
+                for ky in ky0 + 1..ky1 {
+                    for (b, &v) in rows.iter_mut().zip(&xp[row(ky)..row(ky) + w]) {
+                        *b = nan_max(*b, v);
                     }
                 }
-                for ox in (ia..ib).filter(|&ox| nan[ox]).chain(0..ia).chain(ib..wo) {
-                    orow[ox] = window(ox).0;
+                for (o, &(x0, kx0, kx1)) in orow.iter_mut().zip(&cols) {
+                    let at = |kx: usize| rows[(x0 + kx as isize) as usize];
+                    *o = (kx0 + 1..kx1).fold(at(kx0), |b, kx| nan_max(b, at(kx)));
                 }
             }
         };
@@ -228,4 +217,9 @@ fn linear_src<T: Float>(dst: usize, inp: usize, out: usize) -> (usize, usize, T)
     let i0 = (src.floor() as usize).min(inp - 1);
     let i1 = if i0 + 1 < inp { i0 + 1 } else { i0 };
     (i0, i1, T::from_f64(src - i0 as f64))
+}
+
+/// The larger of a running maximum b and v, or v if it is NaN (so a NaN, once met, stays).
+fn nan_max<T: Float>(b: T, v: T) -> T {
+    if v > b || v.is_nan() { v } else { b }
 }

@@ -684,23 +684,30 @@ fn trilinear_resize_gives_the_reference_valid_mask_rule() {
 
 #[test]
 fn max_pool_and_nearest_upsample_match_brute_force() {
+    // values only (no gradient tracked: the separable path), over full and partial windows at the edges
     let x = rt(&[2, 3, 7, 9], -1.0, 1.0, 8);
-    let y = x.max_pool2d(3, 2, 1);
-    assert_eq!(y.shape(), [2, 3, 4, 5]);
-    for n in 0..2 {
-        for c in 0..3 {
-            for oy in 0..4 {
-                for ox in 0..5 {
-                    let mut best = f64::NEG_INFINITY;
-                    for ky in 0..3 {
-                        for kx in 0..3 {
-                            let (iy, ix) = ((oy * 2 + ky) as isize - 1, (ox * 2 + kx) as isize - 1);
-                            if iy >= 0 && ix >= 0 && iy < 7 && ix < 9 {
-                                best = best.max(x.at(&[n, c, iy as usize, ix as usize]));
+    for (k, s, p) in [(3, 2, 1), (2, 2, 0), (3, 1, 1), (3, 3, 1)] {
+        let y = x.max_pool2d(k, s, p);
+        let (ho, wo) = ((7 + 2 * p - k) / s + 1, (9 + 2 * p - k) / s + 1);
+        assert_eq!(y.shape(), [2, 3, ho, wo]);
+        for n in 0..2 {
+            for c in 0..3 {
+                for oy in 0..ho {
+                    for ox in 0..wo {
+                        let mut best = f64::NEG_INFINITY;
+                        for ky in 0..k {
+                            for kx in 0..k {
+                                let (iy, ix) = (
+                                    (oy * s + ky) as isize - p as isize,
+                                    (ox * s + kx) as isize - p as isize,
+                                );
+                                if iy >= 0 && ix >= 0 && iy < 7 && ix < 9 {
+                                    best = best.max(x.at(&[n, c, iy as usize, ix as usize]));
+                                }
                             }
                         }
+                        assert_eq!(y.at(&[n, c, oy, ox]), best, "k {k} s {s} p {p}");
                     }
-                    assert_eq!(y.at(&[n, c, oy, ox]), best);
                 }
             }
         }
