@@ -572,12 +572,33 @@ fn pack_a_panels<const MR: usize>(m: usize, k: usize, a: &ASource) -> Vec<f32> {
     let len = panels * MR * k;
     let mut out: Vec<f32> = Vec::with_capacity(len);
     let spare = &mut out.spare_capacity_mut()[..len];
-    if let ASource::View(alpha, v) = a
-        && v.rs == 1
-        && v.cs != 1
-    {
-        pack_a_transposed::<MR>(m, k, *alpha, v, spare);
-        // SAFETY: pack_a_transposed writes every one of the first len elements (see there).
+    // A whose columns are contiguous or evenly strided: packed column by column
+    let columns = match a {
+        ASource::View(alpha, v) if v.rs == 1 && v.cs != 1 => Some(pack_a_columns::<MR>(
+            m,
+            k,
+            *alpha,
+            v.data,
+            1,
+            |q| q * v.cs,
+            spare,
+        )),
+        &ASource::Flipped { w, cin, kk } => {
+            // column q = o·kk + r reads w[o][c][kk - 1 - r] for rows c: kk apart from w[o][0][kk - 1 - r]
+            Some(pack_a_columns::<MR>(
+                m,
+                k,
+                1.0,
+                w,
+                kk,
+                |q| (q / kk) * cin * kk + kk - 1 - q % kk,
+                spare,
+            ))
+        }
+        _ => None,
+    };
+    if columns.is_some() {
+        // SAFETY: pack_a_columns writes every one of the first len elements (see there).
         unsafe { out.set_len(len) };
         return out;
     }
@@ -615,23 +636,7 @@ fn pack_a_panels<const MR: usize>(m: usize, k: usize, a: &ASource) -> Vec<f32> {
                         zero_rest(&mut d[h..]);
                     }
                 }
-                &ASource::Flipped { w, cin, kk } => {
-                    // column q = o·kk + r of row c reads w[o][c][kk - 1 - r]: for each o, the panel's rows are
-                    // h·kk contiguous floats of w, so each column's h entries lie kk apart
-                    let c0 = ip * MR;
-                    let (mut o, mut r) = (pc / kk, pc % kk);
-                    for d in dst.chunks_exact_mut(MR) {
-                        let base = (o * cin + c0) * kk + kk - 1 - r;
-                        for (i, dv) in d[..h].iter_mut().enumerate() {
-                            dv.write(w[base + i * kk]);
-                        }
-                        zero_rest(&mut d[h..]);
-                        r += 1;
-                        if r == kk {
-                            (o, r) = (o + 1, 0);
-                        }
-                    }
-                }
+                ASource::Flipped { .. } => unreachable!("packed by columns above"),
             }
         };
         let block = &mut spare[off..off + kc * panels * MR];
@@ -657,16 +662,20 @@ fn pack_a_panels<const MR: usize>(m: usize, k: usize, a: &ASource) -> Vec<f32> {
     out
 }
 
-/// [`pack_a_panels`] for a transposed A (`rs == 1`: column p of A, all m rows, is contiguous; a linear layer's
-/// dYᵀ in its weight gradient). Each column is read once, in order, and dealt out to the panels, MR floats to
-/// each, instead of each panel walking all of A at a stride (a 64 x 33213 dYᵀ read that way was 8.5 MB in
-/// lines of 24 useful bytes, once per panel). k blocks are packed in parallel when A is large; each is written
-/// by one task, so the result does not depend on the thread count.
-fn pack_a_transposed<const MR: usize>(
+/// [`pack_a_panels`] for an A whose column q holds `alpha · data[base(q) + c·stride]` in row c: a transposed
+/// A (stride 1; a linear layer's dYᵀ in its weight gradient) or a conv's weights read as its adjoint's (stride
+/// kk, [`PackedA::flipped_transposed`]). Each column is read once, in order, and dealt out to the panels, MR
+/// floats to each, instead of each panel walking all of A at a stride (a 64 x 33213 dYᵀ read that way was
+/// 8.5 MB in lines of 24 useful bytes, once per panel; a 512 x 512 x 3 x 3 conv's adjoint read that way took a
+/// quarter of its dX). k blocks are packed in parallel when A is large; each is written by one task, so the
+/// result does not depend on the thread count.
+fn pack_a_columns<const MR: usize>(
     m: usize,
     k: usize,
     alpha: f32,
-    v: &View,
+    data: &[f32],
+    stride: usize,
+    base: impl Fn(usize) -> usize + Sync,
     spare: &mut [std::mem::MaybeUninit<f32>],
 ) {
     let panels = m.div_ceil(MR);
@@ -675,13 +684,22 @@ fn pack_a_transposed<const MR: usize>(
         let pc = b * KC;
         let kc = block.len() / (panels * MR);
         for p in 0..kc {
-            let col = &v.data[(pc + p) * v.cs..][..m];
-            for (ip, rows) in col.chunks(MR).enumerate() {
+            let b0 = base(pc + p);
+            for ip in 0..panels {
+                let h = MR.min(m - ip * MR);
                 let d = &mut block[(ip * kc + p) * MR..][..MR];
-                for (dv, &x) in d.iter_mut().zip(rows) {
-                    dv.write(alpha * x);
+                if stride == 1 {
+                    let rows = &data[b0 + ip * MR..][..h];
+                    for (dv, &x) in d.iter_mut().zip(rows) {
+                        dv.write(alpha * x);
+                    }
+                } else {
+                    let first = b0 + ip * MR * stride;
+                    for (i, dv) in d[..h].iter_mut().enumerate() {
+                        dv.write(alpha * data[first + i * stride]);
+                    }
                 }
-                zero_rest(&mut d[rows.len()..]);
+                zero_rest(&mut d[h..]);
             }
         }
     };
