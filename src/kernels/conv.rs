@@ -124,17 +124,24 @@ fn broadcast_env() -> Option<bool> {
 }
 
 /// Output channels up to which a conv's forward runs as a broadcast product: each range of position tiles
-/// reads its inputs once per panel of 32 channels, where im2col's packed B serves all of them, so with many
-/// panels the broadcasts come from L3. Measured on the Zen 5 (docs/performance-log.md): every conv of at most
-/// 128 channels even or faster (ResNet-18's layer1 and layer2 1.3-1.7x, the neck's 20x20x8 level 1.2-1.35x),
-/// most of 256 and more slower (layer4 and a 256 -> 512 stride-2 3D conv 2x).
+/// reads its inputs once per panel of 32 channels, where im2col's packed B serves all of them, and all of the
+/// weights once, so with many panels the broadcasts and the weights come from L3. Measured on the Zen 5
+/// (docs/performance-log.md): every conv of at most 128 channels even or faster (ResNet-18's layer1 and layer2
+/// 1.3-1.7x, the neck's 20x20x8 level 1.2-1.35x).
 const BROADCAST_MAX_CHANNELS: usize = 128;
+
+/// Weights (bytes) up to which a wider stride-1 conv's forward also runs as a broadcast product: ResNet-18's
+/// layer3 (256 channels, 2.4 MB) 0.83-0.87x of im2col's time, its input gradient 0.84x; its layer4 (9.4 MB)
+/// 0.93-0.95x forward but 1.4x for the input gradient in a slow hour, a 256 -> 512 stride-2 3D conv (14 MB)
+/// 2x, and the strided 256- and 512-channel 2D convs 1.0-1.2x (docs/performance-log.md).
+const BROADCAST_MAX_WIDE_WEIGHTS: usize = 4 << 20;
 
 /// Whether the f32 forward of this conv (and so the input gradient of a same-size one) runs as a broadcast
 /// product on this CPU: the packed kernel is AVX-512, and `broadcast_applies` with the rule of
-/// [`BROADCAST_MAX_CHANNELS`].
+/// [`BROADCAST_MAX_CHANNELS`] and [`BROADCAST_MAX_WIDE_WEIGHTS`].
 pub fn runs_broadcast(g: &ConvGeom) -> bool {
-    broadcast_applies(g, g.cout <= BROADCAST_MAX_CHANNELS)
+    let wide = g.stride == [1, 1, 1] && g.cout * g.kdim() * 4 <= BROADCAST_MAX_WIDE_WEIGHTS;
+    broadcast_applies(g, g.cout <= BROADCAST_MAX_CHANNELS || wide)
 }
 
 /// Whether the weight gradient of this conv runs as a broadcast product on this CPU
@@ -1500,11 +1507,7 @@ pub fn conv_backward_data<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Vec<T> {
         // A[c][o·kk + r] = w[o][c][kk - 1 - r]
         if let (Some(kernel), Some(w32)) = (Kernel::detected(), as_f32(w)) {
             let kk = g.kk();
-            let panels = || {
-                ChannelPanels::from_fn(g.cin, g.cout * kk, |c, q| {
-                    w32[((q / kk) * g.cin + c) * kk + kk - 1 - q % kk]
-                })
-            };
+            let panels = || ChannelPanels::flipped(w32, g.cout, g.cin, kk);
             if let Some(dx) = conv_broadcast(dy, panels, RowEpilogue::NONE, &adjoint) {
                 return dx;
             }

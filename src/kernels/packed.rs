@@ -573,31 +573,20 @@ fn pack_a_panels<const MR: usize>(m: usize, k: usize, a: &ASource) -> Vec<f32> {
     let mut out: Vec<f32> = Vec::with_capacity(len);
     let spare = &mut out.spare_capacity_mut()[..len];
     // A whose columns are contiguous or evenly strided: packed column by column
-    let columns = match a {
-        ASource::View(alpha, v) if v.rs == 1 && v.cs != 1 => Some(pack_a_columns::<MR>(
-            m,
-            k,
-            *alpha,
-            v.data,
-            1,
-            |q| q * v.cs,
-            spare,
-        )),
+    let by_columns = match a {
+        ASource::View(alpha, v) if v.rs == 1 && v.cs != 1 => {
+            pack_a_columns::<MR>(m, k, *alpha, v.data, 1, |q| q * v.cs, spare);
+            true
+        }
         &ASource::Flipped { w, cin, kk } => {
             // column q = o·kk + r reads w[o][c][kk - 1 - r] for rows c: kk apart from w[o][0][kk - 1 - r]
-            Some(pack_a_columns::<MR>(
-                m,
-                k,
-                1.0,
-                w,
-                kk,
-                |q| (q / kk) * cin * kk + kk - 1 - q % kk,
-                spare,
-            ))
+            let base = |q: usize| (q / kk) * cin * kk + kk - 1 - q % kk;
+            pack_a_columns::<MR>(m, k, 1.0, w, kk, base, spare);
+            true
         }
-        _ => None,
+        _ => false,
     };
-    if columns.is_some() {
+    if by_columns {
         // SAFETY: pack_a_columns writes every one of the first len elements (see there).
         unsafe { out.set_len(len) };
         return out;
@@ -1253,6 +1242,33 @@ impl ChannelPanels {
                 });
         }
         ChannelPanels { m, k, data }
+    }
+
+    /// The panels of a same-size conv's adjoint weights, straight from the conv's weights `w` (cout x cin x
+    /// kk): the cin x cout·kk matrix with element (c, o·kk + r) = `w[o][c][kk - 1 - r]` (as
+    /// [`PackedA::flipped_transposed`]). Each panel reads, for each o, its 32 input channels' kk taps as one
+    /// contiguous block of w, and writes them as one contiguous block of the panel (from_fn's element by
+    /// element walk read w at a stride: a 512 x 512 x 3 x 3 conv's adjoint took half as long as its product).
+    pub fn flipped(w: &[f32], cout: usize, cin: usize, kk: usize) -> Self {
+        assert_eq!(w.len(), cout * cin * kk, "channel panels: conv weight size");
+        let k = cout * kk;
+        let mut data = vec![0.0f32; cin.div_ceil(BC) * k * BC];
+        if k > 0 {
+            data.par_chunks_mut(k * BC)
+                .enumerate()
+                .for_each(|(q, panel)| {
+                    let (c0, nch) = (q * BC, BC.min(cin - q * BC));
+                    for (o, dst) in panel.chunks_exact_mut(kk * BC).enumerate() {
+                        let src = &w[(o * cin + c0) * kk..][..nch * kk];
+                        for (j, taps) in src.chunks_exact(kk).enumerate() {
+                            for (r, &v) in taps.iter().enumerate() {
+                                dst[(kk - 1 - r) * BC + j] = v;
+                            }
+                        }
+                    }
+                });
+        }
+        ChannelPanels { m: cin, k, data }
     }
 
     /// The panels of the m x k matrix whose element (i, p) is `a(i, p)`.

@@ -141,7 +141,7 @@ impl Neck3d {
                 Some((c, b)) => c.forward_bn(ctx, &h, b, false),
                 None => h.clone(),
             };
-            h = y.add(&id).relu();
+            h = y.add_relu(&id);
             d.push(h.clone());
         }
         let outb = |i: usize, t: &Tensor<T>| self.out[i].0.forward_bn(ctx, t, &self.out[i].1, true);

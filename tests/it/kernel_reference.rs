@@ -358,6 +358,8 @@ fn broadcast_conv_matches_im2col_bit_for_bit() {
         // a transposed conv's adjoint (2x2x2/2, one tap per phase), and input channels over two panels
         (2, 6, 5, [4, 6, 8], [2, 2, 2], [2, 2, 2], [0, 0, 0]),
         (1, 40, 8, [1, 9, 10], [1, 3, 3], [1, 2, 2], [0, 1, 1]),
+        // a same-size dX whose input channels end in a partial panel
+        (1, 40, 6, [3, 5, 6], [3, 3, 3], [1, 1, 1], [1, 1, 1]),
     ];
     for (i, &(n, cin, cout, ins, k, s, p)) in cases.iter().enumerate() {
         let g = ConvGeom::new(n, cin, cout, ins, k, s, p);
