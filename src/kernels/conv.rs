@@ -71,10 +71,10 @@ const DIRECT_MAX_EXTRA: f64 = 0.08;
 /// per item, and either output rows of whole vectors (a multiple of NR/2 = 8 on AVX2, 16 on AVX-512: every
 /// computed column is kept), or a 3D kernel at stride 1 whose [`DirectGrid`] computes at most
 /// [`DIRECT_MAX_EXTRA`] more columns than outputs. Dropping columns paid for the 3D convs at stride 1 and not
-/// for 2D or strided ones. Any stride (strided 1x1 convs never get here: they are subsampled pointwise convs).
+/// for 2D or strided ones. Any stride (convs whose windows do not overlap never get here: they are pointwise convs of their patches).
 /// See docs/architecture.md "The packed GEMM" for what was measured.
 fn direct_applies(g: &ConvGeom, nr: usize) -> bool {
-    let possible = !g.pointwise() && g.kdim() > 0 && g.p_out() > 0;
+    let possible = !g.pointwise() && g.patchwise().is_none() && g.kdim() > 0 && g.p_out() > 0;
     possible
         && DIRECT_OVERRIDE
             .with(|d| d.get())
@@ -157,6 +157,7 @@ pub fn runs_broadcast_weight_gradient(g: &ConvGeom) -> bool {
 fn broadcast_applies(g: &ConvGeom, rule: bool) -> bool {
     let possible = Kernel::detected() == Some(Kernel::Avx512)
         && !g.pointwise()
+        && g.patchwise().is_none()
         && g.kdim() > 0
         && g.p_out() > 0;
     possible
@@ -256,12 +257,22 @@ impl ConvGeom {
     fn pointwise(&self) -> bool {
         self.k == [1, 1, 1] && self.stride == [1, 1, 1] && self.pad == [0, 0, 0]
     }
-    /// A 1x1 conv with a stride > 1 and no padding (a ResNet's or the neck's downsample): the pointwise conv
-    /// of the input subsampled at the output positions ([`subsample`]), whose geometry this returns.
-    fn strided_pointwise(&self) -> Option<ConvGeom> {
-        (self.k == [1, 1, 1] && self.pad == [0, 0, 0] && self.stride != [1, 1, 1]).then(|| {
+    /// A conv whose windows do not overlap (no padding, each kernel extent at most its stride, not pointwise):
+    /// a ResNet's or the neck's strided 1x1 downsample, or the 2x2x2 / stride-2 conv whose adjoint is the
+    /// neck's transposed conv. It is the pointwise conv of its patches ([`patches`]: each input element in at
+    /// most one window, so im2col is a rearrangement), whose geometry this returns: cin·kk input channels at
+    /// the output positions.
+    fn patchwise(&self) -> Option<ConvGeom> {
+        let disjoint = (0..3).all(|a| self.k[a] <= self.stride[a]);
+        (disjoint && self.pad == [0, 0, 0] && !self.pointwise()).then(|| {
             ConvGeom::new(
-                self.n, self.cin, self.cout, self.outs, self.k, [1; 3], self.pad,
+                self.n,
+                self.cin * self.kk(),
+                self.cout,
+                self.outs,
+                [1; 3],
+                [1; 3],
+                [0; 3],
             )
         })
     }
@@ -466,7 +477,7 @@ struct PhasedChunks<'x> {
 
 impl<'x> PhasedChunks<'x> {
     /// For conv `g` over `x`: phases only in f32, at a stride, and for a kernel of more than one tap (the
-    /// strided pointwise convs are subsampled instead).
+    /// convs whose windows do not overlap are pointwise convs of their patches instead).
     fn new<T: Float>(x: &'x [T], g: &ConvGeom) -> Self {
         let strided = g.stride != [1, 1, 1] && g.kk() > 1;
         PhasedChunks {
@@ -1073,34 +1084,56 @@ fn scatter_columns<T: Float>(
         });
 }
 
-/// The input (n, cin, p_in) at the output positions of a strided 1x1 conv: (n, cin, p_out).
-fn subsample<T: Float>(x: &[T], g: &ConvGeom) -> Vec<T> {
-    let mut out = vec![T::zero(); g.n * g.cin * g.p_out()];
-    out.par_chunks_mut(g.p_out())
+/// The patches of a conv whose windows do not overlap ([`ConvGeom::patchwise`]): x (n, cin, p_in) as (n,
+/// cin·kk, p_out), row c·kk + r holding tap r of every output's window in channel c (im2col's matrix, each
+/// input element at most once; for a strided 1x1 conv, the input at the output positions).
+fn patches<T: Float>(x: &[T], g: &ConvGeom) -> Vec<T> {
+    let (kk, p, [.., ow], sx) = (g.kk(), g.p_out(), g.outs, g.stride[2]);
+    let mut out = vec![T::zero(); g.n * g.cin * kk * p];
+    out.par_chunks_mut(kk * p)
         .zip(x.par_chunks(g.p_in()))
-        .for_each(|(o, xc)| strided_positions(g, |q, i| o[q] = xc[i]));
+        .for_each(|(o, xc)| {
+            window_rows(g, |q, i| {
+                let (dst, src) = (&mut o[q..q + ow], &xc[i..i + (ow - 1) * sx + 1]);
+                for (x, d) in dst.iter_mut().enumerate() {
+                    *d = src[x * sx];
+                }
+            })
+        });
     out
 }
 
-/// The adjoint of [`subsample`]: `xs` (n, cin, p_out) written at the output positions of a zero (n, cin, p_in).
-fn unsubsample<T: Float>(xs: &[T], g: &ConvGeom) -> Vec<T> {
+/// The adjoint of [`patches`]: `xs` (n, cin·kk, p_out) written back at the input positions it was read from,
+/// in a zero (n, cin, p_in) (inputs in no window keep a zero gradient).
+fn unpatch<T: Float>(xs: &[T], g: &ConvGeom) -> Vec<T> {
+    let (kk, p, [.., ow], sx) = (g.kk(), g.p_out(), g.outs, g.stride[2]);
     let mut out = vec![T::zero(); g.n * g.cin * g.p_in()];
     out.par_chunks_mut(g.p_in())
-        .zip(xs.par_chunks(g.p_out()))
-        .for_each(|(o, sc)| strided_positions(g, |q, i| o[i] = sc[q]));
+        .zip(xs.par_chunks(kk * p))
+        .for_each(|(o, sc)| {
+            window_rows(g, |q, i| {
+                let (dst, src) = (&mut o[i..i + (ow - 1) * sx + 1], &sc[q..q + ow]);
+                for (x, &v) in src.iter().enumerate() {
+                    dst[x * sx] = v;
+                }
+            })
+        });
     out
 }
 
-/// Calls `f(q, i)` for each output position q of a strided 1x1 conv and the input position i it reads.
-fn strided_positions(g: &ConvGeom, mut f: impl FnMut(usize, usize)) {
-    let ([_, h, w], [od, oh, ow], [sz, sy, sx]) = (g.ins, g.outs, g.stride);
-    let mut q = 0;
-    for z in 0..od {
-        for y in 0..oh {
-            let row = (z * sz * h + y * sy) * w;
-            for x in 0..ow {
-                f(q, row + x * sx);
-                q += 1;
+/// Calls `f(q, i)` for each row of a conv's patches ([`patches`], a conv whose windows do not overlap:
+/// [`ConvGeom::patchwise`]): the row's first element is at q = r·p_out + (its first output position) in the
+/// patches of one channel, for kernel offset r (flat, as im2col's rows), and reads input positions i, i + sx,
+/// … of the channel, one per output along x.
+fn window_rows(g: &ConvGeom, mut f: impl FnMut(usize, usize)) {
+    let ([_, h, w], [od, oh, ow], [sz, sy, _], [kz, ky, kx]) = (g.ins, g.outs, g.stride, g.k);
+    let taps = (0..kz).flat_map(|a| (0..ky).flat_map(move |b| (0..kx).map(move |c| (a, b, c))));
+    for (r, (tz, ty, tx)) in taps.enumerate() {
+        let mut q = r * g.p_out();
+        for z in 0..od {
+            for y in 0..oh {
+                f(q, ((z * sz + tz) * h + y * sy + ty) * w + tx);
+                q += ow;
             }
         }
     }
@@ -1432,8 +1465,8 @@ pub fn conv_forward_epilogue<T: Float>(
     let kd = g.kdim();
     assert_eq!(x.len(), g.n * g.cin * g.p_in(), "conv input size");
     assert_eq!(w.len(), g.cout * kd, "conv weight size");
-    if let Some(g1) = g.strided_pointwise() {
-        return conv_forward_epilogue(&subsample(x, g), w, epi, &g1);
+    if let Some(g1) = g.patchwise() {
+        return conv_forward_epilogue(&patches(x, g), w, epi, &g1);
     }
     if let Some(w32) = as_f32(w) {
         let panels = || ChannelPanels::from_items(w32, 1, g.cout, kd);
@@ -1517,8 +1550,8 @@ pub fn conv_backward_data<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Vec<T> {
         }
         return conv_forward(dy, &flipped_transposed(w, g), None, &adjoint);
     }
-    if let Some(g1) = g.strided_pointwise() {
-        return unsubsample(&conv_backward_data(dy, w, &g1), g);
+    if let Some(g1) = g.patchwise() {
+        return unpatch(&conv_backward_data(dy, w, &g1), g);
     }
     if let Some(dx) = conv_backward_data_broadcast(dy, w, g) {
         return dx;
@@ -1676,8 +1709,8 @@ fn flipped_transposed<T: Float>(w: &[T], g: &ConvGeom) -> Vec<T> {
 
 /// Weight gradient of a convolution: dW (cout, kdim) = Σ_chunks dY[:, chunk] · col(x)ᵀ, in a fixed order.
 pub fn conv_backward_weight<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> Vec<T> {
-    if let Some(g1) = g.strided_pointwise() {
-        return conv_backward_weight(&subsample(x, g), dy, &g1);
+    if let Some(g1) = g.patchwise() {
+        return conv_backward_weight(&patches(x, g), dy, &g1);
     }
     if let Some(dw) = conv_backward_weight_broadcast(x, dy, g) {
         return dw;

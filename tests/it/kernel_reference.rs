@@ -355,8 +355,8 @@ fn broadcast_conv_matches_im2col_bit_for_bit() {
         (2, 3, 5, [1, 21, 32], [1, 7, 7], [1, 2, 2], [0, 3, 3]),
         (1, 4, 40, [6, 9, 16], [3, 3, 3], [2, 2, 2], [1, 1, 1]),
         (1, 3, 4, [1, 5, 31], [1, 3, 3], [1, 1, 2], [0, 1, 1]),
-        // a transposed conv's adjoint (2x2x2/2, one tap per phase), and input channels over two panels
-        (2, 6, 5, [4, 6, 8], [2, 2, 2], [2, 2, 2], [0, 0, 0]),
+        // input channels over two panels (a transposed conv's 2x2x2/2 adjoint, whose windows do not overlap,
+        // runs as the pointwise conv of its patches instead: conv_of_disjoint_windows_matches_its_definition)
         (1, 40, 8, [1, 9, 10], [1, 3, 3], [1, 2, 2], [0, 1, 1]),
         // a same-size dX whose input channels end in a partial panel
         (1, 40, 6, [3, 5, 6], [3, 3, 3], [1, 1, 1], [1, 1, 1]),
@@ -423,6 +423,58 @@ fn broadcast_conv_matches_im2col_bit_for_bit() {
         assert!(yr1.iter().zip(&y1).all(|(&r, &y)| r == y.max(0.0)));
         assert!(yr1.contains(&0.0) && yr1.iter().any(|&v| v > 0.5));
         assert!(dx1.iter().any(|v| v.abs() > 0.5));
+    }
+}
+
+/// A conv whose windows do not overlap (no padding, each kernel extent at most its stride: the neck's 2x2x2 /
+/// stride-2 conv behind its transposed conv, the strided 1x1 downsamples, a 1x3 / (2, 3) 2D one, inputs that
+/// leave a tail outside every window) runs as the pointwise conv of its patches: forward, dX and dW against
+/// their f64 definitions, in f32 and f64, and bit for bit on 1 and 2 threads.
+#[test]
+fn conv_of_disjoint_windows_matches_its_definition() {
+    let cases = [
+        // (n, cin, cout, ins, k, stride)
+        (2, 6, 5, [4, 6, 8], [2, 2, 2], [2, 2, 2]),
+        (1, 40, 33, [5, 7, 9], [2, 2, 2], [2, 2, 2]),
+        (2, 7, 9, [3, 8, 11], [1, 1, 1], [2, 2, 2]),
+        (1, 5, 4, [1, 9, 14], [1, 1, 3], [1, 2, 3]),
+    ];
+    for (i, &(n, cin, cout, ins, k, s)) in cases.iter().enumerate() {
+        let g = ConvGeom::new(n, cin, cout, ins, k, s, [0; 3]);
+        let ([x, w, b, dy], [x32, w32, b32, dy32]) = conv_case_data(&g, 1700 + i as u64);
+        let xs = [n, cin, ins[0], ins[1], ins[2]];
+        let ws = [cout, cin, k[0], k[1], k[2]];
+        let (y, _) = naive_conv3d(x.data(), xs, w.data(), ws, Some(b.data()), s, [0; 3]);
+        let dx = input_gradient_by_definition(dy.data(), w.data(), &g);
+        let dw = weight_gradient_by_definition(x.data(), dy.data(), &g);
+        let run = |threads| {
+            in_pool(threads, || {
+                (
+                    conv_forward(x32.data(), w32.data(), Some(b32.data()), &g),
+                    conv_backward_data(dy32.data(), w32.data(), &g),
+                    conv_backward_weight(x32.data(), dy32.data(), &g),
+                )
+            })
+        };
+        let ((y2, dx2, dw2), (y1, dx1, dw1)) = (run(2), run(1));
+        for (what, want, two, one, terms) in [
+            ("forward", &y, &y2, &y1, g.kdim()),
+            ("dX", &dx, &dx2, &dx1, cout),
+            ("dW", &dw, &dw2, &dw1, n * g.p_out()),
+        ] {
+            assert_eq!(bits(one), bits(two), "case {i} {what}: 1 vs 2 threads");
+            let err = max_error(want, two);
+            assert!(
+                err < 1e-6 * terms as f64,
+                "case {i} {what}: error {err} over {terms} terms"
+            );
+        }
+        // the tail outside every window gets no gradient, and f64 matches the definition to rounding
+        assert!(dx.iter().zip(&dx2).all(|(a, &b)| (*a == 0.0) == (b == 0.0)));
+        let dx64 = conv_backward_data(dy.data(), w.data(), &g);
+        let y64 = conv_forward(x.data(), w.data(), Some(b.data()), &g);
+        let close = |a: &[f64], b: &[f64]| a.iter().zip(b).all(|(a, b)| (a - b).abs() < 1e-12);
+        assert!(close(&dx64, &dx) && close(&y64, &y), "case {i}: f64");
     }
 }
 
