@@ -130,17 +130,26 @@ fn broadcast_env() -> Option<bool> {
 /// 1.3-1.7x, the neck's 20x20x8 level 1.2-1.35x).
 const BROADCAST_MAX_CHANNELS: usize = 128;
 
-/// Weights (bytes) up to which a wider stride-1 conv's forward also runs as a broadcast product: ResNet-18's
-/// layer3 (256 channels, 2.4 MB) 0.83-0.87x of im2col's time, its input gradient 0.84x; its layer4 (9.4 MB)
-/// 0.93-0.95x forward but 1.4x for the input gradient in a slow hour, a 256 -> 512 stride-2 3D conv (14 MB)
-/// 2x, and the strided 256- and 512-channel 2D convs 1.0-1.2x (docs/performance-log.md).
-const BROADCAST_MAX_WIDE_WEIGHTS: usize = 4 << 20;
+/// Weights (bytes) and output positions (of all items) up to which a wider conv's forward also runs as a
+/// broadcast product, when it is stride 1 or 3D: with few positions im2col's packing and gathers cost more
+/// than the broadcasts' re-reads of the weights. Measured (docs/performance-log.md, broadcast / im2col time):
+/// ResNet-18's layer3 (256 channels, 1600 positions, 2.4 MB) 0.83-0.87 forward and 0.84 dX; the neck's 10x10x4
+/// level (400 positions) 0.65 for its 128 -> 256 stride-2 conv (3.5 MB) and 0.70 / 0.85 for its 256 -> 256
+/// one (7 MB). Left out: ResNet-18's layer4 (9.4 MB) 0.93-0.95 forward but 1.4 dX in a slow hour, its strided
+/// 2D convs 1.0-1.2, the neck 256's 256 -> 256 at 25600 positions even, a 256 -> 512 stride-2 3D conv (14 MB)
+/// 2x.
+const BROADCAST_MAX_WIDE_WEIGHTS: usize = 8 << 20;
+/// See [`BROADCAST_MAX_WIDE_WEIGHTS`].
+const BROADCAST_MAX_WIDE_POSITIONS: usize = 4096;
 
 /// Whether the f32 forward of this conv (and so the input gradient of a same-size one) runs as a broadcast
 /// product on this CPU: the packed kernel is AVX-512, and `broadcast_applies` with the rule of
 /// [`BROADCAST_MAX_CHANNELS`] and [`BROADCAST_MAX_WIDE_WEIGHTS`].
 pub fn runs_broadcast(g: &ConvGeom) -> bool {
-    let wide = g.stride == [1, 1, 1] && g.cout * g.kdim() * 4 <= BROADCAST_MAX_WIDE_WEIGHTS;
+    let shape = g.stride == [1, 1, 1] || g.k[0] > 1;
+    let wide = shape
+        && g.cout * g.kdim() * 4 <= BROADCAST_MAX_WIDE_WEIGHTS
+        && g.n * g.p_out() <= BROADCAST_MAX_WIDE_POSITIONS;
     broadcast_applies(g, g.cout <= BROADCAST_MAX_CHANNELS || wide)
 }
 
@@ -1848,13 +1857,14 @@ impl<'a, T: Float> ConvEpilogue<'a, T> {
     }
 }
 
-/// `w` (cout, kdim) with row o multiplied by `s[o]`.
+/// `w` (cout, kdim) with row o multiplied by `s[o]`, each row read once (ResNet-18's frozen-BN convs scale
+/// 45 MB of weights every step; a copy then an in-place product read and wrote them twice).
 fn scale_rows<T: Float>(w: &[T], s: &[T]) -> Vec<T> {
-    let kd = w.len() / s.len().max(1);
-    let mut out = w.to_vec();
-    out.par_chunks_mut(kd.max(1))
-        .zip(s.par_iter())
-        .for_each(|(r, &f)| r.iter_mut().for_each(|v| *v *= f));
+    let kd = (w.len() / s.len().max(1)).max(1);
+    let mut out = vec![T::zero(); w.len()];
+    out.par_chunks_mut(kd)
+        .zip(w.par_chunks(kd).zip(s.par_iter()))
+        .for_each(|(o, (r, &f))| o.iter_mut().zip(r).for_each(|(o, &v)| *o = v * f));
     out
 }
 
