@@ -1635,9 +1635,10 @@ fn conv_backward_data_broadcast<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Op
     let yq = Phases::new(dy32, &gy, 0);
     let [_, hq, wq] = yq.dims;
     let (kk, pin) = (g.kk(), g.p_in());
-    let mut dx = vec![T::zero(); g.n * g.cin * pin];
-    let dx32 = as_f32_mut(&mut dx)?;
     let par = pool_is_parallel();
+    // each phase's places in an item's dX and its products there, written into dX at the end plane by plane
+    // (phase by phase, each pass touched every cache line of dX: 8 passes of read-modify-write for 2x2x2)
+    let mut products: Vec<(Vec<usize>, Vec<f32>)> = Vec::new();
     for phase in 0..s.iter().product::<usize>() {
         let f = [phase / (s[1] * s[2]), phase / s[2] % s[1], phase % s[2]];
         // taps of the phase per axis, and its input indices
@@ -1690,10 +1691,16 @@ fn conv_backward_data_broadcast<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Op
             Default::default(),
             par,
         );
-        dx32.par_chunks_mut(pin)
-            .zip(y.par_chunks(pos.len()))
-            .for_each(|(d, v)| dst.iter().zip(v).for_each(|(&i, &x)| d[i] = x));
+        products.push((dst, y));
     }
+    let mut dx = vec![T::zero(); g.n * g.cin * pin];
+    let dx32 = as_f32_mut(&mut dx)?;
+    dx32.par_chunks_mut(pin).enumerate().for_each(|(plane, d)| {
+        for (dst, y) in &products {
+            let v = &y[plane * dst.len()..(plane + 1) * dst.len()];
+            dst.iter().zip(v).for_each(|(&i, &x)| d[i] = x);
+        }
+    });
     Some(dx)
 }
 
