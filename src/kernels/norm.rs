@@ -150,7 +150,8 @@ impl<T: Float> Tensor<T> {
         let (gm, bt) = (gamma.to_vec(), beta.to_vec());
         let fwd = batch_norm_train_forward(self.data(), dims, &gm, &bt, eps);
         let shape = self.shape().to_vec();
-        let (xhat, inv) = (fwd.xhat, fwd.inv.clone());
+        // x̂ is recomputed from x where the backward reads it, not stored (one pass over memory fewer)
+        let (x, mean, inv) = (self.clone(), fwd.mean.clone(), fwd.inv.clone());
         let out = Tensor::from_op(
             fwd.y,
             shape.clone(),
@@ -158,7 +159,7 @@ impl<T: Float> Tensor<T> {
             vec![self.clone(), gamma.clone(), beta.clone()],
             move |g, needs| {
                 let (gx, sums) =
-                    batch_norm_train_backward(g.data(), &xhat, &gm, &inv, dims, needs[0]);
+                    batch_norm_train_backward(g.data(), x.data(), &mean, &inv, &gm, dims, needs[0]);
                 let col = |k: usize| {
                     Tensor::from_f64s(
                         &sums.iter().map(|s| [s.0, s.1][k]).collect::<Vec<_>>(),
@@ -184,12 +185,10 @@ impl<T: Float> Tensor<T> {
     }
 }
 
-/// What the forward of training-mode batch norm computes and its backward reads.
+/// What the forward of training-mode batch norm computes (its backward reads x, the mean and `inv`).
 pub struct BatchNormForward<T> {
-    /// Output y = x̂ · γ + β.
+    /// Output y = x̂ · γ + β, with x̂ = [`normalised`] x.
     pub y: Vec<T>,
-    /// Normalised input x̂ = (x − mean) / sqrt(var + ε).
-    pub xhat: Vec<T>,
     /// Per-channel batch mean.
     pub mean: Vec<f64>,
     /// Per-channel biased batch variance.
@@ -199,7 +198,7 @@ pub struct BatchNormForward<T> {
 }
 
 /// Forward of training-mode batch norm on a raw (N, C, S) buffer: statistics in f64 (two passes per channel,
-/// in a fixed order), then x̂ and y.
+/// in a fixed order), then y.
 pub fn batch_norm_train_forward<T: Float>(
     x: &[T],
     (n, c, s): (usize, usize, usize),
@@ -223,27 +222,18 @@ pub fn batch_norm_train_forward<T: Float>(
     let mean: Vec<f64> = stats.iter().map(|s| s.0).collect();
     let var: Vec<f64> = stats.iter().map(|s| s.1).collect();
     let inv: Vec<f64> = var.iter().map(|v| 1.0 / (v + eps).sqrt()).collect();
-    let mut xhat = vec![T::zero(); x.len()];
     let mut y = vec![T::zero(); x.len()];
-    xhat.par_chunks_mut(s.max(1))
-        .zip(y.par_chunks_mut(s.max(1)))
+    y.par_chunks_mut(s.max(1))
+        .zip(x.par_chunks(s.max(1)))
         .enumerate()
-        .for_each(|(pl, (xh, yo))| {
+        .for_each(|(pl, (yo, xp))| {
             let ch = pl % c;
             let (m, iv) = (mean[ch], inv[ch]);
-            for i in 0..s {
-                let v = T::from_f64((x[pl * s + i].as_f64() - m) * iv);
-                xh[i] = v;
-                yo[i] = v * gamma[ch] + beta[ch];
+            for (yo, &v) in yo.iter_mut().zip(xp) {
+                *yo = normalised(v, m, iv) * gamma[ch] + beta[ch];
             }
         });
-    BatchNormForward {
-        y,
-        xhat,
-        mean,
-        var,
-        inv,
-    }
+    BatchNormForward { y, mean, var, inv }
 }
 
 /// Partial sums per lane: element i goes to lane i mod [`LANES`], and the lanes are added pairwise at the end.
@@ -271,42 +261,52 @@ fn lane_sum<T: Float>(a: &[T], f: impl Fn(f64) -> f64) -> f64 {
     add_lanes(acc)
 }
 
-/// (Σ a[i], Σ a[i]·b[i]) in f64, each in [`LANES`] partial sums.
-fn lane_sum_with<T: Float>(a: &[T], b: &[T]) -> (f64, f64) {
+/// (Σ a[i], Σ a[i]·f(b[i])) in f64, each in [`LANES`] partial sums.
+fn lane_sum_with<T: Float>(a: &[T], b: &[T], f: impl Fn(T) -> T) -> (f64, f64) {
     let (mut sa, mut sab) = ([0.0f64; LANES], [0.0f64; LANES]);
     let (mut ca, mut cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
     for (x, y) in (&mut ca).zip(&mut cb) {
         for l in 0..LANES {
             let v = x[l].as_f64();
             sa[l] += v;
-            sab[l] += v * y[l].as_f64();
+            sab[l] += v * f(y[l]).as_f64();
         }
     }
     for (l, (x, y)) in ca.remainder().iter().zip(cb.remainder()).enumerate() {
         let v = x.as_f64();
         sa[l] += v;
-        sab[l] += v * y.as_f64();
+        sab[l] += v * f(*y).as_f64();
     }
     (add_lanes(sa), add_lanes(sab))
 }
 
-/// Backward of training-mode batch norm on raw buffers, given the output gradient `g`: per channel (Σ g, Σ g·x̂)
-/// (the gradients of β and γ) and, when `want_x`, dx = γ·inv/M · (M·g − Σ g − x̂ · Σ g·x̂) with M = N·S.
+/// x̂ = (x − mean) · inv of one element, rounded to T: what the forward multiplies by γ and the backward
+/// reads (recomputed there rather than stored).
+#[inline(always)]
+fn normalised<T: Float>(x: T, mean: f64, inv: f64) -> T {
+    T::from_f64((x.as_f64() - mean) * inv)
+}
+
+/// Backward of training-mode batch norm on raw buffers, given the output gradient `g` and the input x with its
+/// per-channel `mean` and `inv` (x̂ = [`normalised`] x): per channel (Σ g, Σ g·x̂) (the gradients of β and γ)
+/// and, when `want_x`, dx = γ·inv/M · (M·g − Σ g − x̂ · Σ g·x̂) with M = N·S.
 pub fn batch_norm_train_backward<T: Float>(
     g: &[T],
-    xhat: &[T],
-    gamma: &[T],
+    x: &[T],
+    mean: &[f64],
     inv: &[f64],
+    gamma: &[T],
     (n, c, s): (usize, usize, usize),
     want_x: bool,
 ) -> (Option<Vec<T>>, Vec<(f64, f64)>) {
     let sums: Vec<(f64, f64)> = (0..c)
         .into_par_iter()
         .map(|ch| {
+            let (m, iv) = (mean[ch], inv[ch]);
             let (mut sg, mut sgx) = (0.0, 0.0);
             for b in 0..n {
                 let pl = (b * c + ch) * s..(b * c + ch + 1) * s;
-                let (a, ax) = lane_sum_with(&g[pl.clone()], &xhat[pl]);
+                let (a, ax) = lane_sum_with(&g[pl.clone()], &x[pl], |v| normalised(v, m, iv));
                 sg += a;
                 sgx += ax;
             }
@@ -318,11 +318,12 @@ pub fn batch_norm_train_backward<T: Float>(
         let cnt = (n * s) as f64;
         gx.par_chunks_mut(s.max(1)).enumerate().for_each(|(pl, r)| {
             let ch = pl % c;
-            let (sg, sgx) = sums[ch];
-            let k = gamma[ch].as_f64() * inv[ch] / cnt;
-            for i in 0..s {
-                let v = cnt * g[pl * s + i].as_f64() - sg - xhat[pl * s + i].as_f64() * sgx;
-                r[i] = T::from_f64(k * v);
+            let ((sg, sgx), (m, iv)) = (sums[ch], (mean[ch], inv[ch]));
+            let k = gamma[ch].as_f64() * iv / cnt;
+            let (gp, xp) = (&g[pl * s..(pl + 1) * s], &x[pl * s..(pl + 1) * s]);
+            for ((r, &gv), &xv) in r.iter_mut().zip(gp).zip(xp) {
+                let v = cnt * gv.as_f64() - sg - normalised(xv, m, iv).as_f64() * sgx;
+                *r = T::from_f64(k * v);
             }
         });
         gx
