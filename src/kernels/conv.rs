@@ -71,7 +71,8 @@ const DIRECT_MAX_EXTRA: f64 = 0.08;
 /// per item, and either output rows of whole vectors (a multiple of NR/2 = 8 on AVX2, 16 on AVX-512: every
 /// computed column is kept), or a 3D kernel at stride 1 whose [`DirectGrid`] computes at most
 /// [`DIRECT_MAX_EXTRA`] more columns than outputs. Dropping columns paid for the 3D convs at stride 1 and not
-/// for 2D or strided ones. Any stride (convs whose windows do not overlap never get here: they are pointwise convs of their patches).
+/// for 2D or strided ones. Any stride (convs whose windows do not overlap never get here: they are pointwise
+/// convs of their patches).
 /// See docs/architecture.md "The packed GEMM" for what was measured.
 fn direct_applies(g: &ConvGeom, nr: usize) -> bool {
     let possible = !g.pointwise() && g.patchwise().is_none() && g.kdim() > 0 && g.p_out() > 0;
@@ -1637,7 +1638,7 @@ fn conv_backward_data_broadcast<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Op
     let (kk, pin) = (g.kk(), g.p_in());
     let par = pool_is_parallel();
     // each phase's places in an item's dX and its products there, written into dX at the end plane by plane
-    // (phase by phase, each pass touched every cache line of dX: 8 passes of read-modify-write for 2x2x2)
+    // (phase by phase, each pass touched every cache line of dX: 8 read-modify-write passes in 3D at stride 2)
     let mut products: Vec<(Vec<usize>, Vec<f32>)> = Vec::new();
     for phase in 0..s.iter().product::<usize>() {
         let f = [phase / (s[1] * s[2]), phase / s[2] % s[1], phase % s[2]];
