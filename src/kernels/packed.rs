@@ -656,8 +656,8 @@ fn pack_a_panels<const MR: usize>(m: usize, k: usize, a: &ASource) -> Vec<f32> {
 /// kk, [`PackedA::flipped_transposed`]). Each column is read once, in order, and dealt out to the panels, MR
 /// floats to each, instead of each panel walking all of A at a stride (a 64 x 33213 dYᵀ read that way was
 /// 8.5 MB in lines of 24 useful bytes, once per panel; a 512 x 512 x 3 x 3 conv's adjoint read that way took a
-/// quarter of its dX). k blocks are packed in parallel when A is large; each is written by one task, so the
-/// result does not depend on the thread count.
+/// quarter of its dX's samples in a slow minute). k blocks are packed in parallel when A is large; each is
+/// written by one task, so the result does not depend on the thread count.
 fn pack_a_columns<const MR: usize>(
     m: usize,
     k: usize,
@@ -1248,7 +1248,7 @@ impl ChannelPanels {
     /// kk): the cin x cout·kk matrix with element (c, o·kk + r) = `w[o][c][kk - 1 - r]` (as
     /// [`PackedA::flipped_transposed`]). Each panel reads, for each o, its 32 input channels' kk taps as one
     /// contiguous block of w, and writes them as one contiguous block of the panel (from_fn's element by
-    /// element walk read w at a stride: a 512 x 512 x 3 x 3 conv's adjoint took half as long as its product).
+    /// element walk read w at a stride: ResNet-18's layer4 dX on the broadcast path 8.2-17.1 -> 7.1-12.4 ms).
     pub fn flipped(w: &[f32], cout: usize, cin: usize, kk: usize) -> Self {
         assert_eq!(w.len(), cout * cin * kk, "channel panels: conv weight size");
         let k = cout * kk;
