@@ -78,6 +78,10 @@ fn run(cmd: Cmd) -> Result<()> {
             say!("threads: {}", rayon::current_num_threads());
             say!("simd: {}", simd_level());
             say!("f32 gemm: {}", go_n3rdet::kernels::gemm::gemm_kernel_name());
+            say!(
+                "elementwise loops: {}",
+                go_n3rdet::kernels::simd::Isa::detected().name()
+            );
             say!("profile: {}", build_profile());
             Ok(())
         }

@@ -10,3 +10,4 @@ pub mod norm;
 pub mod packed;
 pub mod pool;
 pub mod sample;
+pub mod simd;

@@ -3,6 +3,8 @@
 
 use rayon::prelude::*;
 
+use super::gemm::as_f32;
+use super::simd::Isa;
 use crate::tensor::{Float, Tensor};
 
 /// Batch statistics of a training-mode batch norm, for the running-stat update.
@@ -207,15 +209,22 @@ pub fn batch_norm_train_forward<T: Float>(
     eps: f64,
 ) -> BatchNormForward<T> {
     let count = (n * s) as f64;
+    let isa = Isa::current();
     let stats: Vec<(f64, f64)> = (0..c)
         .into_par_iter()
         .map(|ch| {
             let plane = |b: usize| &x[(b * c + ch) * s..(b * c + ch + 1) * s];
-            let sum: f64 = (0..n).map(|b| lane_sum(plane(b), |v| v)).sum();
+            let mut sum = 0.0;
+            for b in 0..n {
+                sum += LaneSum::Plain.over(plane(b), &[], isa).0;
+            }
             let mean = sum / count;
-            let sq: f64 = (0..n)
-                .map(|b| lane_sum(plane(b), |v| (v - mean).powi(2)))
-                .sum();
+            let mut sq = 0.0;
+            for b in 0..n {
+                sq += LaneSum::SquaredDeviation { mean }
+                    .over(plane(b), &[], isa)
+                    .0;
+            }
             (mean, sq / count)
         })
         .collect();
@@ -228,10 +237,15 @@ pub fn batch_norm_train_forward<T: Float>(
         .enumerate()
         .for_each(|(pl, (yo, xp))| {
             let ch = pl % c;
-            let (m, iv) = (mean[ch], inv[ch]);
-            for (yo, &v) in yo.iter_mut().zip(xp) {
-                *yo = normalised(v, m, iv) * gamma[ch] + beta[ch];
-            }
+            let (m, iv, gm, bt) = (mean[ch], inv[ch], gamma[ch], beta[ch]);
+            isa.run(
+                #[inline(always)]
+                move || {
+                    for (yo, &v) in yo.iter_mut().zip(xp) {
+                        *yo = normalised(v, m, iv) * gm + bt;
+                    }
+                },
+            )
         });
     BatchNormForward { y, mean, var, inv }
 }
@@ -242,8 +256,70 @@ pub fn batch_norm_train_forward<T: Float>(
 const LANES: usize = 8;
 
 /// The lanes of a [`LANES`]-wide partial sum added in a fixed pairwise order.
+#[inline(always)]
 fn add_lanes(l: [f64; LANES]) -> f64 {
     ((l[0] + l[4]) + (l[2] + l[6])) + ((l[1] + l[5]) + (l[3] + l[7]))
+}
+
+/// The per-lane sums that the forward's statistics and the backward's (Σ g, Σ g·x̂) are made of: element i
+/// goes to lane i mod [`LANES`], in order. For f32 on AVX-512 or AVX2 (as `isa` allows), the whole chunks of
+/// [`LANES`] elements run in [`x86`]'s loops (8 f64 lanes in one register or two) and the tail lane by lane;
+/// otherwise all of it in the generic [`lane_sum`] and [`lane_sum_with`]. The operations per lane are the same
+/// (a conversion, then the adds and multiplies unfused), so the bits are too (docs/architecture.md "Wide
+/// elementwise loops").
+#[derive(Clone, Copy)]
+enum LaneSum {
+    /// Σ a[i].
+    Plain,
+    /// Σ (a[i] − mean)².
+    SquaredDeviation { mean: f64 },
+    /// (Σ a[i], Σ a[i]·x̂[i]) with x̂ = [`normalised`] b[i].
+    WithNormalised { mean: f64, inv: f64 },
+}
+
+impl LaneSum {
+    /// One lane's term for element a (and b).
+    #[inline(always)]
+    fn term<T: Float>(self, a: T, b: T) -> (f64, f64) {
+        let v = a.as_f64();
+        match self {
+            LaneSum::Plain => (v, 0.0),
+            LaneSum::SquaredDeviation { mean } => ((v - mean) * (v - mean), 0.0),
+            LaneSum::WithNormalised { mean, inv } => (v, v * normalised(b, mean, inv).as_f64()),
+        }
+    }
+
+    /// The lane sums over a (and b, of a's length, for [`LaneSum::WithNormalised`]), each lane pair added.
+    fn over<T: Float>(self, a: &[T], b: &[T], isa: Isa) -> (f64, f64) {
+        #[cfg(target_arch = "x86_64")]
+        if let (Some(a32), Some(b32)) = (as_f32(a), as_f32(b))
+            && isa != Isa::Baseline
+            && isa.is_supported()
+        {
+            let whole = a.len() / LANES * LANES;
+            // SAFETY: the instruction set is supported (checked just above); the kernel reads a32's whole
+            // chunks and, for WithNormalised, as many elements of b32, which the callers give a's length.
+            let (mut s0, mut s1) = unsafe {
+                match isa {
+                    Isa::Avx512 => x86::lane_sums_avx512(self, &a32[..whole], b32),
+                    _ => x86::lane_sums_avx2(self, &a32[..whole], b32),
+                }
+            };
+            for i in whole..a.len() {
+                let t = self.term(a[i], *b.get(i).unwrap_or(&a[i]));
+                s0[i % LANES] += t.0;
+                s1[i % LANES] += t.1;
+            }
+            return (add_lanes(s0), add_lanes(s1));
+        }
+        match self {
+            LaneSum::Plain => (lane_sum(a, |v| v), 0.0),
+            LaneSum::SquaredDeviation { mean } => (lane_sum(a, |v| (v - mean) * (v - mean)), 0.0),
+            LaneSum::WithNormalised { mean, inv } => {
+                lane_sum_with(a, b, |v| normalised(v, mean, inv))
+            }
+        }
+    }
 }
 
 /// Σ f(a[i]) in f64, in [`LANES`] partial sums.
@@ -280,6 +356,100 @@ fn lane_sum_with<T: Float>(a: &[T], b: &[T], f: impl Fn(T) -> T) -> (f64, f64) {
     (add_lanes(sa), add_lanes(sab))
 }
 
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use super::{LANES, LaneSum};
+    use std::arch::x86_64::*;
+
+    /// [`LaneSum::over`]'s whole chunks on AVX-512 (`V` = one register of 8 f64 lanes) or AVX2 (`V` = two
+    /// registers of 4): lane l of the registers is lane l of the generic sums. Written once for both
+    /// instruction sets.
+    macro_rules! lane_sums_kernel {
+        ($name:ident, $feature:literal, $v:ty, $zero:expr, $widen:expr, $narrow_widen:expr, $set1:expr,
+         $add:expr, $sub:expr, $mul:expr, $store:expr) => {
+            /// # Safety
+            /// The CPU supports the target features; `a.len()` is a multiple of [`LANES`], and for
+            /// [`LaneSum::WithNormalised`] `b` has at least `a.len()` elements.
+            #[target_feature(enable = $feature)]
+            pub unsafe fn $name(
+                sum: LaneSum,
+                a: &[f32],
+                b: &[f32],
+            ) -> ([f64; LANES], [f64; LANES]) {
+                const { assert!(LANES == 8) };
+                let (mut s0, mut s1): ($v, $v) = ($zero, $zero);
+                // SAFETY (whole body): chunk i reads a[i..i + 8] (and b's) with i + 8 ≤ a.len() ≤ b.len().
+                unsafe {
+                    let load = |p: &[f32], i: usize| -> $v { $widen(p.as_ptr().add(i)) };
+                    match sum {
+                        LaneSum::Plain => {
+                            for i in (0..a.len()).step_by(LANES) {
+                                s0 = $add(s0, load(a, i));
+                            }
+                        }
+                        LaneSum::SquaredDeviation { mean } => {
+                            let m: $v = $set1(mean);
+                            for i in (0..a.len()).step_by(LANES) {
+                                let d = $sub(load(a, i), m);
+                                s0 = $add(s0, $mul(d, d));
+                            }
+                        }
+                        LaneSum::WithNormalised { mean, inv } => {
+                            assert!(b.len() >= a.len(), "lane sums: b shorter than a");
+                            let (m, iv): ($v, $v) = ($set1(mean), $set1(inv));
+                            for i in (0..a.len()).step_by(LANES) {
+                                let v = load(a, i);
+                                // normalised: (x − mean)·inv rounded to f32, then widened again
+                                let xh = $narrow_widen($mul($sub(load(b, i), m), iv));
+                                s0 = $add(s0, v);
+                                s1 = $add(s1, $mul(v, xh));
+                            }
+                        }
+                    }
+                    let (mut o0, mut o1) = ([0.0f64; LANES], [0.0f64; LANES]);
+                    $store(o0.as_mut_ptr(), s0);
+                    $store(o1.as_mut_ptr(), s1);
+                    (o0, o1)
+                }
+            }
+        };
+    }
+
+    lane_sums_kernel!(
+        lane_sums_avx512,
+        "avx512f",
+        __m512d,
+        _mm512_setzero_pd(),
+        |p: *const f32| _mm512_cvtps_pd(_mm256_loadu_ps(p)),
+        |x: __m512d| _mm512_cvtps_pd(_mm512_cvtpd_ps(x)),
+        _mm512_set1_pd,
+        |x, y| _mm512_add_pd(x, y),
+        |x, y| _mm512_sub_pd(x, y),
+        |x, y| _mm512_mul_pd(x, y),
+        |p: *mut f64, x| _mm512_storeu_pd(p, x)
+    );
+
+    lane_sums_kernel!(
+        lane_sums_avx2,
+        "avx2",
+        [__m256d; 2],
+        [_mm256_setzero_pd(); 2],
+        |p: *const f32| [
+            _mm256_cvtps_pd(_mm_loadu_ps(p)),
+            _mm256_cvtps_pd(_mm_loadu_ps(p.add(4)))
+        ],
+        |x: [__m256d; 2]| x.map(|h| _mm256_cvtps_pd(_mm256_cvtpd_ps(h))),
+        |v| [_mm256_set1_pd(v); 2],
+        |x: [__m256d; 2], y: [__m256d; 2]| [_mm256_add_pd(x[0], y[0]), _mm256_add_pd(x[1], y[1])],
+        |x: [__m256d; 2], y: [__m256d; 2]| [_mm256_sub_pd(x[0], y[0]), _mm256_sub_pd(x[1], y[1])],
+        |x: [__m256d; 2], y: [__m256d; 2]| [_mm256_mul_pd(x[0], y[0]), _mm256_mul_pd(x[1], y[1])],
+        |p: *mut f64, x: [__m256d; 2]| {
+            _mm256_storeu_pd(p, x[0]);
+            _mm256_storeu_pd(p.add(4), x[1]);
+        }
+    );
+}
+
 /// x̂ = (x − mean) · inv of one element, rounded to T: what the forward multiplies by γ and the backward
 /// reads (recomputed there rather than stored).
 #[inline(always)]
@@ -299,6 +469,7 @@ pub fn batch_norm_train_backward<T: Float>(
     (n, c, s): (usize, usize, usize),
     want_x: bool,
 ) -> (Option<Vec<T>>, Vec<(f64, f64)>) {
+    let isa = Isa::current();
     let sums: Vec<(f64, f64)> = (0..c)
         .into_par_iter()
         .map(|ch| {
@@ -306,7 +477,8 @@ pub fn batch_norm_train_backward<T: Float>(
             let (mut sg, mut sgx) = (0.0, 0.0);
             for b in 0..n {
                 let pl = (b * c + ch) * s..(b * c + ch + 1) * s;
-                let (a, ax) = lane_sum_with(&g[pl.clone()], &x[pl], |v| normalised(v, m, iv));
+                let (gp, xp) = (&g[pl.clone()], &x[pl]);
+                let (a, ax) = LaneSum::WithNormalised { mean: m, inv: iv }.over(gp, xp, isa);
                 sg += a;
                 sgx += ax;
             }
@@ -321,10 +493,15 @@ pub fn batch_norm_train_backward<T: Float>(
             let ((sg, sgx), (m, iv)) = (sums[ch], (mean[ch], inv[ch]));
             let k = gamma[ch].as_f64() * iv / cnt;
             let (gp, xp) = (&g[pl * s..(pl + 1) * s], &x[pl * s..(pl + 1) * s]);
-            for ((r, &gv), &xv) in r.iter_mut().zip(gp).zip(xp) {
-                let v = cnt * gv.as_f64() - sg - normalised(xv, m, iv).as_f64() * sgx;
-                *r = T::from_f64(k * v);
-            }
+            isa.run(
+                #[inline(always)]
+                move || {
+                    for ((r, &gv), &xv) in r.iter_mut().zip(gp).zip(xp) {
+                        let v = cnt * gv.as_f64() - sg - normalised(xv, m, iv).as_f64() * sgx;
+                        *r = T::from_f64(k * v);
+                    }
+                },
+            )
         });
         gx
     });

@@ -14,6 +14,8 @@ pub mod sort;
 
 use rayon::prelude::*;
 
+use crate::kernels::simd::Isa;
+
 /// Elements per parallel chunk of an elementwise loop (fixed, so chunking never depends on the thread count).
 pub(crate) const CHUNK: usize = 1 << 14;
 
@@ -23,14 +25,20 @@ pub(crate) fn par_map<A: Copy + Sync, B: Copy + Send + Default>(
     f: impl Fn(A) -> B + Sync,
 ) -> Vec<B> {
     let mut out = vec![B::default(); a.len()];
+    let isa = Isa::current();
+    let f = &f;
+    let chunk = move |o: &mut [B], x: &[A]| {
+        isa.run(
+            #[inline(always)]
+            move || o.iter_mut().zip(x).for_each(|(o, &x)| *o = f(x)),
+        )
+    };
     if a.len() <= CHUNK {
-        out.iter_mut().zip(a).for_each(|(o, &x)| *o = f(x));
+        chunk(&mut out, a);
     } else {
         out.par_chunks_mut(CHUNK)
             .zip(a.par_chunks(CHUNK))
-            .for_each(|(o, x)| {
-                o.iter_mut().zip(x).for_each(|(o, &x)| *o = f(x));
-            });
+            .for_each(|(o, x)| chunk(o, x));
     }
     out
 }
@@ -43,18 +51,24 @@ pub(crate) fn par_zip_map<A: Copy + Sync, B: Copy + Sync, C: Copy + Send + Defau
 ) -> Vec<C> {
     assert_eq!(a.len(), b.len());
     let mut out = vec![C::default(); a.len()];
+    let isa = Isa::current();
+    let f = &f;
+    let chunk = move |o: &mut [C], x: &[A], y: &[B]| {
+        isa.run(
+            #[inline(always)]
+            move || {
+                o.iter_mut()
+                    .zip(x.iter().zip(y))
+                    .for_each(|(o, (&x, &y))| *o = f(x, y))
+            },
+        )
+    };
     if a.len() <= CHUNK {
-        out.iter_mut()
-            .zip(a.iter().zip(b))
-            .for_each(|(o, (&x, &y))| *o = f(x, y));
+        chunk(&mut out, a, b);
     } else {
         out.par_chunks_mut(CHUNK)
             .zip(a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK)))
-            .for_each(|(o, (x, y))| {
-                o.iter_mut()
-                    .zip(x.iter().zip(y))
-                    .for_each(|(o, (&x, &y))| *o = f(x, y));
-            });
+            .for_each(|(o, (x, y))| chunk(o, x, y));
     }
     out
 }
@@ -72,11 +86,21 @@ pub(crate) fn par_zip3_map<
     f: impl Fn(A, B, C) -> D + Sync,
 ) -> Vec<D> {
     assert!(a.len() == b.len() && b.len() == c.len());
-    let mut out = Vec::new();
-    (0..a.len())
-        .into_par_iter()
-        .with_min_len(CHUNK / 4)
-        .map(|i| f(a[i], b[i], c[i]))
-        .collect_into_vec(&mut out);
+    let mut out = vec![D::default(); a.len()];
+    let isa = Isa::current();
+    let f = &f;
+    out.par_chunks_mut(CHUNK)
+        .zip(a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK)))
+        .zip(c.par_chunks(CHUNK))
+        .for_each(|((o, (x, y)), z)| {
+            isa.run(
+                #[inline(always)]
+                move || {
+                    for (((o, &x), &y), &z) in o.iter_mut().zip(x).zip(y).zip(z) {
+                        *o = f(x, y, z);
+                    }
+                },
+            )
+        });
     out
 }

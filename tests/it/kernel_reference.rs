@@ -878,6 +878,56 @@ fn batch_norm_train_and_eval_match_their_formulas() {
     assert!((e.at(&[1, 1, 2, 3]) - ((x.at(&[1, 1, 2, 3]) + 0.5) / 0.5 * 2.0 - 1.0)).abs() < 1e-12);
 }
 
+/// Training-mode BN (its statistics, output and three gradients) and the elementwise ops give the same bits on
+/// every instruction set this CPU runs as on the baseline one (docs/architecture.md "Wide elementwise
+/// loops"): the wider loops round every operation as the baseline's do. Planes of 231 (not a multiple of the
+/// 8 lanes) and tensors of more than one parallel chunk.
+#[test]
+fn wide_loops_give_the_baseline_bits() {
+    use go_n3rdet::kernels::simd::{Isa, set_thread_isa};
+    let run = |isa: Isa| {
+        set_thread_isa(Some(isa));
+        let mut rng = go_n3rdet::SeededRng::new(5);
+        let x = Tensor::<f32>::rand_uniform(&[2, 5, 3, 7, 11], 2.0, 9.0, &mut rng).with_grad();
+        let gamma = Tensor::<f32>::rand_uniform(&[5], 0.5, 1.5, &mut rng).with_grad();
+        let beta = Tensor::<f32>::rand_uniform(&[5], -0.5, 0.5, &mut rng).with_grad();
+        let (y, st) = x.batch_norm_train(&gamma, &beta, 1e-5);
+        let big = Tensor::<f32>::rand_uniform(&[3, 17, 1001], -2.0, 2.0, &mut rng).with_grad();
+        let other = Tensor::<f32>::rand_uniform(&[3, 17, 1001], -2.0, 2.0, &mut rng).with_grad();
+        let e = big
+            .relu()
+            .add_relu(&other)
+            .mul(&big.sigmoid())
+            .add(&other.exp());
+        let loss = y.mul(&y).mean_all().add(&e.mul(&other).mean_all());
+        loss.backward();
+        let mut all: Vec<u64> = Vec::new();
+        all.extend(st.mean.iter().chain(&st.var).map(|v| v.to_bits()));
+        for t in [&y, &e] {
+            all.extend(t.data().iter().map(|v| v.to_bits() as u64));
+        }
+        for t in [&x, &gamma, &beta, &big, &other] {
+            all.extend(t.grad().unwrap().data().iter().map(|v| v.to_bits() as u64));
+        }
+        set_thread_isa(None);
+        all
+    };
+    let baseline = run(Isa::Baseline);
+    assert!(baseline.len() > 2 * 3 * 17 * 1001);
+    let wider: Vec<Isa> = [Isa::Avx512, Isa::Avx2]
+        .into_iter()
+        .filter(|i| i.is_supported())
+        .collect();
+    for isa in wider {
+        let got = run(isa);
+        let first = got.iter().zip(&baseline).position(|(a, b)| a != b);
+        assert_eq!(
+            first, None,
+            "{isa:?} differs from the baseline at value {first:?}"
+        );
+    }
+}
+
 /// An eval-mode BN folded into the conv before it (`Conv::forward_bn`: weights scaled per channel, the shift
 /// and the ReLU in the conv's store) gives the values and gradients of conv, BN and ReLU as three ops, for 2D
 /// and 3D convs with and without a bias; a training-mode BN is not folded (the same bits as the three ops).
