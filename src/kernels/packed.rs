@@ -1350,7 +1350,7 @@ pub fn broadcast_conv(
     // block by k block: the range's inputs for one k block are read from L1/L2 by all panels, each panel's
     // block (32 KB) by all tiles
     let panels = m.div_ceil(BC);
-    let per_task = total.min((BROADCAST_TASK_TILES / panels).max(1));
+    let per_task = balanced_task_size(total, (BROADCAST_TASK_TILES / panels).max(1), threads);
     let yc = SharedC(y.as_mut_ptr());
     let run = |range: usize| {
         let qs = 0..panels;
@@ -1421,6 +1421,16 @@ pub fn broadcast_conv(
     } else {
         (0..tasks).for_each(run);
     }
+}
+
+/// Tiles per task when `total` tiles are split into tasks of at most `cap`, on `threads` threads: as many
+/// tasks as the cap asks for, rounded up to a multiple of the threads, and the tiles shared evenly among them.
+/// (With 144 tiles of at most 32 — the neck's 64-channel weight gradient — five tasks kept one thread busy
+/// for three while the other ran two.) Each tile's whole sum runs inside one task, so how the tiles are
+/// grouped never changes a bit and may follow the thread count.
+fn balanced_task_size(total: usize, cap: usize, threads: usize) -> usize {
+    let tasks = total.div_ceil(cap).next_multiple_of(threads.max(1));
+    total.div_ceil(tasks).clamp(1, cap)
 }
 
 /// One call of the broadcast kernel on the first h positions (h ≤ [`BR`]): for i < h, j < [`BC`],
@@ -1844,6 +1854,39 @@ mod x86 {
                     .take(nch - 16 * half)
                 {
                     _mm512_mask_storeu_ps(y.add((16 * half + q) * ldy), mask, v);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::balanced_task_size;
+
+    /// Tasks of at most the cap cover every tile and come in a multiple of the threads where the tiles
+    /// divide evenly: the neck's 64-channel weight gradient (144 tiles of at most 32) makes six tasks of 24 on
+    /// two threads, not five of 32; 17 tiles of at most 4 make six tasks, not five.
+    #[test]
+    fn broadcast_tasks_are_shared_evenly() {
+        let tasks = |total: usize, cap: usize, threads: usize| {
+            total.div_ceil(balanced_task_size(total, cap, threads))
+        };
+        assert_eq!(balanced_task_size(144, 32, 2), 24);
+        assert_eq!(tasks(144, 32, 2), 6);
+        assert_eq!(tasks(17, 4, 2), 6);
+        assert_eq!(tasks(5, 32, 2), 2);
+        assert_eq!(tasks(2134, 32, 2), 67);
+        for total in 1..400 {
+            for cap in [1, 2, 5, 16, 32, 64] {
+                for threads in [1, 2, 3, 8] {
+                    let per = balanced_task_size(total, cap, threads);
+                    assert!((1..=cap).contains(&per), "{total} {cap} {threads}: {per}");
+                    assert!(tasks(total, cap, threads) >= total.div_ceil(cap));
+                    assert_eq!(
+                        balanced_task_size(total, cap, 1),
+                        total.div_ceil(total.div_ceil(cap))
+                    );
                 }
             }
         }
