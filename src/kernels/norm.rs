@@ -142,6 +142,28 @@ impl<T: Float> Tensor<T> {
         beta: &Tensor<T>,
         eps: f64,
     ) -> (Tensor<T>, BatchStats) {
+        self.batch_norm_train_act(gamma, beta, eps, false)
+    }
+
+    /// `relu(batch_norm_train(..))` as one op (docs/architecture.md "Wide elementwise loops"): the ReLU in
+    /// BN's output pass, and backward BN's passes with the output gradient kept only where
+    /// the output is positive, the ReLU's rule (the mask recomputed from x). The values of the two ops.
+    pub fn batch_norm_train_relu(
+        &self,
+        gamma: &Tensor<T>,
+        beta: &Tensor<T>,
+        eps: f64,
+    ) -> (Tensor<T>, BatchStats) {
+        self.batch_norm_train_act(gamma, beta, eps, true)
+    }
+
+    fn batch_norm_train_act(
+        &self,
+        gamma: &Tensor<T>,
+        beta: &Tensor<T>,
+        eps: f64,
+        relu: bool,
+    ) -> (Tensor<T>, BatchStats) {
         let dims = dims(self);
         let (n, c, s) = dims;
         assert!(
@@ -150,18 +172,31 @@ impl<T: Float> Tensor<T> {
         );
         assert!(n * s > 0, "batch_norm over an empty batch");
         let (gm, bt) = (gamma.to_vec(), beta.to_vec());
-        let fwd = batch_norm_train_forward(self.data(), dims, &gm, &bt, eps);
+        let fwd = batch_norm_train_forward(self.data(), dims, &gm, &bt, eps, relu);
         let shape = self.shape().to_vec();
         // x̂ is recomputed from x where the backward reads it, not stored (one pass over memory fewer)
         let (x, mean, inv) = (self.clone(), fwd.mean.clone(), fwd.inv.clone());
         let out = Tensor::from_op(
             fwd.y,
             shape.clone(),
-            "batch_norm",
+            if relu {
+                "batch_norm_relu"
+            } else {
+                "batch_norm"
+            },
             vec![self.clone(), gamma.clone(), beta.clone()],
             move |g, needs| {
-                let (gx, sums) =
-                    batch_norm_train_backward(g.data(), x.data(), &mean, &inv, &gm, dims, needs[0]);
+                let relu = relu.then_some(&bt[..]);
+                let (gx, sums) = batch_norm_train_backward(
+                    g.data(),
+                    x.data(),
+                    &mean,
+                    &inv,
+                    &gm,
+                    relu,
+                    dims,
+                    needs[0],
+                );
                 let col = |k: usize| {
                     Tensor::from_f64s(
                         &sums.iter().map(|s| [s.0, s.1][k]).collect::<Vec<_>>(),
@@ -200,13 +235,14 @@ pub struct BatchNormForward<T> {
 }
 
 /// Forward of training-mode batch norm on a raw (N, C, S) buffer: statistics in f64 (two passes per channel,
-/// in a fixed order), then y.
+/// in a fixed order), then y (with `relu`, relu(y)).
 pub fn batch_norm_train_forward<T: Float>(
     x: &[T],
     (n, c, s): (usize, usize, usize),
     gamma: &[T],
     beta: &[T],
     eps: f64,
+    relu: bool,
 ) -> BatchNormForward<T> {
     let count = (n * s) as f64;
     let isa = Isa::current();
@@ -242,7 +278,8 @@ pub fn batch_norm_train_forward<T: Float>(
                 #[inline(always)]
                 move || {
                     for (yo, &v) in yo.iter_mut().zip(xp) {
-                        *yo = normalised(v, m, iv) * gm + bt;
+                        let y = normalised(v, m, iv) * gm + bt;
+                        *yo = if !relu || y > T::zero() { y } else { T::zero() };
                     }
                 },
             )
@@ -273,8 +310,13 @@ enum LaneSum {
     Plain,
     /// Σ (a[i] − mean)².
     SquaredDeviation { mean: f64 },
-    /// (Σ a[i], Σ a[i]·x̂[i]) with x̂ = [`normalised`] b[i].
-    WithNormalised { mean: f64, inv: f64 },
+    /// (Σ a'[i], Σ a'[i]·x̂[i]) with x̂ = [`normalised`] b[i], and a' = a, or with `relu` = Some((γ, β)) a
+    /// where x̂·γ + β > 0 and 0 elsewhere ([`kept_where_positive`]).
+    WithNormalised {
+        mean: f64,
+        inv: f64,
+        relu: Option<(f64, f64)>,
+    },
 }
 
 impl LaneSum {
@@ -285,7 +327,16 @@ impl LaneSum {
         match self {
             LaneSum::Plain => (v, 0.0),
             LaneSum::SquaredDeviation { mean } => ((v - mean) * (v - mean), 0.0),
-            LaneSum::WithNormalised { mean, inv } => (v, v * normalised(b, mean, inv).as_f64()),
+            LaneSum::WithNormalised { mean, inv, relu } => {
+                let xh = normalised(b, mean, inv);
+                let v = match relu {
+                    Some((gm, bt)) => {
+                        kept_where_positive(a, xh, T::from_f64(gm), T::from_f64(bt)).as_f64()
+                    }
+                    None => v,
+                };
+                (v, v * xh.as_f64())
+            }
         }
     }
 
@@ -315,9 +366,16 @@ impl LaneSum {
         match self {
             LaneSum::Plain => (lane_sum(a, |v| v), 0.0),
             LaneSum::SquaredDeviation { mean } => (lane_sum(a, |v| (v - mean) * (v - mean)), 0.0),
-            LaneSum::WithNormalised { mean, inv } => {
-                lane_sum_with(a, b, |v| normalised(v, mean, inv))
-            }
+            LaneSum::WithNormalised { mean, inv, relu } => lane_sum_with(a, b, |a, b| {
+                let xh = normalised(b, mean, inv);
+                match relu {
+                    Some((gm, bt)) => (
+                        kept_where_positive(a, xh, T::from_f64(gm), T::from_f64(bt)),
+                        xh,
+                    ),
+                    None => (a, xh),
+                }
+            }),
         }
     }
 }
@@ -337,23 +395,36 @@ fn lane_sum<T: Float>(a: &[T], f: impl Fn(f64) -> f64) -> f64 {
     add_lanes(acc)
 }
 
-/// (Σ a[i], Σ a[i]·f(b[i])) in f64, each in [`LANES`] partial sums.
-fn lane_sum_with<T: Float>(a: &[T], b: &[T], f: impl Fn(T) -> T) -> (f64, f64) {
+/// (Σ u[i], Σ u[i]·w[i]) in f64, each in [`LANES`] partial sums, where (u[i], w[i]) = f(a[i], b[i]).
+fn lane_sum_with<T: Float>(a: &[T], b: &[T], f: impl Fn(T, T) -> (T, T)) -> (f64, f64) {
     let (mut sa, mut sab) = ([0.0f64; LANES], [0.0f64; LANES]);
     let (mut ca, mut cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
     for (x, y) in (&mut ca).zip(&mut cb) {
         for l in 0..LANES {
-            let v = x[l].as_f64();
+            let (u, w) = f(x[l], y[l]);
+            let v = u.as_f64();
             sa[l] += v;
-            sab[l] += v * f(y[l]).as_f64();
+            sab[l] += v * w.as_f64();
         }
     }
     for (l, (x, y)) in ca.remainder().iter().zip(cb.remainder()).enumerate() {
-        let v = x.as_f64();
+        let (u, w) = f(*x, *y);
+        let v = u.as_f64();
         sa[l] += v;
-        sab[l] += v * f(*y).as_f64();
+        sab[l] += v * w.as_f64();
     }
     (add_lanes(sa), add_lanes(sab))
+}
+
+/// g where the output x̂·γ + β of BN is positive, else 0: the ReLU's backward rule on BN's output,
+/// recomputed with the forward's operations.
+#[inline(always)]
+fn kept_where_positive<T: Float>(g: T, xh: T, gamma: T, beta: T) -> T {
+    if xh * gamma + beta > T::zero() {
+        g
+    } else {
+        T::zero()
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -363,9 +434,10 @@ mod x86 {
 
     /// [`LaneSum::over`]'s whole chunks on AVX-512 (`V` = one register of 8 f64 lanes) or AVX2 (`V` = two
     /// registers of 4): lane l of the registers is lane l of the generic sums. Written once for both
-    /// instruction sets.
+    /// instruction sets: `widen` takes 8 f32 (one ymm) to `V`, `narrow` rounds `V` to 8 f32; the ReLU's mask is
+    /// made on those 8 f32 with ymm operations, which both sets have.
     macro_rules! lane_sums_kernel {
-        ($name:ident, $feature:literal, $v:ty, $zero:expr, $widen:expr, $narrow_widen:expr, $set1:expr,
+        ($name:ident, $feature:literal, $v:ty, $zero:expr, $widen:expr, $narrow:expr, $set1:expr,
          $add:expr, $sub:expr, $mul:expr, $store:expr) => {
             /// # Safety
             /// The CPU supports the target features; `a.len()` is a multiple of [`LANES`], and for
@@ -380,7 +452,8 @@ mod x86 {
                 let (mut s0, mut s1): ($v, $v) = ($zero, $zero);
                 // SAFETY (whole body): chunk i reads a[i..i + 8] (and b's) with i + 8 ≤ a.len() ≤ b.len().
                 unsafe {
-                    let load = |p: &[f32], i: usize| -> $v { $widen(p.as_ptr().add(i)) };
+                    let raw = |p: &[f32], i: usize| _mm256_loadu_ps(p.as_ptr().add(i));
+                    let load = |p: &[f32], i: usize| -> $v { $widen(raw(p, i)) };
                     match sum {
                         LaneSum::Plain => {
                             for i in (0..a.len()).step_by(LANES) {
@@ -394,15 +467,35 @@ mod x86 {
                                 s0 = $add(s0, $mul(d, d));
                             }
                         }
-                        LaneSum::WithNormalised { mean, inv } => {
+                        LaneSum::WithNormalised { mean, inv, relu } => {
                             assert!(b.len() >= a.len(), "lane sums: b shorter than a");
                             let (m, iv): ($v, $v) = ($set1(mean), $set1(inv));
-                            for i in (0..a.len()).step_by(LANES) {
-                                let v = load(a, i);
-                                // normalised: (x − mean)·inv rounded to f32, then widened again
-                                let xh = $narrow_widen($mul($sub(load(b, i), m), iv));
+                            // normalised: (x − mean)·inv rounded to f32
+                            let xh =
+                                |i: usize| -> __m256 { $narrow($mul($sub(load(b, i), m), iv)) };
+                            let mut add = |u: __m256, x: __m256| {
+                                let (v, x) = ($widen(u), $widen(x));
                                 s0 = $add(s0, v);
-                                s1 = $add(s1, $mul(v, xh));
+                                s1 = $add(s1, $mul(v, x));
+                            };
+                            match relu {
+                                None => {
+                                    for i in (0..a.len()).step_by(LANES) {
+                                        add(raw(a, i), xh(i));
+                                    }
+                                }
+                                Some((gm, bt)) => {
+                                    let (gm, bt) =
+                                        (_mm256_set1_ps(gm as f32), _mm256_set1_ps(bt as f32));
+                                    for i in (0..a.len()).step_by(LANES) {
+                                        let x = xh(i);
+                                        // a where x̂·γ + β > 0 (not fused), +0 elsewhere
+                                        let y = _mm256_add_ps(_mm256_mul_ps(x, gm), bt);
+                                        let keep =
+                                            _mm256_cmp_ps::<_CMP_GT_OQ>(y, _mm256_setzero_ps());
+                                        add(_mm256_and_ps(raw(a, i), keep), x);
+                                    }
+                                }
                             }
                         }
                     }
@@ -420,8 +513,8 @@ mod x86 {
         "avx512f",
         __m512d,
         _mm512_setzero_pd(),
-        |p: *const f32| _mm512_cvtps_pd(_mm256_loadu_ps(p)),
-        |x: __m512d| _mm512_cvtps_pd(_mm512_cvtpd_ps(x)),
+        |x: __m256| _mm512_cvtps_pd(x),
+        |x: __m512d| _mm512_cvtpd_ps(x),
         _mm512_set1_pd,
         |x, y| _mm512_add_pd(x, y),
         |x, y| _mm512_sub_pd(x, y),
@@ -434,11 +527,13 @@ mod x86 {
         "avx2",
         [__m256d; 2],
         [_mm256_setzero_pd(); 2],
-        |p: *const f32| [
-            _mm256_cvtps_pd(_mm_loadu_ps(p)),
-            _mm256_cvtps_pd(_mm_loadu_ps(p.add(4)))
-        ],
-        |x: [__m256d; 2]| x.map(|h| _mm256_cvtps_pd(_mm256_cvtpd_ps(h))),
+        |x: __m256| {
+            [
+                _mm256_cvtps_pd(_mm256_castps256_ps128(x)),
+                _mm256_cvtps_pd(_mm256_extractf128_ps::<1>(x)),
+            ]
+        },
+        |x: [__m256d; 2]| _mm256_set_m128(_mm256_cvtpd_ps(x[1]), _mm256_cvtpd_ps(x[0])),
         |v| [_mm256_set1_pd(v); 2],
         |x: [__m256d; 2], y: [__m256d; 2]| [_mm256_add_pd(x[0], y[0]), _mm256_add_pd(x[1], y[1])],
         |x: [__m256d; 2], y: [__m256d; 2]| [_mm256_sub_pd(x[0], y[0]), _mm256_sub_pd(x[1], y[1])],
@@ -459,13 +554,16 @@ fn normalised<T: Float>(x: T, mean: f64, inv: f64) -> T {
 
 /// Backward of training-mode batch norm on raw buffers, given the output gradient `g` and the input x with its
 /// per-channel `mean` and `inv` (x̂ = [`normalised`] x): per channel (Σ g, Σ g·x̂) (the gradients of β and γ)
-/// and, when `want_x`, dx = γ·inv/M · (M·g − Σ g − x̂ · Σ g·x̂) with M = N·S.
+/// and, when `want_x`, dx = γ·inv/M · (M·g − Σ g − x̂ · Σ g·x̂) with M = N·S. With `relu` = Some(β) the op was
+/// BN then ReLU: g is first kept only where x̂·γ + β > 0.
+#[allow(clippy::too_many_arguments)]
 pub fn batch_norm_train_backward<T: Float>(
     g: &[T],
     x: &[T],
     mean: &[f64],
     inv: &[f64],
     gamma: &[T],
+    relu: Option<&[T]>,
     (n, c, s): (usize, usize, usize),
     want_x: bool,
 ) -> (Option<Vec<T>>, Vec<(f64, f64)>) {
@@ -474,11 +572,17 @@ pub fn batch_norm_train_backward<T: Float>(
         .into_par_iter()
         .map(|ch| {
             let (m, iv) = (mean[ch], inv[ch]);
+            let relu = relu.map(|beta| (gamma[ch].as_f64(), beta[ch].as_f64()));
             let (mut sg, mut sgx) = (0.0, 0.0);
             for b in 0..n {
                 let pl = (b * c + ch) * s..(b * c + ch + 1) * s;
                 let (gp, xp) = (&g[pl.clone()], &x[pl]);
-                let (a, ax) = LaneSum::WithNormalised { mean: m, inv: iv }.over(gp, xp, isa);
+                let sum = LaneSum::WithNormalised {
+                    mean: m,
+                    inv: iv,
+                    relu,
+                };
+                let (a, ax) = sum.over(gp, xp, isa);
                 sg += a;
                 sgx += ax;
             }
@@ -493,11 +597,19 @@ pub fn batch_norm_train_backward<T: Float>(
             let ((sg, sgx), (m, iv)) = (sums[ch], (mean[ch], inv[ch]));
             let k = gamma[ch].as_f64() * iv / cnt;
             let (gp, xp) = (&g[pl * s..(pl + 1) * s], &x[pl * s..(pl + 1) * s]);
+            let (gm, bt) = (gamma[ch], relu.map_or(T::zero(), |beta| beta[ch]));
+            let masked = relu.is_some();
             isa.run(
                 #[inline(always)]
                 move || {
                     for ((r, &gv), &xv) in r.iter_mut().zip(gp).zip(xp) {
-                        let v = cnt * gv.as_f64() - sg - normalised(xv, m, iv).as_f64() * sgx;
+                        let xh = normalised(xv, m, iv);
+                        let gv = if masked {
+                            kept_where_positive(gv, xh, gm, bt)
+                        } else {
+                            gv
+                        };
+                        let v = cnt * gv.as_f64() - sg - xh.as_f64() * sgx;
                         *r = T::from_f64(k * v);
                     }
                 },

@@ -150,7 +150,7 @@ impl Neck3d {
         let mut outs = vec![o2];
         for i in (0..2).rev() {
             let u = &self.up[i];
-            let y = u.bn0.forward(ctx, &u.convt.forward(ctx, &t)).relu();
+            let y = u.bn0.forward_act(ctx, &u.convt.forward(ctx, &t), true);
             let y = u.conv.forward_bn(ctx, &y, &u.bn1, true);
             t = d[i].add(&y);
             outs.push(outb(i, &t));

@@ -164,8 +164,7 @@ impl Conv {
         relu: bool,
     ) -> Tensor<T> {
         let Some((scale, shift)) = bn.eval_affine(ctx) else {
-            let y = bn.forward(ctx, &self.forward(ctx, x));
-            return if relu { y.relu() } else { y };
+            return bn.forward_act(ctx, &self.forward(ctx, x), relu);
         };
         // BN(conv + b) = conv·s + (b·s + t)
         let bias = match self.bias {
@@ -271,12 +270,23 @@ impl BatchNorm {
     }
     /// Applies it: batch statistics (and a running-stat update) in training unless `eval_only`.
     pub fn forward<T: Float>(&self, ctx: &Ctx<T>, x: &Tensor<T>) -> Tensor<T> {
+        self.forward_act(ctx, x, false)
+    }
+
+    /// [`BatchNorm::forward`], then a ReLU if `relu`: in training one op (`Tensor::batch_norm_train_relu`),
+    /// with running statistics the affine map and then `relu`.
+    pub fn forward_act<T: Float>(&self, ctx: &Ctx<T>, x: &Tensor<T>, relu: bool) -> Tensor<T> {
         if let Some((scale, shift)) = self.eval_affine(ctx) {
-            return x.channel_affine(&scale, &shift);
+            let y = x.channel_affine(&scale, &shift);
+            return if relu { y.relu() } else { y };
         }
         let n = |s: &str| format!("{}.{s}", self.name);
         let (g, b) = (ctx.p(&n("weight")), ctx.p(&n("bias")));
-        let (y, st) = x.batch_norm_train(&g, &b, BN_EPS);
+        let (y, st) = if relu {
+            x.batch_norm_train_relu(&g, &b, BN_EPS)
+        } else {
+            x.batch_norm_train(&g, &b, BN_EPS)
+        };
         let (mut m2, mut v2) = self.running(ctx);
         st.update_running(&mut m2, &mut v2, BN_MOMENTUM);
         let c = m2.len();

@@ -91,6 +91,7 @@ proptest! {
         let g = rt(&[c], 0.5, 1.5, seed ^ 1);
         let b = rt(&[c], -0.5, 0.5, seed ^ 2);
         check(|t| t[0].batch_norm_train(&t[1], &t[2], 1e-5).0, vec![x.clone(), g.clone(), b.clone()]);
+        check(|t| t[0].batch_norm_train_relu(&t[1], &t[2], 1e-5).0, vec![x.clone(), g.clone(), b.clone()]);
         let rm: Vec<f64> = (0..c).map(|i| 0.1 * i as f64).collect();
         let rv: Vec<f64> = (0..c).map(|i| 0.5 + i as f64).collect();
         check(|t| t[0].batch_norm_eval(&t[1], &t[2], &rm, &rv, 1e-5), vec![x.clone(), g.clone(), b.clone()]);

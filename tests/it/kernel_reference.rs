@@ -892,6 +892,8 @@ fn wide_loops_give_the_baseline_bits() {
         let gamma = Tensor::<f32>::rand_uniform(&[5], 0.5, 1.5, &mut rng).with_grad();
         let beta = Tensor::<f32>::rand_uniform(&[5], -0.5, 0.5, &mut rng).with_grad();
         let (y, st) = x.batch_norm_train(&gamma, &beta, 1e-5);
+        let (yr, _) = x.batch_norm_train_relu(&gamma, &beta.mul_scalar(0.5), 1e-5);
+        let y = y.add(&yr);
         let big = Tensor::<f32>::rand_uniform(&[3, 17, 1001], -2.0, 2.0, &mut rng).with_grad();
         let other = Tensor::<f32>::rand_uniform(&[3, 17, 1001], -2.0, 2.0, &mut rng).with_grad();
         let e = big
@@ -926,6 +928,45 @@ fn wide_loops_give_the_baseline_bits() {
             "{isa:?} differs from the baseline at value {first:?}"
         );
     }
+}
+
+/// `batch_norm_train_relu` is BN then ReLU in one op: the same output values and the same gradients to x, γ and
+/// β as the two ops, in f32 and f64, with planes of 231 (8-lane chunks and a tail) and about half the outputs
+/// clamped. (Equal as numbers: where the ReLU clamps, the two ops pass on g·0, which may be −0.)
+#[test]
+fn batch_norm_relu_is_batch_norm_then_relu() {
+    fn case<T: go_n3rdet::tensor::Float>() {
+        let mut rng = go_n3rdet::SeededRng::new(11);
+        let run = |fused: bool, rng: &mut go_n3rdet::SeededRng| {
+            let x = Tensor::<T>::rand_uniform(&[2, 5, 3, 7, 11], -3.0, 4.0, rng).with_grad();
+            let gamma = Tensor::<T>::rand_uniform(&[5], 0.5, 1.5, rng).with_grad();
+            let beta = Tensor::<T>::rand_uniform(&[5], -0.5, 0.5, rng).with_grad();
+            let w = Tensor::<T>::rand_uniform(&[2, 5, 3, 7, 11], -1.0, 1.0, rng);
+            let y = if fused {
+                x.batch_norm_train_relu(&gamma, &beta, 1e-5).0
+            } else {
+                x.batch_norm_train(&gamma, &beta, 1e-5).0.relu()
+            };
+            y.mul(&w).sum_all().backward();
+            let f = |t: &Tensor<T>| t.data().iter().map(|v| v.as_f64()).collect::<Vec<f64>>();
+            let grads = [&x, &gamma, &beta].map(|t| f(&t.grad().unwrap()));
+            (f(&y), grads)
+        };
+        let (y0, g0) = run(false, &mut rng.clone());
+        let (y1, g1) = run(true, &mut rng);
+        let clamped = y0.iter().filter(|v| **v == 0.0).count();
+        assert!(
+            clamped > y0.len() / 4 && clamped < y0.len() * 3 / 4,
+            "{clamped} of {}",
+            y0.len()
+        );
+        assert_eq!(y0, y1, "outputs");
+        for (k, (a, b)) in g0.iter().zip(&g1).enumerate() {
+            assert_eq!(a, b, "gradient {k}");
+        }
+    }
+    case::<f32>();
+    case::<f64>();
 }
 
 /// An eval-mode BN folded into the conv before it (`Conv::forward_bn`: weights scaled per channel, the shift
