@@ -7,7 +7,8 @@
 //! The operations stay the same: IEEE adds, multiplies, conversions, square roots and comparisons round the
 //! same way at any vector width, the compiler never fuses a multiply and an add (or reorders a float sum)
 //! on its own, and an explicit `mul_add` is exactly rounded with or without FMA instructions. So a loop gives
-//! the same bits under every [`Isa`], which `tests/kernels.rs` checks.
+//! the same bits under every [`Isa`], which `tests/it/kernel_reference.rs` (`wide_loops_give_the_baseline_bits`)
+//! checks.
 
 use std::cell::Cell;
 use std::sync::OnceLock;
