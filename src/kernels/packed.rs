@@ -1427,7 +1427,9 @@ pub fn broadcast_conv(
 /// tasks as the cap asks for, rounded up to a multiple of the threads, and the tiles shared evenly among them.
 /// (With 144 tiles of at most 32 — the neck's 64-channel weight gradient — five tasks kept one thread busy
 /// for three while the other ran two.) Each tile's whole sum runs inside one task, so how the tiles are
-/// grouped never changes a bit and may follow the thread count.
+/// grouped never changes a bit and may follow the thread count. `gemm_prepacked` rounds its column chunks up to
+/// a multiple of the threads for the same reason; it splits NR-wide panels, not tiles, and only when there are
+/// more chunks than threads, so the two rules stay apart.
 fn balanced_task_size(total: usize, cap: usize, threads: usize) -> usize {
     let tasks = total.div_ceil(cap).next_multiple_of(threads.max(1));
     total.div_ceil(tasks).clamp(1, cap)
