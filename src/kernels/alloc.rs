@@ -77,6 +77,54 @@ impl RecyclingAllocator {
     }
 }
 
+/// A vector of `n` elements made chunk by chunk (no chunk when n = 0): chunk i (elements `i·chunk ..`, the last
+/// one shorter) is set to `T::default()` and then handed to `fill(i, chunk)`, on the rayon pool when there is
+/// more than one chunk.
+///
+/// `vec![0.0; n]` zeroes a block this allocator recycles with one `memset` on the calling thread: in the neck 64
+/// piece those zero fills were 2% of all samples, all on the main thread while the pool's workers waited
+/// (docs/performance-log.md, the Zen 5 EPYC, 2026-12-24). Here each chunk is zeroed by the thread that fills it,
+/// while the chunk is in its cache. Which thread runs a chunk never changes a value.
+pub fn par_filled<T: Copy + Default + Send>(
+    n: usize,
+    chunk: usize,
+    fill: impl Fn(usize, &mut [T]) + Sync,
+) -> Vec<T> {
+    use rayon::prelude::*;
+    use std::mem::MaybeUninit;
+    let chunk = chunk.max(1);
+    let mut v: Vec<T> = Vec::with_capacity(n);
+    let run = |i: usize, c: &mut [MaybeUninit<T>]| {
+        c.fill(MaybeUninit::new(T::default()));
+        // SAFETY: every element of c was initialised on the line above, and MaybeUninit<T> has T's layout.
+        let c = unsafe { &mut *(c as *mut [MaybeUninit<T>] as *mut [T]) };
+        fill(i, c);
+    };
+    let spare = &mut v.spare_capacity_mut()[..n];
+    if n == 0 {
+        return v;
+    } else if n <= chunk {
+        run(0, spare);
+    } else {
+        spare
+            .par_chunks_mut(chunk)
+            .enumerate()
+            .for_each(|(i, c)| run(i, c));
+    }
+    // SAFETY: the chunks cover the first n elements, and each was initialised by `run` (a panic in `fill`
+    // unwinds before this line, dropping v with length 0).
+    unsafe { v.set_len(n) };
+    v
+}
+
+/// Elements per chunk of [`par_zeroed`] (256 KB of f32).
+const ZEROED_CHUNK: usize = 1 << 16;
+
+/// `n` zeros, written in parallel chunks ([`par_filled`]): for buffers that a kernel then overwrites or adds into.
+pub fn par_zeroed<T: Copy + Default + Send>(n: usize) -> Vec<T> {
+    par_filled(n, ZEROED_CHUNK, |_, _| {})
+}
+
 /// Asks the kernel to back the 2 MiB-aligned part of a fresh block with transparent huge pages.
 fn huge_pages(p: *mut u8, len: usize) -> *mut u8 {
     #[cfg(target_os = "linux")]
@@ -158,6 +206,42 @@ unsafe impl GlobalAlloc for RecyclingAllocator {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Every chunk is handed over once, zeroed, with its index and length (the last one shorter), on one
+    /// thread and on two; fills that write only part of a chunk leave the rest zero; n = 0 hands over nothing.
+    #[test]
+    fn par_filled_zeroes_and_fills_each_chunk_once() {
+        for threads in [1, 2] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                // a dirty block of the largest case's size class, for the cache to hand back
+                drop(vec![1.0f64; 100_003]);
+                for (n, chunk) in [(0, 4), (1, 4), (7, 3), (12, 4), (100_003, 1000)] {
+                    let v: Vec<f64> = par_filled(n, chunk, |i, c: &mut [f64]| {
+                        assert!(c.iter().all(|&x| x == 0.0), "chunk {i} not zeroed");
+                        assert_eq!(c.len(), chunk.min(n - i * chunk), "chunk {i} length");
+                        // the chunk's first element only: the rest must stay zero
+                        c[0] = (i * 1000 + c.len()) as f64;
+                    });
+                    let expect: Vec<f64> = (0..n)
+                        .map(|j| {
+                            let i = j / chunk;
+                            if j % chunk == 0 {
+                                (i * 1000 + chunk.min(n - i * chunk)) as f64
+                            } else {
+                                0.0
+                            }
+                        })
+                        .collect();
+                    assert_eq!(v, expect, "n = {n}, chunk = {chunk}, {threads} thread(s)");
+                }
+                assert_eq!(par_zeroed::<f32>(300_001), vec![0.0f32; 300_001]);
+            });
+        }
+    }
 
     #[test]
     fn size_classes_round_up_by_at_most_an_eighth() {

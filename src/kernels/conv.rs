@@ -23,6 +23,7 @@
 
 use rayon::prelude::*;
 
+use crate::kernels::alloc::{par_filled, par_zeroed};
 use crate::kernels::gemm::{Lhs, Operand, RowEpilogue, as_f32, as_f32_mut, gemm_par, gemm_strided};
 use crate::kernels::packed::{
     ChannelPanels, Kernel, PackedA, Rhs, RowSource, Shifted, broadcast_conv,
@@ -1099,36 +1100,30 @@ fn scatter_columns<T: Float>(
 /// input element at most once; for a strided 1x1 conv, the input at the output positions).
 fn patches<T: Float>(x: &[T], g: &ConvGeom) -> Vec<T> {
     let (kk, p, [.., ow], sx) = (g.kk(), g.p_out(), g.outs, g.stride[2]);
-    let mut out = vec![T::zero(); g.n * g.cin * kk * p];
-    out.par_chunks_mut(kk * p)
-        .zip(x.par_chunks(g.p_in()))
-        .for_each(|(o, xc)| {
-            window_rows(g, |q, i| {
-                let (dst, src) = (&mut o[q..q + ow], &xc[i..i + (ow - 1) * sx + 1]);
-                for (x, d) in dst.iter_mut().enumerate() {
-                    *d = src[x * sx];
-                }
-            })
-        });
-    out
+    par_filled(g.n * g.cin * kk * p, kk * p, |c, o: &mut [T]| {
+        let xc = &x[c * g.p_in()..(c + 1) * g.p_in()];
+        window_rows(g, |q, i| {
+            let (dst, src) = (&mut o[q..q + ow], &xc[i..i + (ow - 1) * sx + 1]);
+            for (x, d) in dst.iter_mut().enumerate() {
+                *d = src[x * sx];
+            }
+        })
+    })
 }
 
 /// The adjoint of [`patches`]: `xs` (n, cin·kk, p_out) written back at the input positions it was read from,
 /// in a zero (n, cin, p_in) (inputs in no window keep a zero gradient).
 fn unpatch<T: Float>(xs: &[T], g: &ConvGeom) -> Vec<T> {
     let (kk, p, [.., ow], sx) = (g.kk(), g.p_out(), g.outs, g.stride[2]);
-    let mut out = vec![T::zero(); g.n * g.cin * g.p_in()];
-    out.par_chunks_mut(g.p_in())
-        .zip(xs.par_chunks(kk * p))
-        .for_each(|(o, sc)| {
-            window_rows(g, |q, i| {
-                let (dst, src) = (&mut o[i..i + (ow - 1) * sx + 1], &sc[q..q + ow]);
-                for (x, &v) in src.iter().enumerate() {
-                    dst[x * sx] = v;
-                }
-            })
-        });
-    out
+    par_filled(g.n * g.cin * g.p_in(), g.p_in(), |c, o: &mut [T]| {
+        let sc = &xs[c * kk * p..(c + 1) * kk * p];
+        window_rows(g, |q, i| {
+            let (dst, src) = (&mut o[i..i + (ow - 1) * sx + 1], &sc[q..q + ow]);
+            for (x, &v) in src.iter().enumerate() {
+                dst[x * sx] = v;
+            }
+        })
+    })
 }
 
 /// Calls `f(q, i)` for each row of a conv's patches ([`patches`], a conv whose windows do not overlap:
@@ -1232,35 +1227,36 @@ impl Phases {
     /// Writes x into the layout of [`Phases::shape`], the padding and `slack` zeros after it.
     fn filled(mut self, x: &[f32], g: &ConvGeom, slack: usize) -> Self {
         let channel = self.channel;
-        let mut data = vec![0.0f32; g.n * g.cin * channel + slack];
         let ([_, h, w], [pd, ph, pw]) = (g.ins, g.pad);
-        let xq = &self;
-        data[..g.n * g.cin * channel]
-            .par_chunks_mut(channel)
-            .zip(x.par_chunks(g.p_in()))
-            .for_each(|(dst, src)| {
-                for (r, row) in src.chunks_exact(w).enumerate() {
-                    let (iz, iy) = (r / h + pd, r % h + ph);
-                    if g.stride[2] == 1 {
-                        // a row of one phase: contiguous
-                        let o = xq.offset([iz, iy, pw]);
-                        dst[o..o + w].copy_from_slice(row);
-                    } else {
-                        // phase q of the row holds padded x = q, q + s, ... at indices 0, 1, ...: those
-                        // inside the row, from index t0 on, are row[first], row[first + s], ...
-                        let s = g.stride[2];
-                        for q in 0..s {
-                            let t0 = pw.saturating_sub(q).div_ceil(s);
-                            let first = q + t0 * s - pw;
-                            if first < w {
-                                let o = xq.offset([iz, iy, q]) + t0;
-                                let count = (w - first).div_ceil(s);
-                                copy_strided(&row[first..], s, &mut dst[o..o + count]);
-                            }
+        let (xq, planes) = (&self, g.n * g.cin);
+        // each channel's phases zeroed (the padding) and filled by one task; then the slack's zeros
+        let data = par_filled(planes * channel + slack, channel, |i, dst: &mut [f32]| {
+            if i >= planes {
+                return;
+            }
+            let src = &x[i * g.p_in()..(i + 1) * g.p_in()];
+            for (r, row) in src.chunks_exact(w).enumerate() {
+                let (iz, iy) = (r / h + pd, r % h + ph);
+                if g.stride[2] == 1 {
+                    // a row of one phase: contiguous
+                    let o = xq.offset([iz, iy, pw]);
+                    dst[o..o + w].copy_from_slice(row);
+                } else {
+                    // phase q of the row holds padded x = q, q + s, ... at indices 0, 1, ...: those
+                    // inside the row, from index t0 on, are row[first], row[first + s], ...
+                    let s = g.stride[2];
+                    for q in 0..s {
+                        let t0 = pw.saturating_sub(q).div_ceil(s);
+                        let first = q + t0 * s - pw;
+                        if first < w {
+                            let o = xq.offset([iz, iy, q]) + t0;
+                            let count = (w - first).div_ceil(s);
+                            copy_strided(&row[first..], s, &mut dst[o..o + count]);
                         }
                     }
                 }
-            });
+            }
+        });
         self.data = data;
         self
     }
@@ -1393,7 +1389,7 @@ fn conv_direct<T: Float>(
         + kernel.nr() / 2;
     let slack = reach.saturating_sub(g.cin * shape.channel);
     let xq = shape.filled(x32, g, slack);
-    let mut y = vec![T::zero(); g.n * g.cout * p];
+    let mut y = par_zeroed(g.n * g.cout * p);
     let par = gemm_par();
     // unless every column is kept, each item's product goes to `wide` (cout x columns) and is compacted
     let cols = grid.columns(g);
@@ -1432,7 +1428,7 @@ fn conv_broadcast<T: Float>(
     }
     let xq = Phases::new(x32, g, 0);
     let (rows, starts) = xq.windows(g, 1);
-    let mut y = vec![T::zero(); g.n * g.cout * g.p_out()];
+    let mut y = par_zeroed(g.n * g.cout * g.p_out());
     broadcast_conv(
         &weights(),
         &xq.data,
@@ -1493,7 +1489,7 @@ fn conv_forward_lhs<T: Float>(x: &[T], lhs: &Lhs<T>, epi: RowEpilogue<T>, g: &Co
         return y;
     }
     let (p, pin) = (g.p_out(), g.p_in());
-    let mut y = vec![T::zero(); g.n * g.cout * p];
+    let mut y = par_zeroed(g.n * g.cout * p);
     let par = gemm_par();
     let tile = g.tile_cols::<T>();
     let plan = chunks(g, tile);
@@ -1566,7 +1562,7 @@ pub fn conv_backward_data<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Vec<T> {
     if let Some(dx) = conv_backward_data_broadcast(dy, w, g) {
         return dx;
     }
-    let mut dx = vec![T::zero(); g.n * g.cin * pin];
+    let mut dx = par_zeroed(g.n * g.cin * pin);
     let par = gemm_par();
     let tile = g.tile_cols::<T>();
     let plan = chunks(g, tile);
@@ -1681,7 +1677,7 @@ fn conv_backward_data_broadcast<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Op
             let r = [0, 1, 2].map(|a| f[a] + s[a] * m[a]);
             w32[(o * g.cin + c) * kk + (r[0] * k[1] + r[1]) * k[2] + r[2]]
         });
-        let mut y = vec![0.0f32; g.n * g.cin * pos.len()];
+        let mut y = par_zeroed(g.n * g.cin * pos.len());
         broadcast_conv(
             &weights,
             &yq.data,
@@ -1694,9 +1690,9 @@ fn conv_backward_data_broadcast<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Op
         );
         products.push((dst, y));
     }
-    let mut dx = vec![T::zero(); g.n * g.cin * pin];
-    let dx32 = as_f32_mut(&mut dx)?;
-    dx32.par_chunks_mut(pin).enumerate().for_each(|(plane, d)| {
+    // input positions that no phase reaches stay zero
+    let dx = par_filled(g.n * g.cin * pin, pin, |plane, d: &mut [T]| {
+        let d = as_f32_mut(d).expect("T is f32: checked on entry");
         for (dst, y) in &products {
             let v = &y[plane * dst.len()..(plane + 1) * dst.len()];
             dst.iter().zip(v).for_each(|(&i, &x)| d[i] = x);

@@ -3,6 +3,7 @@
 
 use rayon::prelude::*;
 
+use super::alloc::par_filled;
 use super::gemm::as_f32;
 use super::simd::Isa;
 use crate::tensor::{Float, Tensor};
@@ -52,9 +53,8 @@ impl<T: Float> Tensor<T> {
             "channel_affine: scale/shift must be ({c})"
         );
         let (a, b) = (scale.to_vec(), shift.to_vec());
-        let mut y = vec![T::zero(); self.numel()];
         let x = self.data();
-        y.par_chunks_mut(s.max(1)).enumerate().for_each(|(pl, r)| {
+        let y = par_filled(self.numel(), s, |pl, r: &mut [T]| {
             let ch = pl % c;
             let xp = &x[pl * s..(pl + 1) * s];
             r.iter_mut()
@@ -71,8 +71,7 @@ impl<T: Float> Tensor<T> {
                 let gd = g.data();
                 let xd = xt.data();
                 let gx = needs[0].then(|| {
-                    let mut gx = vec![T::zero(); gd.len()];
-                    gx.par_chunks_mut(s.max(1)).enumerate().for_each(|(pl, r)| {
+                    let gx = par_filled(gd.len(), s, |pl, r: &mut [T]| {
                         let ch = pl % c;
                         r.iter_mut()
                             .zip(&gd[pl * s..(pl + 1) * s])
@@ -267,23 +266,20 @@ pub fn batch_norm_train_forward<T: Float>(
     let mean: Vec<f64> = stats.iter().map(|s| s.0).collect();
     let var: Vec<f64> = stats.iter().map(|s| s.1).collect();
     let inv: Vec<f64> = var.iter().map(|v| 1.0 / (v + eps).sqrt()).collect();
-    let mut y = vec![T::zero(); x.len()];
-    y.par_chunks_mut(s.max(1))
-        .zip(x.par_chunks(s.max(1)))
-        .enumerate()
-        .for_each(|(pl, (yo, xp))| {
-            let ch = pl % c;
-            let (m, iv, gm, bt) = (mean[ch], inv[ch], gamma[ch], beta[ch]);
-            isa.run(
-                #[inline(always)]
-                move || {
-                    for (yo, &v) in yo.iter_mut().zip(xp) {
-                        let y = normalised(v, m, iv) * gm + bt;
-                        *yo = if !relu || y > T::zero() { y } else { T::zero() };
-                    }
-                },
-            )
-        });
+    let y = par_filled(x.len(), s, |pl, yo: &mut [T]| {
+        let xp = &x[pl * s..][..yo.len()];
+        let ch = pl % c;
+        let (m, iv, gm, bt) = (mean[ch], inv[ch], gamma[ch], beta[ch]);
+        isa.run(
+            #[inline(always)]
+            move || {
+                for (yo, &v) in yo.iter_mut().zip(xp) {
+                    let y = normalised(v, m, iv) * gm + bt;
+                    *yo = if !relu || y > T::zero() { y } else { T::zero() };
+                }
+            },
+        )
+    });
     BatchNormForward { y, mean, var, inv }
 }
 
@@ -590,9 +586,8 @@ pub fn batch_norm_train_backward<T: Float>(
         })
         .collect();
     let gx = want_x.then(|| {
-        let mut gx = vec![T::zero(); g.len()];
         let cnt = (n * s) as f64;
-        gx.par_chunks_mut(s.max(1)).enumerate().for_each(|(pl, r)| {
+        par_filled(g.len(), s, |pl, r: &mut [T]| {
             let ch = pl % c;
             let ((sg, sgx), (m, iv)) = (sums[ch], (mean[ch], inv[ch]));
             let k = gamma[ch].as_f64() * iv / cnt;
@@ -614,8 +609,7 @@ pub fn batch_norm_train_backward<T: Float>(
                     }
                 },
             )
-        });
-        gx
+        })
     });
     (gx, sums)
 }

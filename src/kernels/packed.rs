@@ -20,6 +20,7 @@
 //! changes that sequence, so the result is bit-identical at any thread count, and the AVX-512 and AVX2
 //! kernels give the same bits as each other.
 
+use crate::kernels::alloc::par_filled;
 use rayon::prelude::*;
 use std::sync::OnceLock;
 
@@ -1203,44 +1204,40 @@ impl ChannelPanels {
             "channel panels: a is not items x m x p"
         );
         let k = items * p;
-        let mut data = vec![0.0f32; m.div_ceil(BC) * k * BC];
         let simd = cfg!(target_arch = "x86_64") && Kernel::Avx512.is_supported();
-        if k > 0 {
-            data.par_chunks_mut(k * BC)
-                .enumerate()
-                .for_each(|(q, panel)| {
-                    for b in 0..items {
-                        let dst = &mut panel[b * p * BC..(b + 1) * p * BC];
-                        for half in 0..2 {
-                            let c0 = q * BC + 16 * half;
-                            let nch = 16.min(m.saturating_sub(c0));
-                            let row = |j: usize| &a[(b * m + c0 + j) * p..(b * m + c0 + j + 1) * p];
-                            let whole = if simd && nch == 16 { p / 16 * 16 } else { 0 };
-                            for o0 in (0..whole).step_by(16) {
-                                let src: [*const f32; 16] =
-                                    std::array::from_fn(|j| row(j)[o0..o0 + 16].as_ptr());
-                                let out = dst[o0 * BC + 16 * half..(o0 + 15) * BC + 16 * half + 16]
-                                    .as_mut_ptr();
-                                // SAFETY: each source row is a 16-float slice of a, and destination row r is
-                                // floats (o0 + r)·BC + 16·half .. + 16 of this panel's item block, inside the slice
-                                // `out` starts (row 15 ends at its end); a and the panels do not overlap. AVX-512F
-                                // was checked.
-                                #[cfg(target_arch = "x86_64")]
-                                unsafe {
-                                    x86::transpose16_rows(&src, out, BC)
-                                };
-                                #[cfg(not(target_arch = "x86_64"))]
-                                let _ = (src, out);
-                            }
-                            for j in 0..nch {
-                                for (o, &v) in row(j).iter().enumerate().skip(whole) {
-                                    dst[o * BC + 16 * half + j] = v;
-                                }
-                            }
+        // each panel zeroed (the rows past m) and filled by one task
+        let data = par_filled(m.div_ceil(BC) * k * BC, k * BC, |q, panel: &mut [f32]| {
+            for b in 0..items {
+                let dst = &mut panel[b * p * BC..(b + 1) * p * BC];
+                for half in 0..2 {
+                    let c0 = q * BC + 16 * half;
+                    let nch = 16.min(m.saturating_sub(c0));
+                    let row = |j: usize| &a[(b * m + c0 + j) * p..(b * m + c0 + j + 1) * p];
+                    let whole = if simd && nch == 16 { p / 16 * 16 } else { 0 };
+                    for o0 in (0..whole).step_by(16) {
+                        let src: [*const f32; 16] =
+                            std::array::from_fn(|j| row(j)[o0..o0 + 16].as_ptr());
+                        let out =
+                            dst[o0 * BC + 16 * half..(o0 + 15) * BC + 16 * half + 16].as_mut_ptr();
+                        // SAFETY: each source row is a 16-float slice of a, and destination row r is
+                        // floats (o0 + r)·BC + 16·half .. + 16 of this panel's item block, inside the slice
+                        // `out` starts (row 15 ends at its end); a and the panels do not overlap. AVX-512F
+                        // was checked.
+                        #[cfg(target_arch = "x86_64")]
+                        unsafe {
+                            x86::transpose16_rows(&src, out, BC)
+                        };
+                        #[cfg(not(target_arch = "x86_64"))]
+                        let _ = (src, out);
+                    }
+                    for j in 0..nch {
+                        for (o, &v) in row(j).iter().enumerate().skip(whole) {
+                            dst[o * BC + 16 * half + j] = v;
                         }
                     }
-                });
-        }
+                }
+            }
+        });
         ChannelPanels { m, k, data }
     }
 
@@ -1252,39 +1249,31 @@ impl ChannelPanels {
     pub fn flipped(w: &[f32], cout: usize, cin: usize, kk: usize) -> Self {
         assert_eq!(w.len(), cout * cin * kk, "channel panels: conv weight size");
         let k = cout * kk;
-        let mut data = vec![0.0f32; cin.div_ceil(BC) * k * BC];
-        if k > 0 {
-            data.par_chunks_mut(k * BC)
-                .enumerate()
-                .for_each(|(q, panel)| {
-                    let (c0, nch) = (q * BC, BC.min(cin - q * BC));
-                    for (o, dst) in panel.chunks_exact_mut(kk * BC).enumerate() {
-                        let src = &w[(o * cin + c0) * kk..][..nch * kk];
-                        for (j, taps) in src.chunks_exact(kk).enumerate() {
-                            for (r, &v) in taps.iter().enumerate() {
-                                dst[(kk - 1 - r) * BC + j] = v;
-                            }
-                        }
+        // each panel zeroed (the rows past m) and filled by one task
+        let data = par_filled(cin.div_ceil(BC) * k * BC, k * BC, |q, panel: &mut [f32]| {
+            let (c0, nch) = (q * BC, BC.min(cin - q * BC));
+            for (o, dst) in panel.chunks_exact_mut(kk * BC).enumerate() {
+                let src = &w[(o * cin + c0) * kk..][..nch * kk];
+                for (j, taps) in src.chunks_exact(kk).enumerate() {
+                    for (r, &v) in taps.iter().enumerate() {
+                        dst[(kk - 1 - r) * BC + j] = v;
                     }
-                });
-        }
+                }
+            }
+        });
         ChannelPanels { m: cin, k, data }
     }
 
     /// The panels of the m x k matrix whose element (i, p) is `a(i, p)`.
     pub fn from_fn(m: usize, k: usize, a: impl Fn(usize, usize) -> f32 + Sync) -> Self {
-        let mut data = vec![0.0f32; m.div_ceil(BC) * k * BC];
-        if k > 0 {
-            data.par_chunks_mut(k * BC)
-                .enumerate()
-                .for_each(|(q, panel)| {
-                    for (p, lanes) in panel.chunks_exact_mut(BC).enumerate() {
-                        for (j, v) in lanes.iter_mut().enumerate().take(m.saturating_sub(q * BC)) {
-                            *v = a(q * BC + j, p);
-                        }
-                    }
-                });
-        }
+        // each panel zeroed (the rows past m) and filled by one task
+        let data = par_filled(m.div_ceil(BC) * k * BC, k * BC, |q, panel: &mut [f32]| {
+            for (p, lanes) in panel.chunks_exact_mut(BC).enumerate() {
+                for (j, v) in lanes.iter_mut().enumerate().take(m.saturating_sub(q * BC)) {
+                    *v = a(q * BC + j, p);
+                }
+            }
+        });
         ChannelPanels { m, k, data }
     }
 }

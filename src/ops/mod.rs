@@ -12,8 +12,7 @@ pub mod scan;
 pub mod shape_ops;
 pub mod sort;
 
-use rayon::prelude::*;
-
+use crate::kernels::alloc::par_filled;
 use crate::kernels::simd::Isa;
 
 /// Elements per parallel chunk of an elementwise loop (fixed, so chunking never depends on the thread count).
@@ -24,23 +23,14 @@ pub(crate) fn par_map<A: Copy + Sync, B: Copy + Send + Default>(
     a: &[A],
     f: impl Fn(A) -> B + Sync,
 ) -> Vec<B> {
-    let mut out = vec![B::default(); a.len()];
-    let isa = Isa::current();
-    let f = &f;
-    let chunk = move |o: &mut [B], x: &[A]| {
+    let (isa, f) = (Isa::current(), &f);
+    par_filled(a.len(), CHUNK, |i, o: &mut [B]| {
+        let x = &a[i * CHUNK..][..o.len()];
         isa.run(
             #[inline(always)]
             move || o.iter_mut().zip(x).for_each(|(o, &x)| *o = f(x)),
         )
-    };
-    if a.len() <= CHUNK {
-        chunk(&mut out, a);
-    } else {
-        out.par_chunks_mut(CHUNK)
-            .zip(a.par_chunks(CHUNK))
-            .for_each(|(o, x)| chunk(o, x));
-    }
-    out
+    })
 }
 
 /// `f` applied pairwise to two equal-length slices, in parallel chunks for large inputs.
@@ -50,10 +40,9 @@ pub(crate) fn par_zip_map<A: Copy + Sync, B: Copy + Sync, C: Copy + Send + Defau
     f: impl Fn(A, B) -> C + Sync,
 ) -> Vec<C> {
     assert_eq!(a.len(), b.len());
-    let mut out = vec![C::default(); a.len()];
-    let isa = Isa::current();
-    let f = &f;
-    let chunk = move |o: &mut [C], x: &[A], y: &[B]| {
+    let (isa, f) = (Isa::current(), &f);
+    par_filled(a.len(), CHUNK, |i, o: &mut [C]| {
+        let (x, y) = (&a[i * CHUNK..][..o.len()], &b[i * CHUNK..][..o.len()]);
         isa.run(
             #[inline(always)]
             move || {
@@ -62,15 +51,7 @@ pub(crate) fn par_zip_map<A: Copy + Sync, B: Copy + Sync, C: Copy + Send + Defau
                     .for_each(|(o, (&x, &y))| *o = f(x, y))
             },
         )
-    };
-    if a.len() <= CHUNK {
-        chunk(&mut out, a, b);
-    } else {
-        out.par_chunks_mut(CHUNK)
-            .zip(a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK)))
-            .for_each(|(o, (x, y))| chunk(o, x, y));
-    }
-    out
+    })
 }
 
 /// `f` applied to three equal-length slices, in parallel chunks for large inputs.
@@ -86,21 +67,17 @@ pub(crate) fn par_zip3_map<
     f: impl Fn(A, B, C) -> D + Sync,
 ) -> Vec<D> {
     assert!(a.len() == b.len() && b.len() == c.len());
-    let mut out = vec![D::default(); a.len()];
-    let isa = Isa::current();
-    let f = &f;
-    out.par_chunks_mut(CHUNK)
-        .zip(a.par_chunks(CHUNK).zip(b.par_chunks(CHUNK)))
-        .zip(c.par_chunks(CHUNK))
-        .for_each(|((o, (x, y)), z)| {
-            isa.run(
-                #[inline(always)]
-                move || {
-                    for (((o, &x), &y), &z) in o.iter_mut().zip(x).zip(y).zip(z) {
-                        *o = f(x, y, z);
-                    }
-                },
-            )
-        });
-    out
+    let (isa, f) = (Isa::current(), &f);
+    par_filled(a.len(), CHUNK, |i, o: &mut [D]| {
+        let r = i * CHUNK..i * CHUNK + o.len();
+        let (x, y, z) = (&a[r.clone()], &b[r.clone()], &c[r]);
+        isa.run(
+            #[inline(always)]
+            move || {
+                for (((o, &x), &y), &z) in o.iter_mut().zip(x).zip(y).zip(z) {
+                    *o = f(x, y, z);
+                }
+            },
+        )
+    })
 }
