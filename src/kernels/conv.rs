@@ -816,7 +816,7 @@ impl<'a, T: Float> Im2col<'a, T> {
                         if sx == 1 {
                             out.copy_from_slice(&xc[start..start + (hi - lo)]);
                         } else if !out.is_empty() {
-                            copy_strided(&xc[start..], sx, out);
+                            copy_strided(xc, start, sx, out);
                         }
                     }
                 }
@@ -833,11 +833,13 @@ impl<'a, T: Float> Im2col<'a, T> {
     }
 }
 
-/// `out[k] = src[k·sx]` (an im2col row of a strided conv): for stride 2 in f32 on AVX2, 8 outputs from each 16
-/// floats of src by one shuffle and one lane permute ([`deinterleave_avx2`]); the rest one by one.
-fn copy_strided<T: Float>(src: &[T], sx: usize, out: &mut [T]) {
+/// `out[k] = src[first + k·sx]` (an im2col row of a strided conv, or one phase of an input row): for stride 2 in
+/// f32 on AVX2, 8 outputs from each 16 floats of src by one shuffle and one lane permute ([`deinterleave_avx2`],
+/// the even or the odd lanes of the 16 from `first` rounded down to even); the rest one by one.
+fn copy_strided<T: Float>(src: &[T], first: usize, sx: usize, out: &mut [T]) {
+    let (odd, start) = (first % 2 == 1, first - first % 2);
     let blocks = if sx == 2 {
-        (out.len() / 8).min(src.len() / 16)
+        (out.len() / 8).min((src.len() - start) / 16)
     } else {
         0
     };
@@ -846,26 +848,26 @@ fn copy_strided<T: Float>(src: &[T], sx: usize, out: &mut [T]) {
     if blocks > 0
         && std::arch::is_x86_feature_detected!("avx2")
         && let (Some(s), Some(o)) = (
-            as_f32(&src[..16 * blocks]),
+            as_f32(&src[start..start + 16 * blocks]),
             as_f32_mut(&mut out[..8 * blocks]),
         )
     {
         // SAFETY: the CPU has AVX2 (checked above); s holds 16 floats per 8 of o.
-        unsafe { deinterleave_avx2(s, o) };
+        unsafe { deinterleave_avx2(s, o, odd) };
         done = 8 * blocks;
     }
     for (k, v) in out.iter_mut().enumerate().skip(done) {
-        *v = src[k * sx];
+        *v = src[first + k * sx];
     }
 }
 
-/// `o[k] = s[2k]` for whole blocks of 8 outputs.
+/// `o[k] = s[2k]` (or `s[2k + 1]` when `odd`) for whole blocks of 8 outputs.
 ///
 /// # Safety
 /// The CPU supports AVX2, and `s.len() == 2 * o.len()`, a multiple of 16.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn deinterleave_avx2(s: &[f32], o: &mut [f32]) {
+unsafe fn deinterleave_avx2(s: &[f32], o: &mut [f32], odd: bool) {
     use std::arch::x86_64::*;
     assert!(s.len() == 2 * o.len() && o.len().is_multiple_of(8));
     for (o, s) in o.chunks_exact_mut(8).zip(s.chunks_exact(16)) {
@@ -875,9 +877,14 @@ unsafe fn deinterleave_avx2(s: &[f32], o: &mut [f32]) {
                 _mm256_loadu_ps(s.as_ptr()),
                 _mm256_loadu_ps(s.as_ptr().add(8)),
             );
-            // (a0 a2 b0 b2 | a4 a6 b4 b6), then the 64-bit pairs reordered to (a0 a2 a4 a6 b0 b2 b4 b6)
-            let even = _mm256_shuffle_ps::<0x88>(a, b);
-            let v = _mm256_castpd_ps(_mm256_permute4x64_pd::<0xd8>(_mm256_castps_pd(even)));
+            // (a0 a2 b0 b2 | a4 a6 b4 b6) (or a1 a3 b1 b3 | ...), then the 64-bit pairs reordered to
+            // (a0 a2 a4 a6 b0 b2 b4 b6)
+            let lanes = if odd {
+                _mm256_shuffle_ps::<0xdd>(a, b)
+            } else {
+                _mm256_shuffle_ps::<0x88>(a, b)
+            };
+            let v = _mm256_castpd_ps(_mm256_permute4x64_pd::<0xd8>(_mm256_castps_pd(lanes)));
             _mm256_storeu_ps(o.as_mut_ptr(), v);
         }
     }
@@ -1227,31 +1234,39 @@ impl Phases {
     /// Writes x into the layout of [`Phases::shape`], the padding and `slack` zeros after it.
     fn filled(mut self, x: &[f32], g: &ConvGeom, slack: usize) -> Self {
         let channel = self.channel;
-        let ([_, h, w], [pd, ph, pw]) = (g.ins, g.pad);
-        let (xq, planes) = (&self, g.n * g.cin);
+        let ([d, h, w], [pd, ph, pw], [sz, sy, sx]) = (g.ins, g.pad, g.stride);
+        let (planes, vol) = (g.n * g.cin, self.dims.iter().product::<usize>());
+        let [_, hq, wq] = self.dims;
+        // where each input plane z and row y land: the phase's offset (in volumes) and the index inside it
+        // (`offset` split by axis and hoisted: its divisions once per plane and row, not per row and phase)
+        let at = |n: usize, pad: usize, s: usize| -> Vec<(usize, usize)> {
+            (0..n).map(|i| ((i + pad) % s, (i + pad) / s)).collect()
+        };
+        let (zs, ys) = (at(d, pd, sz), at(h, ph, sy));
+        // x-phase q of a row holds padded x = q, q + s, ... at indices 0, 1, ...: those inside the row, from
+        // index t0 on, are row[first], row[first + s], ...: (offset of the first, first, count) per phase
+        let xs: Vec<(usize, usize, usize)> = (0..sx)
+            .filter_map(|q| {
+                let t0 = pw.saturating_sub(q).div_ceil(sx);
+                let first = q + t0 * sx - pw;
+                (first < w).then(|| (q * vol + t0, first, (w - first).div_ceil(sx)))
+            })
+            .collect();
         // each channel's phases zeroed (the padding) and filled by one task; then the slack's zeros
         let data = par_filled(planes * channel + slack, channel, |i, dst: &mut [f32]| {
             if i >= planes {
                 return;
             }
             let src = &x[i * g.p_in()..(i + 1) * g.p_in()];
-            for (r, row) in src.chunks_exact(w).enumerate() {
-                let (iz, iy) = (r / h + pd, r % h + ph);
-                if g.stride[2] == 1 {
-                    // a row of one phase: contiguous
-                    let o = xq.offset([iz, iy, pw]);
-                    dst[o..o + w].copy_from_slice(row);
-                } else {
-                    // phase q of the row holds padded x = q, q + s, ... at indices 0, 1, ...: those
-                    // inside the row, from index t0 on, are row[first], row[first + s], ...
-                    let s = g.stride[2];
-                    for q in 0..s {
-                        let t0 = pw.saturating_sub(q).div_ceil(s);
-                        let first = q + t0 * s - pw;
-                        if first < w {
-                            let o = xq.offset([iz, iy, q]) + t0;
-                            let count = (w - first).div_ceil(s);
-                            copy_strided(&row[first..], s, &mut dst[o..o + count]);
+            for (plane, &(qz, jz)) in src.chunks_exact(h * w).zip(&zs) {
+                for (row, &(qy, jy)) in plane.chunks_exact(w).zip(&ys) {
+                    let base = (qz * sy + qy) * sx * vol + (jz * hq + jy) * wq;
+                    if sx == 1 {
+                        // a row of one phase: contiguous
+                        dst[base + pw..base + pw + w].copy_from_slice(row);
+                    } else {
+                        for &(o, first, count) in &xs {
+                            copy_strided(row, first, sx, &mut dst[base + o..base + o + count]);
                         }
                     }
                 }
