@@ -24,9 +24,11 @@
 use rayon::prelude::*;
 
 use crate::kernels::alloc::{par_filled, par_zeroed};
-use crate::kernels::gemm::{Lhs, Operand, RowEpilogue, as_f32, as_f32_mut, gemm_par, gemm_strided};
+use crate::kernels::gemm::{
+    Lhs, Operand, RowEpilogue, as_f32, as_f32_mut, from_f32_vec, gemm_par, gemm_strided,
+};
 use crate::kernels::packed::{
-    ChannelPanels, Kernel, PackedA, Rhs, RowSource, Shifted, broadcast_conv,
+    ChannelPanels, Kernel, PackedA, Rhs, RowSource, Shifted, broadcast_conv, broadcast_conv_new,
 };
 use crate::ops::par_zip_map;
 use crate::tensor::{Float, Tensor};
@@ -1443,18 +1445,17 @@ fn conv_broadcast<T: Float>(
     }
     let xq = Phases::new(x32, g, 0);
     let (rows, starts) = xq.windows(g, 1);
-    let mut y = par_zeroed(g.n * g.cout * g.p_out());
-    broadcast_conv(
+    let y = broadcast_conv_new(
         &weights(),
         &xq.data,
         g.cin * xq.channel,
         &rows,
         &output_origins(g, &starts),
-        as_f32_mut(&mut y)?,
+        g.n,
         epi.packed(),
         pool_is_parallel(),
     );
-    Some(y)
+    from_f32_vec(y)
 }
 
 /// Where each output position's window starts in its item's phases (`starts` of [`Phases::windows`] for runs
@@ -1692,14 +1693,13 @@ fn conv_backward_data_broadcast<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Op
             let r = [0, 1, 2].map(|a| f[a] + s[a] * m[a]);
             w32[(o * g.cin + c) * kk + (r[0] * k[1] + r[1]) * k[2] + r[2]]
         });
-        let mut y = par_zeroed(g.n * g.cin * pos.len());
-        broadcast_conv(
+        let y = broadcast_conv_new(
             &weights,
             &yq.data,
             g.cout * yq.channel,
             &rows,
             &pos,
-            &mut y,
+            g.n,
             Default::default(),
             par,
         );

@@ -85,6 +85,16 @@ pub(crate) fn as_f32_mut<T: Float>(s: &mut [T]) -> Option<&mut [f32]> {
     })
 }
 
+/// `v` as a `Vec<T>` when T is f32.
+pub(crate) fn from_f32_vec<T: Float>(v: Vec<f32>) -> Option<Vec<T>> {
+    (std::any::TypeId::of::<T>() == std::any::TypeId::of::<f32>()).then(|| {
+        let mut v = std::mem::ManuallyDrop::new(v);
+        // SAFETY: T is f32 (same TypeId), so pointer, length, capacity and allocation layout are v's own, and
+        // ownership moves: v is never dropped.
+        unsafe { Vec::from_raw_parts(v.as_mut_ptr() as *mut T, v.len(), v.capacity()) }
+    })
+}
+
 /// The parallelism to give faer: the current rayon pool's threads, or sequential when there is one.
 pub fn gemm_par() -> Par {
     let n = rayon::current_num_threads();

@@ -1299,6 +1299,68 @@ pub fn broadcast_conv(
     epi: Epilogue,
     parallel: bool,
 ) {
+    let mp = w.m * pos.len();
+    if mp == 0 {
+        return;
+    }
+    assert_eq!(y.len() % mp, 0, "broadcast conv: y is not items x m x P");
+    // SAFETY: y is items·m·P writable floats, borrowed exclusively for the call.
+    unsafe {
+        broadcast_conv_raw(
+            w,
+            x,
+            item,
+            rows,
+            pos,
+            y.as_mut_ptr(),
+            y.len() / mp,
+            epi,
+            parallel,
+        )
+    }
+}
+
+/// [`broadcast_conv`] for `items` items into a new vector, whose elements are not zeroed first: the tiles and
+/// their panels write every (item, channel, position) of it exactly once.
+#[allow(clippy::too_many_arguments)]
+pub fn broadcast_conv_new(
+    w: &ChannelPanels,
+    x: &[f32],
+    item: usize,
+    rows: &[usize],
+    pos: &[usize],
+    items: usize,
+    epi: Epilogue,
+    parallel: bool,
+) -> Vec<f32> {
+    let n = items * w.m * pos.len();
+    let mut y = Vec::with_capacity(n);
+    // SAFETY: y has capacity for n = items·m·P floats. After the call every one of them is written: the tasks
+    // cover all items x tiles, each tile's positions t0 .. t0 + h cover 0..P, and for each tile every panel
+    // stores its nch channels (all m); a panic unwinds with y's length still 0.
+    unsafe {
+        broadcast_conv_raw(w, x, item, rows, pos, y.as_mut_ptr(), items, epi, parallel);
+        y.set_len(n);
+    }
+    y
+}
+
+/// The body of [`broadcast_conv`]: writes the items·m·P floats at `y`.
+///
+/// # Safety
+/// `y` is valid for writes of `items · m · P` floats, and nothing else accesses them during the call.
+#[allow(clippy::too_many_arguments)]
+unsafe fn broadcast_conv_raw(
+    w: &ChannelPanels,
+    x: &[f32],
+    item: usize,
+    rows: &[usize],
+    pos: &[usize],
+    y: *mut f32,
+    items: usize,
+    epi: Epilogue,
+    parallel: bool,
+) {
     let (m, k, p) = (w.m, w.k, pos.len());
     assert!(
         Kernel::Avx512.is_supported(),
@@ -1310,15 +1372,9 @@ pub fn broadcast_conv(
         "broadcast conv: {} rows for k = {k}",
         rows.len()
     );
-    if m == 0 || p == 0 {
+    if m == 0 || p == 0 || items == 0 {
         return;
     }
-    assert_eq!(
-        y.len() % (m * p),
-        0,
-        "broadcast conv: y is not items x m x P"
-    );
-    let items = y.len() / (m * p);
     let reach =
         (items - 1) * item + rows.iter().max().unwrap_or(&0) + pos.iter().max().unwrap_or(&0);
     assert!(
@@ -1340,7 +1396,7 @@ pub fn broadcast_conv(
     // block (32 KB) by all tiles
     let panels = m.div_ceil(BC);
     let per_task = balanced_task_size(total, (BROADCAST_TASK_TILES / panels).max(1), threads);
-    let yc = SharedC(y.as_mut_ptr());
+    let yc = SharedC(y);
     let run = |range: usize| {
         let qs = 0..panels;
         let first = range * per_task;
