@@ -28,7 +28,7 @@ use crate::kernels::gemm::{
     Lhs, Operand, RowEpilogue, as_f32, as_f32_mut, from_f32_vec, gemm_par, gemm_strided,
 };
 use crate::kernels::packed::{
-    ChannelPanels, Kernel, PackedA, Rhs, RowSource, Shifted, broadcast_conv, broadcast_conv_new,
+    ChannelPanels, Kernel, PackedA, Rhs, RowSource, Shifted, broadcast_conv,
 };
 use crate::ops::par_zip_map;
 use crate::tensor::{Float, Tensor};
@@ -1445,7 +1445,7 @@ fn conv_broadcast<T: Float>(
     }
     let xq = Phases::new(x32, g, 0);
     let (rows, starts) = xq.windows(g, 1);
-    let y = broadcast_conv_new(
+    let y = broadcast_conv(
         &weights(),
         &xq.data,
         g.cin * xq.channel,
@@ -1693,7 +1693,7 @@ fn conv_backward_data_broadcast<T: Float>(dy: &[T], w: &[T], g: &ConvGeom) -> Op
             let r = [0, 1, 2].map(|a| f[a] + s[a] * m[a]);
             w32[(o * g.cin + c) * kk + (r[0] * k[1] + r[1]) * k[2] + r[2]]
         });
-        let y = broadcast_conv_new(
+        let y = broadcast_conv(
             &weights,
             &yq.data,
             g.cout * yq.channel,
@@ -1815,18 +1815,17 @@ fn conv_backward_weight_broadcast<T: Float>(x: &[T], dy: &[T], g: &ConvGeom) -> 
         .map(|q| (q / p) * item + origins[q % p])
         .collect();
     let dyt = ChannelPanels::from_items(dy32, g.n, g.cout, p);
-    let mut dw = vec![T::zero(); g.cout * g.kdim()];
-    broadcast_conv(
+    let dw = broadcast_conv(
         &dyt,
         &xq.data,
         0,
         &steps,
         &rows,
-        as_f32_mut(&mut dw)?,
+        1,
         Default::default(),
         pool_is_parallel(),
     );
-    Some(dw)
+    from_f32_vec(dw)
 }
 
 /// Per-channel sums of dy (n, c, p) -> (c), in a fixed order (the bias gradient).

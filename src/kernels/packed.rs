@@ -1288,42 +1288,11 @@ impl ChannelPanels {
 /// Bits: every element is `((S_0 + S_1) + …)` over the k blocks at multiples of [`KC`], each summed by FMA in
 /// increasing p from zero, then the epilogue: the sums and order of the packed GEMM of W with the im2col
 /// matrix, independent of the thread count.
+///
+/// The output is a new vector of `items` items, not zeroed first: the tiles and their panels write every (item,
+/// channel, position) of it exactly once.
 #[allow(clippy::too_many_arguments)]
 pub fn broadcast_conv(
-    w: &ChannelPanels,
-    x: &[f32],
-    item: usize,
-    rows: &[usize],
-    pos: &[usize],
-    y: &mut [f32],
-    epi: Epilogue,
-    parallel: bool,
-) {
-    let mp = w.m * pos.len();
-    if mp == 0 {
-        return;
-    }
-    assert_eq!(y.len() % mp, 0, "broadcast conv: y is not items x m x P");
-    // SAFETY: y is items·m·P writable floats, borrowed exclusively for the call.
-    unsafe {
-        broadcast_conv_raw(
-            w,
-            x,
-            item,
-            rows,
-            pos,
-            y.as_mut_ptr(),
-            y.len() / mp,
-            epi,
-            parallel,
-        )
-    }
-}
-
-/// [`broadcast_conv`] for `items` items into a new vector, whose elements are not zeroed first: the tiles and
-/// their panels write every (item, channel, position) of it exactly once.
-#[allow(clippy::too_many_arguments)]
-pub fn broadcast_conv_new(
     w: &ChannelPanels,
     x: &[f32],
     item: usize,
