@@ -1381,7 +1381,14 @@ unsafe fn broadcast_conv_raw(
             (b, t0, h, px)
         };
         let places: Vec<_> = (0..count).map(place).collect();
-        let mut acc = vec![0.0f32; qs.len() * count * BR * BC];
+        // the running sums of the task's (panel, tile) pairs, not zeroed first: the first k block stores the
+        // first h rows of each whole (`load` false), and only those rows are read, by later blocks and the
+        // store. With k = 0 there is no k block, and the sums are zeros.
+        let len = qs.len() * count * BR * BC;
+        let mut acc = Box::<[f32]>::new_uninit_slice(len);
+        if k == 0 {
+            acc.iter_mut().for_each(|v| _ = v.write(0.0));
+        }
         // one k block (≤ 32 KB of each panel) at a time, under every tile of the task
         for pc in (0..k).step_by(KC) {
             let kc = KC.min(k - pc);
@@ -1393,7 +1400,7 @@ unsafe fn broadcast_conv_raw(
                         px,
                         rows: rows[pc..pc + kc].as_ptr(),
                         w: panel[pc * BC..(pc + kc) * BC].as_ptr(),
-                        acc: acc[(qi * count + u) * BR * BC..].as_mut_ptr(),
+                        acc: acc[(qi * count + u) * BR * BC..].as_mut_ptr().cast(),
                         load: pc > 0,
                     };
                     // SAFETY: the tile satisfies BroadcastTile's contract for h rows: px[i] + rows[p] is
@@ -1413,10 +1420,11 @@ unsafe fn broadcast_conv_raw(
                 let out = (b * m + q * BC) * p + t0;
                 // SAFETY: channel rows q·BC.. + nch of item b, columns t0..t0 + h, lie inside y
                 // (items·m·P floats); this task is the only writer of its tiles' columns (tiles are disjoint
-                // position ranges).
+                // position ranges). The store reads the pair's first h rows of sums, written by the first k
+                // block (or zeroed when k = 0).
                 unsafe {
                     x86::store_broadcast_tile(
-                        acc[(qi * count + u) * BR * BC..].as_ptr(),
+                        acc[(qi * count + u) * BR * BC..].as_ptr().cast(),
                         h,
                         bias.as_ptr(),
                         epi.bias.is_some(),
