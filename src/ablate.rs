@@ -13,7 +13,9 @@ use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
-use crate::config::{Config, Fusion, PeomEncoding, PeomPool, RenderFrom, Sampler};
+use crate::config::{
+    Config, DensityActivation, Fusion, PeomEncoding, PeomPool, RenderFrom, Sampler,
+};
 use crate::data::synth::{SynthOptions, generate};
 use crate::data::{Layout, Scene};
 use crate::error::{Error, Result};
@@ -41,6 +43,11 @@ pub struct AblateOptions {
     pub base: String,
     /// Seed of the generated rooms.
     pub data_seed: u64,
+    /// Steps of detector-only pretraining on other rooms (docs/decisions.md, "Protocols"); 0 trains every
+    /// row from scratch at the base's rates. With N > 0 every row starts from that checkpoint (by name) and
+    /// fine-tunes at the reference's rates.
+    #[serde(default)]
+    pub pretrain_steps: u64,
 }
 
 impl Default for AblateOptions {
@@ -56,6 +63,7 @@ impl Default for AblateOptions {
             views: 40,
             base: "small".into(),
             data_seed: 0,
+            pretrain_steps: 0,
         }
     }
 }
@@ -111,6 +119,25 @@ fn full(c: &mut Config) -> Result<()> {
     peom(c);
     nerf_dis(c, true)
 }
+
+/// The reference's couplings and the fixes of the absorbing states, as one set (docs/decisions.md, "NeRF
+/// couplings"): no NeRF gradient into PEOM's offsets, the gate opened over the first 100 steps, the voxel
+/// opacity through softplus and the depth's Σ w floored at 0.1.
+fn stable(c: &mut Config) -> Result<()> {
+    let n = nerf(c)?;
+    n.offset_gradient = false;
+    n.gate_warmup_steps = GATE_WARMUP;
+    n.opacity_activation = DensityActivation::Softplus;
+    n.depth_weight_floor = DEPTH_FLOOR;
+    Ok(())
+}
+
+/// Steps of the gate warm-up in the `*-gate-warmup` and `*-stable` rows.
+pub const GATE_WARMUP: u64 = 100;
+/// The density bias of `full-gate-bias`: α ≈ 1 − e⁻² ≈ 0.86 where the layer's input term is small.
+pub const GATE_BIAS: f64 = 2.0;
+/// The depth floor of `full-softplus` and the `*-stable` rows.
+pub const DEPTH_FLOOR: f64 = 0.1;
 
 /// Table 5 rows keep the rendered samples per ray at the base's n_uniform + n_importance (S) unless scaled.
 fn samples(c: &Config) -> Result<usize> {
@@ -246,6 +273,75 @@ pub const ROWS: &[Row] = &[
             nerf_uniform(c)?;
             nerf(c)?.detach_features = true;
             Ok(())
+        },
+    },
+    Row {
+        name: "nerf-det-detach-no-opacity",
+        about: "control: NeRF-Det with its losses detached from the backbone and no gate; equals naive but for \
+                the global clipping",
+        apply: |c| {
+            mean_fusion(c);
+            nerf_uniform(c)?;
+            let n = nerf(c)?;
+            n.detach_features = true;
+            n.opacity_scaling = false;
+            Ok(())
+        },
+    },
+    Row {
+        name: "full-no-offset-grad",
+        about: "the full method, the NeRF losses kept out of PEOM's offsets (the released code's coupling)",
+        apply: |c| {
+            full(c)?;
+            nerf(c)?.offset_gradient = false;
+            Ok(())
+        },
+    },
+    Row {
+        name: "full-gate-warmup",
+        about: "the full method, the opacity gate blended from 1 to α over the first 100 steps",
+        apply: |c| {
+            full(c)?;
+            nerf(c)?.gate_warmup_steps = GATE_WARMUP;
+            Ok(())
+        },
+    },
+    Row {
+        name: "full-gate-bias",
+        about: "the full method, the density bias started at 2 (gate about 0.86 open at step 0)",
+        apply: |c| {
+            full(c)?;
+            nerf(c)?.density_bias_init = GATE_BIAS;
+            Ok(())
+        },
+    },
+    Row {
+        name: "full-softplus",
+        about: "the full method, voxel opacity through softplus (no absorbing state) and the depth's Σw \
+                floored at 0.1",
+        apply: |c| {
+            full(c)?;
+            let n = nerf(c)?;
+            n.opacity_activation = DensityActivation::Softplus;
+            n.depth_weight_floor = DEPTH_FLOOR;
+            Ok(())
+        },
+    },
+    Row {
+        name: "full-stable",
+        about: "the full method with no offset gradient, the gate warm-up, softplus opacity and the depth floor",
+        apply: |c| {
+            full(c)?;
+            stable(c)
+        },
+    },
+    Row {
+        name: "nerf-det-stable",
+        about: "NeRF-Det with the gate warm-up, softplus opacity and the depth floor",
+        apply: |c| {
+            mean_fusion(c);
+            nerf_uniform(c)?;
+            stable(c)
         },
     },
     Row {
@@ -402,6 +498,10 @@ pub struct RunResult {
     /// the voxels some view sees.
     #[serde(default)]
     pub opacity: Option<[f64; 2]>,
+    /// The gate that scaled the volume at step 0 (after `--init`, with the warm-up) on the first held-out room:
+    /// its mean and the share below 0.05 over the voxels some view sees.
+    #[serde(default)]
+    pub gate_step0: Option<[f64; 2]>,
 }
 
 /// Aggregated row of the table.
@@ -429,6 +529,8 @@ pub struct RowSummary {
     pub offsets: Option<[f64; 3]>,
     /// Mean voxel-opacity statistics over seeds (mean α, share below 0.05).
     pub opacity: Option<[f64; 2]>,
+    /// Per seed, the gate at step 0 (mean, share below 0.05).
+    pub gate_step0: Vec<[f64; 2]>,
 }
 
 /// Progress reported to the caller.
@@ -509,11 +611,13 @@ fn median_step_seconds(run: &Path) -> Result<f64> {
 /// (mean α and the share of α below 0.05 over the voxels some view sees).
 type VolumeStats = (Option<[f64; 3]>, Option<[f64; 2]>);
 
-/// [`VolumeStats`] of a trained model on `scene` (test-time pipeline, no gradient).
+/// [`VolumeStats`] of a model on `scene` (test-time pipeline, no gradient); the opacity is the gate at training
+/// step `step` ([`crate::model::nerf::NerfBranch::gate`]), α itself for `None`.
 fn volume_stats(
     det: &Detector,
     store: &crate::nn::ParamStore<f32>,
     scene: &Arc<Scene>,
+    step: Option<u64>,
 ) -> Result<VolumeStats> {
     let batch = crate::data::pipeline::prepare(
         scene,
@@ -544,10 +648,8 @@ fn volume_stats(
         });
         let opacity = det.nerf.as_ref().map(|nb| {
             let maps = nb.source_maps(&ctx, &feat, &batch);
-            let a = nb
-                .voxel_opacity(&ctx, &maps, &vol, &batch)
-                .opacity
-                .to_f64_vec();
+            let alpha = nb.voxel_opacity(&ctx, &maps, &vol, &batch).opacity;
+            let a = nb.gate(&alpha, step).to_f64_vec();
             let seen: Vec<f64> = (0..a.len())
                 .filter(|&j| vol.count[j] > 0)
                 .map(|j| a[j])
@@ -562,6 +664,20 @@ fn volume_stats(
     })
 }
 
+/// The gate at step 0 of a run (its seeded init, then `init` loaded by name) on `scene`: (mean, share < 0.05).
+fn gate_at_start(
+    cfg: &Config,
+    seed: u64,
+    init: Option<&Path>,
+    scene: &Arc<Scene>,
+) -> Result<Option<[f64; 2]>> {
+    let (det, mut store) = Detector::new::<f32>(cfg, seed);
+    if let Some(p) = init {
+        crate::nn::weights::load_by_name(&mut store, p)?;
+    }
+    Ok(volume_stats(&det, &store, scene, Some(0))?.1)
+}
+
 /// Evaluates a trained run on the held-out rooms.
 fn evaluate_run(
     ckpt: &Path,
@@ -573,7 +689,7 @@ fn evaluate_run(
 ) -> Result<RunResult> {
     let ck = crate::train::checkpoint::load::<f32>(ckpt)?;
     let (det, _) = Detector::new::<f32>(&ck.config, 0);
-    let (offsets, opacity) = volume_stats(&det, &ck.store, &val[0])?;
+    let (offsets, opacity) = volume_stats(&det, &ck.store, &val[0], None)?;
     let preds = predict_scenes(&det, &ck.store, val, &mut |_, _| {})?;
     let r = score(&preds, val);
     let psnr = if det.nerf.is_some() {
@@ -592,30 +708,120 @@ fn evaluate_run(
         seconds_per_step: median_step_seconds(run)?,
         offsets,
         opacity,
+        gate_step0: None,
     })
 }
 
-/// The data set: generated once, reused on resume.
-fn prepare_data(opts: &AblateOptions, base: &Config) -> Result<(PathBuf, usize, Vec<Arc<Scene>>)> {
-    let data = opts.out.join("data");
-    let done = data.join("meta_data").join("scannetv2_val.txt");
+/// The data seed of the pretraining rooms (docs/decisions.md, "Protocols"): derived from, and never equal to, the
+/// seed of the rooms the rows are trained and evaluated on.
+pub fn pretrain_data_seed(data_seed: u64) -> u64 {
+    data_seed ^ 0x7072_6574_7261_696e
+}
+
+/// Generates `scenes` rooms of `seed` into `dir` once (train and val splits); a finished set is reused.
+fn generate_once(dir: &Path, opts: &AblateOptions, base: &Config, seed: u64) -> Result<()> {
+    let done = dir.join("meta_data").join("scannetv2_val.txt");
     if !done.is_file() {
-        let _ = std::fs::remove_dir_all(&data);
+        let _ = std::fs::remove_dir_all(dir);
         let [w, h] = base.data.image_size;
         let synth = SynthOptions {
             scenes: opts.scenes,
             views: opts.views,
-            seed: opts.data_seed,
+            seed,
             width: w,
             height: h,
             layout: Layout::Scannet,
             splits: vec!["train".into(), "val".into()],
         };
-        generate(&data, &synth, &|_, _| {})?;
+        generate(dir, &synth, &|_, _| {})?;
     }
+    Ok(())
+}
+
+/// The data set: generated once, reused on resume.
+fn prepare_data(opts: &AblateOptions, base: &Config) -> Result<(PathBuf, usize, Vec<Arc<Scene>>)> {
+    let data = opts.out.join("data");
+    generate_once(&data, opts, base, opts.data_seed)?;
     let val = load_split(&data, "val", Layout::Scannet)?;
     let n_train = crate::data::split_scene_ids(&data, "train", Layout::Scannet)?.len();
     Ok((data, n_train, val))
+}
+
+/// Stretches the base's epochs and milestones over `steps` steps on `n_train` rooms (`train.repeat` fitted), as
+/// the demo does.
+fn fit_repeat(cfg: &mut Config, steps: u64, n_train: usize) {
+    let per_epoch = (steps as f64 / cfg.train.epochs as f64).max(1.0);
+    cfg.train.repeat = ((per_epoch / n_train as f64).round() as usize).max(1);
+}
+
+/// Options of one `train` run of the ablation (no validation, a checkpoint every 50 steps, resumed when the
+/// folder has one).
+fn run_options(
+    cfg: Config,
+    data: &Path,
+    dir: &Path,
+    steps: u64,
+    seed: u64,
+    init: Option<PathBuf>,
+) -> TrainOptions {
+    TrainOptions {
+        config: cfg,
+        data: data.to_path_buf(),
+        layout: Layout::Scannet,
+        out: dir.to_path_buf(),
+        length: Length::Steps(steps),
+        seed,
+        resume: !crate::train::checkpoint::list(&dir.join("checkpoints")).is_empty(),
+        checkpoint_every: 50,
+        validate: false,
+        backbone_weights: None,
+        init,
+        stop_after: None,
+        deadline: None,
+        skip_bad_frames: false,
+    }
+}
+
+/// The pretrained starts (docs/decisions.md, "Protocols"): for each fusion the rows use, the detector without
+/// the NeRF branch (`naive` for mean fusion, `peom` for PEOM) trained `pretrain_steps` steps from scratch,
+/// seed 0, at the base's rates, on rooms of [`pretrain_data_seed`]. Returns (fusion, checkpoint) pairs; finished
+/// pretrainings are reused.
+fn pretrain(
+    opts: &AblateOptions,
+    base: &Config,
+    configs: &[Config],
+    on_event: &mut dyn FnMut(AblateEvent),
+) -> Result<Vec<(Fusion, PathBuf)>> {
+    let seed = pretrain_data_seed(opts.data_seed);
+    on_event(AblateEvent::Phase(&format!(
+        "generating the pretraining rooms (data seed {seed})"
+    )));
+    let data = opts.out.join("pretrain-data");
+    generate_once(&data, opts, base, seed)?;
+    let n_train = crate::data::split_scene_ids(&data, "train", Layout::Scannet)?.len();
+    let mut out = Vec::new();
+    for (fusion, row) in [(Fusion::Mean, "naive"), (Fusion::Peom, "peom")] {
+        if !configs.iter().any(|c| c.volume.fusion == fusion) {
+            continue;
+        }
+        let dir = opts.out.join("pretrain").join(row);
+        let done = dir.join("pretrained.json");
+        if let Ok(p) = read_json::<PathBuf>(&done) {
+            out.push((fusion, p));
+            continue;
+        }
+        on_event(AblateEvent::Phase(&format!(
+            "pretraining `{row}` for {} steps",
+            opts.pretrain_steps
+        )));
+        let mut cfg = row_config(base, row)?;
+        fit_repeat(&mut cfg, opts.pretrain_steps, n_train);
+        let topts = run_options(cfg, &data, &dir, opts.pretrain_steps, 0, None);
+        let summary = train::<f32>(&topts, &mut |e| on_event(AblateEvent::Train(e)))?;
+        write_json(&done, &summary.checkpoint)?;
+        out.push((fusion, summary.checkpoint));
+    }
+    Ok(out)
 }
 
 /// Runs (or resumes) an ablation and writes its table and chart. Returns the rows' summaries.
@@ -646,12 +852,13 @@ pub fn run(opts: &AblateOptions, on_event: &mut dyn FnMut(AblateEvent)) -> Resul
             && old.views == opts.views
             && old.data_seed == opts.data_seed
             && old.base == opts.base
-            && old.steps == opts.steps;
+            && old.steps == opts.steps
+            && old.pretrain_steps == opts.pretrain_steps;
         if !same_data {
             return Err(Error::at(
                 &manifest,
-                "this folder holds an ablation with other --scenes, --views, --data-seed, --base or --steps; \
-                 choose a new --out",
+                "this folder holds an ablation with other --scenes, --views, --data-seed, --base, --steps or \
+                 --pretrain-steps; choose a new --out",
             ));
         }
     }
@@ -659,6 +866,11 @@ pub fn run(opts: &AblateOptions, on_event: &mut dyn FnMut(AblateEvent)) -> Resul
 
     on_event(AblateEvent::Phase("generating synthetic rooms"));
     let (data, n_train, val) = prepare_data(opts, &base)?;
+    let starts = if opts.pretrain_steps > 0 {
+        pretrain(opts, &base, &configs, on_event)?
+    } else {
+        Vec::new()
+    };
 
     let runs: Vec<(usize, u64)> = (0..configs.len())
         .flat_map(|r| (0..opts.seeds as u64).map(move |s| (r, s)))
@@ -711,27 +923,19 @@ pub fn run(opts: &AblateOptions, on_event: &mut dyn FnMut(AblateEvent)) -> Resul
             total: runs.len(),
         });
         let mut cfg = configs[r].clone();
-        // the base's epochs and milestones span the steps, as in the demo
-        let per_epoch = (opts.steps as f64 / cfg.train.epochs as f64).max(1.0);
-        cfg.train.repeat = ((per_epoch / n_train as f64).round() as usize).max(1);
-        let resume = !crate::train::checkpoint::list(&dir.join("checkpoints")).is_empty();
-        let topts = TrainOptions {
-            config: cfg,
-            data: data.clone(),
-            layout: Layout::Scannet,
-            out: dir.clone(),
-            length: Length::Steps(opts.steps),
-            seed,
-            resume,
-            checkpoint_every: 50,
-            validate: false,
-            backbone_weights: None,
-            stop_after: None,
-            deadline: None,
-            skip_bad_frames: false,
-        };
+        fit_repeat(&mut cfg, opts.steps, n_train);
+        // the pretrained protocol: the row's fusion's start, fine-tuned at the reference's rates
+        let init = starts
+            .iter()
+            .find(|(f, _)| *f == cfg.volume.fusion)
+            .map(|(_, p)| p.clone());
+        if init.is_some() {
+            cfg.use_finetune_protocol();
+        }
+        let gate0 = gate_at_start(&cfg, seed, init.as_deref(), &val[0])?;
+        let topts = run_options(cfg, &data, &dir, opts.steps, seed, init);
         let summary = train::<f32>(&topts, &mut |e| on_event(AblateEvent::Train(e)))?;
-        let res = evaluate_run(
+        let mut res = evaluate_run(
             &summary.checkpoint,
             &dir,
             &opts.rows[r],
@@ -739,6 +943,7 @@ pub fn run(opts: &AblateOptions, on_event: &mut dyn FnMut(AblateEvent)) -> Resul
             summary.steps,
             &val,
         )?;
+        res.gate_step0 = gate0;
         write_json(&result_path, &res)?;
         on_event(AblateEvent::Done(&res));
         results.push(res);
@@ -794,18 +999,29 @@ pub fn summarise(rows: &[String], results: &[RunResult]) -> Vec<RowSummary> {
             delta,
             offsets: mean_of(&offs),
             opacity: mean_of(&ops),
+            gate_step0: rs.iter().filter_map(|r| r.gate_step0).collect(),
         });
     }
     out
 }
 
 fn table_markdown(opts: &AblateOptions, rows: &[RowSummary], n_val: usize, gt: usize) -> String {
+    let protocol = if opts.pretrain_steps > 0 {
+        format!(
+            "Protocol: pretrained start ({} detector-only steps on rooms of data seed {}), fine-tuned at the \
+             reference's rates.",
+            opts.pretrain_steps,
+            pretrain_data_seed(opts.data_seed)
+        )
+    } else {
+        "Protocol: from scratch at the base's rates.".to_string()
+    };
     let mut md = format!(
         "# Ablation on held-out synthetic rooms\n\nBase `{}`, {} steps per run, seeds 0..{}, {} rooms ({} views each, \
-         data seed {}), {} held out with {} GT boxes. Deltas are to the first row's means.\n\n\
-         Command: `go-n3rdet ablate --out {} --rows {} --seeds {} --steps {} --scenes {} --views {} --base {} --data-seed {}`\n\n\
-         | row | mAP@0.25 | mAP@0.5 | Δ@0.25 | Δ@0.5 | per-seed @0.25 | per-seed @0.5 | PSNR | s/step | PEOM |Δ| mean / p50 / p95 (px) | α mean / share < 0.05 |\n\
-         |---|---|---|---|---|---|---|---|---|---|---|\n",
+         data seed {}), {} held out with {} GT boxes. Deltas are to the first row's means. {protocol}\n\n\
+         Command: `go-n3rdet ablate --out {} --rows {} --seeds {} --steps {} --scenes {} --views {} --base {} --data-seed {} --pretrain-steps {}`\n\n\
+         | row | mAP@0.25 | mAP@0.5 | Δ@0.25 | Δ@0.5 | per-seed @0.25 | per-seed @0.5 | PSNR | s/step | PEOM |Δ| mean / p50 / p95 (px) | α mean / share < 0.05 | gate at step 0, per seed (mean / share < 0.05) |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|\n",
         opts.base,
         opts.steps,
         opts.seeds - 1,
@@ -822,6 +1038,7 @@ fn table_markdown(opts: &AblateOptions, rows: &[RowSummary], n_val: usize, gt: u
         opts.views,
         opts.base,
         opts.data_seed,
+        opts.pretrain_steps,
     );
     let list = |v: &[f64]| {
         v.iter()
@@ -831,7 +1048,7 @@ fn table_markdown(opts: &AblateOptions, rows: &[RowSummary], n_val: usize, gt: u
     };
     for r in rows {
         md.push_str(&format!(
-            "| {} | {:.3} ± {:.3} | {:.3} ± {:.3} | {:+.3} | {:+.3} | {} | {} | {} | {:.2} | {} | {} |\n",
+            "| {} | {:.3} ± {:.3} | {:.3} ± {:.3} | {:+.3} | {:+.3} | {} | {} | {} | {:.2} | {} | {} | {} |\n",
             r.row,
             r.map25[0],
             r.map25[1],
@@ -847,6 +1064,15 @@ fn table_markdown(opts: &AblateOptions, rows: &[RowSummary], n_val: usize, gt: u
                 .map_or("–".into(), |o| format!("{:.2} / {:.2} / {:.2}", o[0], o[1], o[2])),
             r.opacity
                 .map_or("–".into(), |o| format!("{:.3} / {:.2}", o[0], o[1])),
+            if r.gate_step0.is_empty() {
+                "–".to_string()
+            } else {
+                r.gate_step0
+                    .iter()
+                    .map(|g| format!("{:.2} / {:.2}", g[0], g[1]))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            },
         ));
     }
     md.push_str("\nRows:\n\n");

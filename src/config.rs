@@ -218,6 +218,40 @@ pub struct NerfConfig {
     /// volume only through the opacity and its own parameters).
     #[serde(default)]
     pub detach_features: bool,
+    /// Let the NeRF losses reach PEOM's offsets through the sample positions p_s, the adjusted pixels and OOM's
+    /// distances d_ij (`true`, our reading of the paper). `false` is the released code's coupling: the branch
+    /// sees the positions and pixels as constants (docs/decisions.md, "NeRF couplings").
+    #[serde(default = "default_true")]
+    pub offset_gradient: bool,
+    /// Steps over which the opacity gate is blended from fully open (1) to α: the volume is scaled by
+    /// (1 − t) + t·α with t = min(step / K, 1); 0 = no warm-up. Evaluation always uses α.
+    #[serde(default)]
+    pub gate_warmup_steps: u64,
+    /// Initial bias of the density output layer (0 = the reference's zero bias); a positive value starts the
+    /// gate open (α ≈ 1 − exp(−bias)).
+    #[serde(default)]
+    pub density_bias_init: f64,
+    /// The activation that turns the density layer's output into σ for the voxel opacity (the gate and OOM's
+    /// per-view opacities): `relu` (the reference; a voxel with σ ≤ 0 gets no gradient, an absorbing state) or
+    /// `softplus` (never flat). Rendering keeps ReLU.
+    #[serde(default)]
+    pub opacity_activation: DensityActivation,
+    /// A floor under Σ w in the rendered depth Σ w·z / (max(Σ w, floor) + 1e-8). 0 is the reference, whose
+    /// depth loss has a gradient that grows as 1/Σ w on nearly empty rays; a floor bounds it by 1/floor and
+    /// leaves rays with Σ w ≥ floor as they are.
+    #[serde(default)]
+    pub depth_weight_floor: f64,
+}
+
+/// How the density layer's output becomes σ ≥ 0 (docs/decisions.md, "NeRF couplings").
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DensityActivation {
+    /// max(0, x): the reference.
+    #[default]
+    Relu,
+    /// ln(1 + eˣ): positive gradient everywhere.
+    Softplus,
 }
 
 /// Optimiser and schedule (docs/reference.md, "Optimiser", "Schedule").
@@ -300,6 +334,19 @@ fn format_v1() -> u32 {
 }
 
 impl Config {
+    /// Switches to the reference's fine-tuning protocol (docs/decisions.md, "Protocols"), the one the paper
+    /// presets use over ImageNet weights: AdamW at lr 2e-4 with weight decay 0.01, the backbone at 0.1× the
+    /// rate, clipping at 35, the stem and `layer1` frozen (`frozen_stages = 1`) and every BN in eval mode.
+    pub fn use_finetune_protocol(&mut self) {
+        let t = &mut self.train;
+        t.lr = 2e-4;
+        t.weight_decay = 0.01;
+        t.backbone_lr_mult = 0.1;
+        t.grad_clip = 35.0;
+        self.backbone.frozen_stages = 1;
+        self.backbone.norm_eval = true;
+    }
+
     /// Parses TOML text (unknown keys are errors) and validates it; `origin` names the source in messages.
     pub fn from_toml(text: &str, origin: &str) -> Result<Config> {
         let mut c: Config =
@@ -551,6 +598,15 @@ impl NerfConfig {
         }
         if self.oom && self.oom_views == 0 {
             return bad("nerf.oom needs nerf.oom_views > 0");
+        }
+        if !(0.0..1.0).contains(&self.depth_weight_floor) {
+            return bad(format!(
+                "nerf.depth_weight_floor = {} must be in [0, 1)",
+                self.depth_weight_floor
+            ));
+        }
+        if !self.density_bias_init.is_finite() {
+            return bad("nerf.density_bias_init must be finite");
         }
         Ok(())
     }

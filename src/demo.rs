@@ -75,6 +75,68 @@ pub struct DemoSummary {
     pub seconds: f64,
 }
 
+/// Steps the demo trains in a throwaway run to time the training loop before it plans.
+pub const CALIBRATION_STEPS: u64 = 16;
+/// The first steps of a run that the pace leaves out (page faults, the allocator's first blocks).
+const WARM_UP_STEPS: usize = 4;
+
+/// The wall time between consecutive steps of a training run, as its events arrive: everything the loop does
+/// (waiting for the prefetched scene, the step, the log line, checkpoints) counts.
+#[derive(Default)]
+struct StepPace {
+    last: Option<Instant>,
+    intervals: Vec<f64>,
+}
+
+impl StepPace {
+    fn see(&mut self, e: &Event) {
+        if let Event::Step(_) = e {
+            let now = Instant::now();
+            if let Some(t) = self.last {
+                self.intervals.push((now - t).as_secs_f64());
+            }
+            self.last = Some(now);
+        }
+    }
+    /// Mean seconds per step after the warm-up (all intervals when there are few).
+    fn mean(&self) -> f64 {
+        let v = if self.intervals.len() > 2 * WARM_UP_STEPS {
+            &self.intervals[WARM_UP_STEPS..]
+        } else {
+            &self.intervals[..]
+        };
+        v.iter().sum::<f64>() / v.len().max(1) as f64
+    }
+}
+
+/// Seconds per step of the training loop itself on this machine: `cfg` trained for [`CALIBRATION_STEPS`] steps
+/// in a throwaway run under `dir` (removed afterwards), the mean interval between its steps after the warm-up.
+/// Planning from the loop, not from a step timed alone, keeps planned and trained steps together (a lone step
+/// missed the prefetch thread's share of the cores and ran 10% faster than the loop on two hosts).
+pub fn loop_step_seconds(cfg: &Config, data: &Path, seed: u64, dir: &Path) -> Result<f64> {
+    let _ = std::fs::remove_dir_all(dir);
+    let opts = TrainOptions {
+        config: cfg.clone(),
+        data: data.to_path_buf(),
+        layout: Layout::Scannet,
+        out: dir.to_path_buf(),
+        length: Length::Steps(CALIBRATION_STEPS),
+        seed,
+        resume: false,
+        checkpoint_every: 0,
+        validate: false,
+        backbone_weights: None,
+        init: None,
+        stop_after: None,
+        deadline: None,
+        skip_bad_frames: false,
+    };
+    let mut pace = StepPace::default();
+    train::<f32>(&opts, &mut |e| pace.see(&e))?;
+    let _ = std::fs::remove_dir_all(dir);
+    Ok(pace.mean())
+}
+
 /// Seconds per training step of `cfg` on this machine: a throwaway model on one prepared scene (in training the
 /// next scene is prepared on a background thread meanwhile), the fastest of three steps after a warm-up step
 /// (a fresh process's first steps also pay for page faults; a deadline covers optimism).
@@ -122,8 +184,8 @@ pub fn run(opts: &DemoOptions, on_event: &mut dyn FnMut(DemoEvent)) -> Result<De
     let n_val = made.iter().filter(|s| s.split == "val").count();
     let n_train = made.len() - n_val;
 
-    on_event(DemoEvent::Phase("measuring the training speed"));
-    let sps = step_seconds(&cfg, &data)?;
+    on_event(DemoEvent::Phase("measuring the training loop's speed"));
+    let sps = loop_step_seconds(&cfg, &data, opts.seed, &opts.out.join("calibration"))?;
     let (steps, train_end) =
         plan_steps(opts, &cfg, sps, n_val, budget - t0.elapsed().as_secs_f64());
     // fit the config's epochs to the step count: repeat = steps / (epochs · scenes), at least one pass
@@ -142,6 +204,7 @@ pub fn run(opts: &DemoOptions, on_event: &mut dyn FnMut(DemoEvent)) -> Result<De
         checkpoint_every: 0,
         validate: false,
         backbone_weights: None,
+        init: None,
         stop_after: None,
         deadline: opts
             .steps
@@ -149,7 +212,11 @@ pub fn run(opts: &DemoOptions, on_event: &mut dyn FnMut(DemoEvent)) -> Result<De
             .then(|| Instant::now() + std::time::Duration::from_secs_f64(train_end)),
         skip_bad_frames: false,
     };
-    let summary = train::<f32>(&topts, &mut |e| on_event(DemoEvent::Train(e)))?;
+    let mut pace = StepPace::default();
+    let summary = train::<f32>(&topts, &mut |e| {
+        pace.see(&e);
+        on_event(DemoEvent::Train(e))
+    })?;
 
     on_event(DemoEvent::Phase("evaluating on the held-out rooms"));
     let ev = evaluate(opts, &summary.checkpoint, &data)?;
@@ -163,6 +230,7 @@ pub fn run(opts: &DemoOptions, on_event: &mut dyn FnMut(DemoEvent)) -> Result<De
         trained: &summary,
         n_train,
         sps,
+        loop_sps: pace.mean(),
         seconds,
     };
     let report = write_report(opts, &facts, &ev, &pictures)?;
@@ -198,9 +266,9 @@ fn generate_rooms(
 }
 
 /// Steps to train and the seconds from now at which training must stop, given `left` seconds of the budget
-/// and `sps` seconds per step: time is kept for the final evaluation and the pictures (forward passes over the
-/// held-out rooms), with 10% slack for steps slower than the fastest measured one (the prefetch thread
-/// competes for the cores); the deadline stops training cleanly if it still runs over. `--steps` overrides.
+/// and `sps` seconds per step of the training loop: time is kept for the final evaluation and the pictures
+/// (forward passes over the held-out rooms), with 3% slack for a loop a little slower than its first steps;
+/// the deadline stops training cleanly if it still runs over. `--steps` overrides.
 fn plan_steps(opts: &DemoOptions, cfg: &Config, sps: f64, n_val: usize, left: f64) -> (u64, f64) {
     let renders = if cfg.nerf.is_some() {
         3.0 * sps * 4.0
@@ -211,7 +279,7 @@ fn plan_steps(opts: &DemoOptions, cfg: &Config, sps: f64, n_val: usize, left: f6
     let train_time = (left - reserve).max(60.0);
     let steps = opts
         .steps
-        .unwrap_or_else(|| ((train_time / (sps * 1.10)).floor() as u64).max(20));
+        .unwrap_or_else(|| ((train_time / (sps * 1.03)).floor() as u64).max(20));
     (steps, train_time)
 }
 
@@ -296,6 +364,7 @@ struct RunFacts<'a> {
     trained: &'a crate::train::trainer::TrainSummary,
     n_train: usize,
     sps: f64,
+    loop_sps: f64,
     seconds: f64,
 }
 
@@ -320,8 +389,8 @@ fn write_report(
     let (map, mar) = (&ev.result.map, &ev.result.mar);
     let mut md = format!(
         "# go-n3rdet demo\n\n`{}` trained from scratch for {} steps{} on {} synthetic rooms ({} views each, {}x{}), \
-         evaluated on {} held-out rooms. Total time {:.1} min (training {:.1} min, {:.2} s/step measured before \
-         training), {} threads.\n\n\
+         evaluated on {} held-out rooms. Total time {:.1} min (training {:.1} min), {} threads. Planned {} \
+         steps from {:.3} s/step over {} steps of the training loop timed first; trained {} at {:.3} s/step.\n\n\
          Repeat this training exactly with (from this folder)\n\n    go-n3rdet train --config run/config.toml --data data --out run2 --steps {} --seed {} --no-val\n\n\
          ## Held-out mAP\n\nmAP@0.25 = **{:.4}**, mAP@0.5 = **{:.4}** (mAR {:.4} / {:.4})\n\n```\n{}```\n\n\
          ## Loss curve\n\n![loss]({})\n\n## Detections (coloured; GT in white)\n\n",
@@ -335,8 +404,12 @@ fn write_report(
         ev.val.len(),
         f.seconds / 60.0,
         f.trained.seconds / 60.0,
-        f.sps,
         rayon::current_num_threads(),
+        f.steps,
+        f.sps,
+        CALIBRATION_STEPS,
+        f.trained.steps,
+        f.loop_sps,
         f.trained.steps,
         opts.seed,
         map[0],

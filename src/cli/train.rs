@@ -50,6 +50,14 @@ pub struct TrainArgs {
     /// ImageNet backbone weights (safetensors, torchvision names) to start from.
     #[arg(long)]
     backbone_weights: Option<PathBuf>,
+    /// A checkpoint (or weights under our names) to start from: every tensor it has is loaded by name, the rest
+    /// (for example the NeRF branch after a detector-only pretraining) start from their seeded init.
+    #[arg(long)]
+    init: Option<PathBuf>,
+    /// Train at the reference's fine-tuning rates over the pretrained start: AdamW lr 2e-4, weight decay 0.01,
+    /// backbone x0.1, clip 35, stem and layer1 frozen, BN in eval mode.
+    #[arg(long)]
+    finetune: bool,
     /// Layout (default: detected).
     #[arg(long, value_enum)]
     layout: Option<LayoutArg>,
@@ -94,7 +102,9 @@ pub struct AblateArgs {
     /// Comma-separated rows; the first is the reference for the deltas. Rows: naive, peom, nerf-det, dis, oom,
     /// peom-nerf, peom-dis, full, full-no-opacity, full-no-depth, full-detach, nerf-det-detach, peom-mean-pool,
     /// nerf-det-no-pe, nerf-det-no-opacity, full-no-pe, peom-no-encoder, peom-relative, peom-zero-offsets,
-    /// full-relative, t5-uniform, t5-uniform-2x, t5-importance, t5-importance-2x, t5-union.
+    /// full-relative, t5-uniform, t5-uniform-2x, t5-importance, t5-importance-2x, t5-union; the NeRF couplings:
+    /// nerf-det-detach-no-opacity (control), full-no-offset-grad, full-gate-warmup, full-gate-bias,
+    /// full-softplus, full-stable, nerf-det-stable.
     #[arg(long, default_value = "naive,nerf-det,peom-dis,full")]
     rows: String,
     /// Seeds per row (0..N): initialisation, scene order, views, origin shifts.
@@ -115,13 +125,22 @@ pub struct AblateArgs {
     /// Seed of the generated rooms.
     #[arg(long, default_value_t = 0)]
     data_seed: u64,
+    /// Pretrain the detector without the NeRF branch for N steps on other rooms (a data seed derived from
+    /// --data-seed), then fine-tune every row from it at the reference's rates (lr 2e-4, backbone x0.1, stem
+    /// and layer1 frozen, BN in eval mode); 0 trains every row from scratch.
+    #[arg(long, default_value_t = 0)]
+    pretrain_steps: u64,
 }
 
 /// `go-n3rdet train`: a progress bar with the losses (a log line every 25 steps without a terminal), the
 /// validation mAP at epoch ends, and the files written.
 pub fn cmd_train(a: TrainArgs) -> Result<()> {
+    let mut config = Config::load(&a.config)?;
+    if a.finetune {
+        config.use_finetune_protocol();
+    }
     let opts = TrainOptions {
-        config: Config::load(&a.config)?,
+        config,
         layout: layout_of(a.layout, &a.data),
         data: a.data,
         out: a.out,
@@ -135,6 +154,7 @@ pub fn cmd_train(a: TrainArgs) -> Result<()> {
         checkpoint_every: a.checkpoint_every,
         validate: !a.no_val,
         backbone_weights: a.backbone_weights,
+        init: a.init,
         stop_after: None,
         deadline: None,
         skip_bad_frames: a.skip_bad_frames,
@@ -202,6 +222,7 @@ fn train_with<T: Float>(opts: &TrainOptions) -> Result<()> {
         ),
         Event::Checkpoint(_) => {}
         Event::Warning(w) => note(&bar, format!("warning: {w}")),
+        Event::Note(n) => note(&bar, n.to_string()),
     })?;
     bar.finish_and_clear();
     say!(
@@ -247,9 +268,10 @@ pub fn cmd_demo(a: DemoArgs) -> Result<()> {
         std::fs::read_to_string(opts.out.join("metrics.txt")).unwrap_or_default()
     );
     say!(
-        "demo done in {:.1} min: {} steps, held-out mAP@0.25 {:.4}, mAP@0.5 {:.4}\nreport: {}",
+        "demo done in {:.1} min: {} steps (of {} planned), held-out mAP@0.25 {:.4}, mAP@0.5 {:.4}\nreport: {}",
         s.seconds / 60.0,
         s.steps,
+        s.planned_steps,
         s.map[0],
         s.map[1],
         s.report.display()
@@ -269,6 +291,7 @@ pub fn cmd_ablate(a: AblateArgs) -> Result<()> {
         views: a.views,
         base: a.base,
         data_seed: a.data_seed,
+        pretrain_steps: a.pretrain_steps,
     };
     let bar = progress_bar("{prefix} {bar:30} {pos}/{len} steps  {elapsed} (eta {eta})");
     let t = Instant::now();
@@ -310,6 +333,7 @@ pub fn cmd_ablate(a: AblateArgs) -> Result<()> {
             }
         }
         AblateEvent::Train(Event::Warning(w)) => note(&bar, format!("warning: {w}")),
+        AblateEvent::Train(Event::Note(n)) => note(&bar, format!("  {n}")),
         AblateEvent::Train(_) => {}
         AblateEvent::Done(r) => note(
             &bar,

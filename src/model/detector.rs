@@ -252,14 +252,22 @@ impl Detector {
                     feat.clone()
                 };
                 let maps = nb.source_maps(ctx, &nerf_feat, batch);
-                let op = nb.voxel_opacity(ctx, &maps, &vol, batch);
+                // `offset_gradient = false`: the branch sees PEOM's positions and pixels as constants
+                let constant;
+                let nerf_vol = if nb.cfg.offset_gradient {
+                    &vol
+                } else {
+                    constant = vol.with_constant_positions();
+                    &constant
+                };
+                let op = nb.voxel_opacity(ctx, &maps, nerf_vol, batch);
                 let [nx, ny, nz] = self.cfg.volume.n_voxels;
                 nerf_acts.push(("nerf.voxel_opacity".into(), op.opacity.clone()));
                 if let Some(c) = op.consistency {
                     nerf_losses.push(("opacity_loss".into(), c.mul_scalar(nb.cfg.oom_loss_weight)));
                 }
                 if ctx.training {
-                    let seen = vol.seen_positions();
+                    let seen = nerf_vol.seen_positions();
                     let mut rng = SeededRng::new(batch.seed ^ 0x4e45_5246);
                     if let Some(ro) = nb.render_rays(ctx, &maps, batch, &seen, &mut rng, true) {
                         nerf_acts.push(("nerf.ray_rgb".into(), ro.rgb.clone()));
@@ -271,7 +279,8 @@ impl Detector {
                     }
                 }
                 if nb.cfg.opacity_scaling {
-                    vol.features.mul(&op.opacity.reshape(&[1, nx, ny, nz]))
+                    let gate = nb.gate(&op.opacity, ctx.step);
+                    vol.features.mul(&gate.reshape(&[1, nx, ny, nz]))
                 } else {
                     vol.features.clone()
                 }

@@ -151,6 +151,21 @@ impl<T: Float> VolumeOut<T> {
             .map(|j| [pos[3 * j], pos[3 * j + 1], pos[3 * j + 2]])
             .collect()
     }
+
+    /// The same volume with its positions and pixels as constants: what the NeRF branch sees with
+    /// `nerf.offset_gradient = false` (docs/decisions.md, "NeRF couplings"), so that its losses do not reach
+    /// PEOM's offsets; the features keep their graph.
+    pub fn with_constant_positions(&self) -> Self {
+        Self {
+            features: self.features.clone(),
+            count: self.count.clone(),
+            positions: self.positions.detach(),
+            offsets: self.offsets.as_ref().map(Tensor::detach),
+            pixels: self.pixels.detach(),
+            color_pixels: self.color_pixels.detach(),
+            valid: self.valid.clone(),
+        }
+    }
 }
 
 /// Feature stride of P2.

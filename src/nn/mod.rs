@@ -181,6 +181,9 @@ pub struct Ctx<'a, T: Float> {
     pub training: bool,
     /// (name, new value) of buffers to write back after the step.
     pub buffer_updates: RefCell<Vec<(String, Tensor<T>)>>,
+    /// The training step this pass belongs to (0-based), for schedules inside the model such as the opacity
+    /// gate's warm-up; `None` outside the training loop (evaluation, traces), where they count as finished.
+    pub step: Option<u64>,
 }
 
 impl<'a, T: Float> Ctx<'a, T> {
@@ -190,7 +193,13 @@ impl<'a, T: Float> Ctx<'a, T> {
             store,
             training,
             buffer_updates: RefCell::new(Vec::new()),
+            step: None,
         }
+    }
+    /// The same context for training step `step` (0-based).
+    pub fn at_step(mut self, step: u64) -> Self {
+        self.step = Some(step);
+        self
     }
     /// Parameter by name.
     pub fn p(&self, name: &str) -> Tensor<T> {

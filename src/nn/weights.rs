@@ -220,3 +220,70 @@ pub fn load_prefixed<T: Float>(
     }
     Ok(n)
 }
+
+/// What [`load_by_name`] did: how many store entries were filled, which start from their seeded initialisation
+/// because the file lacks them, and which tensors of the file the model has no use for.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct InitReport {
+    /// The file.
+    pub path: String,
+    /// Entries (parameters and buffers) loaded from the file.
+    pub loaded: usize,
+    /// Entries the file lacks (they keep their seeded initialisation).
+    pub missing: Vec<String>,
+    /// Tensors of the file that are not in the model (optimiser moments are not counted).
+    pub unused: Vec<String>,
+}
+
+/// Loads every store entry whose name is in the safetensors file at `path` (a go-n3rdet checkpoint or an
+/// export under our names), for `train --init`. Entries the file lacks keep their value and are listed in the
+/// report; a tensor of another shape, or a file that matches no entry at all, is an error naming the file.
+pub fn load_by_name<T: Float>(store: &mut ParamStore<T>, path: &Path) -> Result<InitReport> {
+    let (arrays, _) = read_safetensors(path)?;
+    let file_map: HashMap<&str, &NamedArray> =
+        arrays.iter().map(|a| (a.name.as_str(), a)).collect();
+    let entries: Vec<(String, Vec<usize>)> = store
+        .entries()
+        .iter()
+        .map(|e| (e.name.clone(), e.value.shape().to_vec()))
+        .collect();
+    let mut report = InitReport {
+        path: path.display().to_string(),
+        ..InitReport::default()
+    };
+    let mut misshaped = Vec::new();
+    for (name, shape) in &entries {
+        match file_map.get(name.as_str()) {
+            Some(a) if a.shape == *shape || (shape.is_empty() && a.data.len() == 1) => {
+                store.set(name, Tensor::from_f64s(&a.data, shape))?;
+                report.loaded += 1;
+            }
+            Some(a) => misshaped.push(format!("{name} (file {:?}, model {shape:?})", a.shape)),
+            None => report.missing.push(name.clone()),
+        }
+    }
+    if !misshaped.is_empty() {
+        return Err(Error::at(
+            path,
+            format!(
+                "--init: {} tensors have another shape than the model's: {}",
+                misshaped.len(),
+                misshaped.join(", ")
+            ),
+        ));
+    }
+    if report.loaded == 0 {
+        return Err(Error::at(
+            path,
+            "--init: no tensor of this file has a name of the model (expected go-n3rdet names such as \
+             backbone.conv1.weight)",
+        ));
+    }
+    let known: std::collections::HashSet<&str> = entries.iter().map(|(n, _)| n.as_str()).collect();
+    report.unused = arrays
+        .iter()
+        .map(|a| a.name.clone())
+        .filter(|n| !known.contains(n.as_str()) && !n.starts_with("optimizer."))
+        .collect();
+    Ok(report)
+}

@@ -55,6 +55,9 @@ pub struct TrainOptions {
     pub validate: bool,
     /// ImageNet backbone weights (torchvision names) to start from.
     pub backbone_weights: Option<PathBuf>,
+    /// A checkpoint or weights file under our names to start from (`train --init`): every entry it has is
+    /// loaded by name, the rest keep their seeded initialisation (reported, and written to `init.json`).
+    pub init: Option<PathBuf>,
     /// Stop cleanly (checkpoint, plot) after this step even if the length is not reached (for tests of resume).
     pub stop_after: Option<u64>,
     /// Stop cleanly after the first step that ends past this instant (the demo's time budget).
@@ -94,6 +97,8 @@ pub enum Event<'a> {
     Checkpoint(&'a Path),
     /// Something was skipped or looks off (a dropped frame, box or scene); training goes on.
     Warning(&'a str),
+    /// Something the user should know that is not a problem (what `--init` loaded).
+    Note(&'a str),
 }
 
 /// What a run ends with.
@@ -242,8 +247,13 @@ pub fn train<T: Float>(
     let log_path = opts.out.join("log.jsonl");
     let val_path = opts.out.join("val.jsonl");
 
-    let (cfg, mut store, mut opt, mut state) =
+    let (cfg, mut store, mut opt, mut state, init) =
         initial_state::<T>(opts, &ckpt_dir, &log_path, &val_path)?;
+    if let Some(r) = &init {
+        let text = serde_json::to_string_pretty(r).expect("the init report serialises");
+        crate::data::io::write_atomic(&opts.out.join("init.json"), text.as_bytes())?;
+        on_event(Event::Note(&init_note(r)));
+    }
     let (det, _) = Detector::new::<T>(&cfg, 0);
     let tc = cfg.train.clone();
     let spe = (train_scenes.len() * tc.repeat) as u64;
@@ -285,18 +295,23 @@ pub fn train<T: Float>(
                 }
             };
             let ts = Instant::now();
-            let (losses, grad_norm) =
-                optimizer_step(&det, &mut store, &mut opt, &batch, lr, tc.grad_clip).map_err(
-                    |e| {
-                        let kept = last_ckpt
-                            .as_ref()
-                            .map_or("none yet".to_string(), |p| p.display().to_string());
-                        Error::msg(format!(
-                            "step {}: {e}; training stopped. Last good checkpoint: {kept}",
-                            state.step + 1
-                        ))
-                    },
-                )?;
+            let (losses, grad_norm) = optimizer_step(
+                &det,
+                &mut store,
+                &mut opt,
+                &batch,
+                (state.step, lr),
+                tc.grad_clip,
+            )
+            .map_err(|e| {
+                let kept = last_ckpt
+                    .as_ref()
+                    .map_or("none yet".to_string(), |p| p.display().to_string());
+                Error::msg(format!(
+                    "step {}: {e}; training stopped. Last good checkpoint: {kept}",
+                    state.step + 1
+                ))
+            })?;
             state.step += 1;
             let report = StepReport {
                 step: state.step,
@@ -387,15 +402,53 @@ fn training_scenes(
     Ok((train_scenes, val_scenes))
 }
 
+/// One line saying what `--init` loaded and what starts from its seeded initialisation.
+fn init_note(r: &crate::nn::weights::InitReport) -> String {
+    let mut groups: Vec<&str> = r
+        .missing
+        .iter()
+        .map(|n| n.split('.').next().unwrap_or(n))
+        .collect();
+    groups.dedup();
+    format!(
+        "initialised {} tensors from {}; {} start from their seeded init{}{}",
+        r.loaded,
+        r.path,
+        r.missing.len(),
+        if groups.is_empty() {
+            String::new()
+        } else {
+            format!(" ({})", groups.join(", "))
+        },
+        if r.unused.is_empty() {
+            String::new()
+        } else {
+            format!(
+                "; {} tensors of the file are not in this model",
+                r.unused.len()
+            )
+        }
+    )
+}
+
+/// The state a run starts from: config, parameters, optimiser, counters, and what `--init` loaded.
+type Initial<T> = (
+    Config,
+    ParamStore<T>,
+    AdamW<T>,
+    RunState,
+    Option<crate::nn::weights::InitReport>,
+);
+
 /// The run's config, parameters, optimiser and counters: from the newest checkpoint with `--resume` (the logs
-/// cut back to its step), fresh otherwise (logs removed). Refuses a fresh start over existing checkpoints and a
-/// resume without one.
+/// cut back to its step), fresh otherwise (logs removed; `--init` loaded by name). Refuses a fresh start over
+/// existing checkpoints and a resume without one.
 fn initial_state<T: Float>(
     opts: &TrainOptions,
     ckpt_dir: &Path,
     log_path: &Path,
     val_path: &Path,
-) -> Result<(Config, ParamStore<T>, AdamW<T>, RunState)> {
+) -> Result<Initial<T>> {
     Ok(match checkpoint::list(ckpt_dir).last() {
         Some((_, path)) if opts.resume => {
             let ck = checkpoint::load::<T>(path)?;
@@ -408,7 +461,7 @@ fn initial_state<T: Float>(
             let opt = ck.optimizer(AdamWConfig::from_train(&ck.config.train), path)?;
             truncate_log(log_path, ck.state.step)?;
             truncate_log(val_path, ck.state.step)?;
-            (ck.config, ck.store, opt, ck.state)
+            (ck.config, ck.store, opt, ck.state, None)
         }
         Some((_, path)) if !opts.resume => {
             return Err(Error::at(
@@ -428,6 +481,10 @@ fn initial_state<T: Float>(
             if let Some(w) = &opts.backbone_weights {
                 Detector::load_backbone_weights(&mut store, w)?;
             }
+            let init = match &opts.init {
+                Some(p) => Some(crate::nn::weights::load_by_name(&mut store, p)?),
+                None => None,
+            };
             let opt = AdamW::new(AdamWConfig::from_train(&cfg.train), &store);
             let state = RunState {
                 step: 0,
@@ -438,7 +495,7 @@ fn initial_state<T: Float>(
             for p in [log_path, val_path] {
                 let _ = std::fs::remove_file(p);
             }
-            (cfg, store, opt, state)
+            (cfg, store, opt, state, init)
         }
     })
 }
@@ -469,18 +526,19 @@ fn bad_batch_error(e: &Error, done: u64, checkpoint: &Path) -> Error {
     ))
 }
 
-/// One optimiser step on `batch`: forward, backward, BN buffer updates, gradient-norm clipping (`grad_clip` ≤ 0:
-/// measured only), AdamW at `lr`. Returns the loss terms and the gradient norm before clipping; a non-finite
-/// loss is an error before anything is updated.
+/// One optimiser step on `batch` at (0-based step, learning rate) `at`: forward, backward, BN buffer updates,
+/// gradient-norm clipping (`grad_clip` ≤ 0: measured only), AdamW. Returns the loss terms and the gradient norm
+/// before clipping; a non-finite loss is an error before anything is updated.
 fn optimizer_step<T: Float>(
     det: &Detector,
     store: &mut ParamStore<T>,
     opt: &mut AdamW<T>,
     batch: &ViewBatch,
-    lr: f64,
+    at: (u64, f64),
     grad_clip: f64,
 ) -> Result<(Vec<(String, f64)>, f64)> {
-    let ctx = Ctx::new(store, true);
+    let (step, lr) = at;
+    let ctx = Ctx::new(store, true).at_step(step);
     let out = det.forward(&ctx, batch);
     let losses: Vec<(String, f64)> = out
         .losses

@@ -141,6 +141,7 @@ fn a_test_sized_ablation_writes_its_table_and_resumes_without_retraining() {
         views: 12,
         base: "tiny".into(),
         data_seed: 0,
+        pretrain_steps: 0,
     };
     let (runs, starts) = run_counting(&opts);
     assert_eq!(runs, 4);

@@ -23,6 +23,7 @@ mod head;
 mod interchange_cli;
 mod kernel_reference;
 mod nerf;
+mod nerf_couplings;
 mod packed_gemm;
 mod peom;
 mod preview_golden;

@@ -36,6 +36,7 @@ fn options(data: &Path, out: &Path, cfg: Config, steps: u64) -> TrainOptions {
         checkpoint_every: 0,
         validate: false,
         backbone_weights: None,
+        init: None,
         stop_after: None,
         deadline: None,
         skip_bad_frames: false,

@@ -406,15 +406,19 @@ const FLOOR_CLASSES: [usize; 14] = [
     GARBAGE_BIN,
 ];
 
+/// The seed of room `index` of a data set generated with `seed`: everything about the room (size, furniture,
+/// camera path, pictures) is drawn from it, so two rooms with different keys share nothing.
+pub fn room_key(seed: u64, index: usize) -> u64 {
+    seed.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        ^ (index as u64).wrapping_mul(0xD1B5_4A32_D192_ED03)
+        ^ 0x5EED
+}
+
 /// Generates room number `index` of a data set with `seed`: the same (seed, index) gives the same room.
 /// Scene `index` is guaranteed a rotating subset of floor classes so that every class appears within a few
 /// scenes.
 pub fn generate_room(seed: u64, index: usize) -> (Room, SeededRng) {
-    let mut rng = SeededRng::new(
-        seed.wrapping_mul(0x9E37_79B9_7F4A_7C15)
-            ^ (index as u64).wrapping_mul(0xD1B5_4A32_D192_ED03)
-            ^ 0x5EED,
-    );
+    let mut rng = SeededRng::new(room_key(seed, index));
     let size = [
         rng.uniform_range(3.8, 5.6),
         rng.uniform_range(3.8, 5.6),

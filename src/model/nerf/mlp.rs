@@ -4,7 +4,7 @@
 //! Parameter names follow NeRF-Det (`nerf_mlp.mlp.base.hidden_layers.i`, ...); every Linear is xavier-uniform
 //! with zero bias.
 
-use crate::config::NerfConfig;
+use crate::config::{DensityActivation, NerfConfig};
 use crate::nn::layers::{Init, Linear};
 use crate::nn::{Ctx, ParamStore};
 use crate::tensor::{Float, SeededRng, Tensor};
@@ -21,6 +21,16 @@ pub struct VanillaNerf {
     pub pos_freqs: usize,
     /// View-encoding frequencies.
     pub dir_freqs: usize,
+    /// σ of the voxel-opacity queries ([`Self::query_density`]); rendering always uses ReLU.
+    pub opacity_activation: DensityActivation,
+}
+
+/// σ from the density layer's output `raw` under `act` (docs/decisions.md, "NeRF couplings").
+pub fn density<T: Float>(raw: &Tensor<T>, act: DensityActivation) -> Tensor<T> {
+    match act {
+        DensityActivation::Relu => raw.relu(),
+        DensityActivation::Softplus => raw.softplus(),
+    }
 }
 
 /// Output width of the sinusoidal encoding of a 3-vector with `l` frequencies.
@@ -57,6 +67,14 @@ impl VanillaNerf {
             skip,
             1,
         );
+        if cfg.density_bias_init != 0.0 {
+            store
+                .set(
+                    &format!("{}.bias", sigma.name),
+                    Tensor::full(&[1], T::from_f64(cfg.density_bias_init)),
+                )
+                .expect("the density bias is registered with shape [1]");
+        }
         let bottleneck = lin(
             store,
             rng,
@@ -86,6 +104,7 @@ impl VanillaNerf {
             rgb_out,
             pos_freqs: cfg.pos_freqs,
             dir_freqs: cfg.dir_freqs,
+            opacity_activation: cfg.opacity_activation,
         }
     }
 
@@ -114,14 +133,15 @@ impl VanillaNerf {
         Tensor::concat(&[h, inp], 1)
     }
 
-    /// Density σ = ReLU(sigma(base)) at points `x` (N, 3) with features `feat` (N, F): (N, 1).
+    /// The voxel-opacity density σ = act(sigma(base)) at points `x` (N, 3) with features `feat` (N, F): (N, 1),
+    /// act = [`Self::opacity_activation`].
     pub fn query_density<T: Float>(
         &self,
         ctx: &Ctx<T>,
         x: &Tensor<T>,
         feat: &Tensor<T>,
     ) -> Tensor<T> {
-        self.sigma.forward(ctx, &self.base_out(ctx, x, feat)).relu()
+        self.query_density_encoded(ctx, &self.encode_positions(x), feat)
     }
 
     /// [`Self::query_density`] from encoded positions `pe` ([`Self::encode_positions`]): OOM queries several
@@ -132,9 +152,12 @@ impl VanillaNerf {
         pe: &Tensor<T>,
         feat: &Tensor<T>,
     ) -> Tensor<T> {
-        self.sigma
-            .forward(ctx, &self.base_out_encoded(ctx, pe, feat))
-            .relu()
+        density(
+            &self
+                .sigma
+                .forward(ctx, &self.base_out_encoded(ctx, pe, feat)),
+            self.opacity_activation,
+        )
     }
 
     /// (rgb (N, 3) in (0, 1), σ (N, 1)) at points `x` seen along directions `dirs` (N, 3).

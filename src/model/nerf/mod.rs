@@ -28,7 +28,7 @@ use crate::nn::layers::{Init, Linear};
 use crate::nn::{Ctx, ParamStore};
 use crate::tensor::{Float, SeededRng, Tensor};
 use mlp::VanillaNerf;
-use render::{masked_losses, stratified_depths, volume_render};
+use render::{masked_losses, stratified_depths, volume_render_floor};
 
 /// The ground truth of a ray batch: colours (R·3, RGB in [0, 1]) and depths (R, metres; 0 = unknown).
 #[derive(Clone, Copy, Debug)]
@@ -196,6 +196,20 @@ impl NerfBranch {
             };
         }
         self.oom_opacity(ctx, maps, vol, batch, &g, &has_t)
+    }
+
+    /// The factor that scales the volume (Eq. 22): the opacity α (N, 1), blended from 1 towards α over the
+    /// first `gate_warmup_steps` training steps, (1 − t) + t·α with t = step / K (docs/decisions.md, "NeRF
+    /// couplings"). Outside training (`step` = `None`) and after the warm-up it is α.
+    pub fn gate<T: Float>(&self, opacity: &Tensor<T>, step: Option<u64>) -> Tensor<T> {
+        let k = self.cfg.gate_warmup_steps;
+        match step {
+            Some(s) if s < k => {
+                let t = s as f64 / k as f64;
+                opacity.mul_scalar(t).add_scalar(1.0 - t)
+            }
+            _ => opacity.clone(),
+        }
     }
 
     /// Projects world points into every source view: colour pixels and feature pixels (V, P, 2) and validity
@@ -433,7 +447,7 @@ impl NerfBranch {
         let r = rays.len();
         let s = z.len() / r;
         let (rgb, sigma, pix_mask) = self.shade(ctx, maps, batch, rays, z);
-        let out = volume_render(&sigma, &rgb, z);
+        let out = volume_render_floor(&sigma, &rgb, z, self.cfg.depth_weight_floor);
         let need = s / 16;
         let mask: Vec<bool> = (0..r)
             .map(|i| pix_mask[i * s..(i + 1) * s].iter().filter(|&&b| b).count() > need)

@@ -52,8 +52,21 @@ pub struct Rendered<T: Float> {
     pub weights: Tensor<T>,
 }
 
-/// `raw2outputs`: σ (R, S), colours (R, S, 3), sample depths `z` (R·S, constant) -> rgb, depth, weights.
+/// `raw2outputs`: σ (R, S), colours (R, S, 3), sample depths `z` (R·S, constant) -> rgb, depth, weights, as the
+/// reference computes them.
 pub fn volume_render<T: Float>(sigma: &Tensor<T>, rgb: &Tensor<T>, z: &[f64]) -> Rendered<T> {
+    volume_render_floor(sigma, rgb, z, 0.0)
+}
+
+/// [`volume_render`] with depth = Σ w·z / (max(Σ w, `floor`) + 1e−8): `nerf.depth_weight_floor`
+/// (docs/decisions.md, "NeRF couplings") bounds the depth's gradient on nearly empty rays by 1 / floor; 0 is
+/// the reference.
+pub fn volume_render_floor<T: Float>(
+    sigma: &Tensor<T>,
+    rgb: &Tensor<T>,
+    z: &[f64],
+    floor: f64,
+) -> Rendered<T> {
     let (r, s) = (sigma.dim(0), sigma.dim(1));
     let alpha = sigma.neg().exp().neg().add_scalar(1.0);
     let trans = alpha.neg().add_scalar(1.0 + 1e-10).cumprod(1, true);
@@ -68,12 +81,21 @@ pub fn volume_render<T: Float>(sigma: &Tensor<T>, rgb: &Tensor<T>, z: &[f64]) ->
     let depth = weights
         .mul(&zt)
         .sum_axis(1, false)
-        .div(&weights.sum_axis(1, false).add_scalar(1e-8))
+        .div(&guarded(weights.sum_axis(1, false), floor).add_scalar(1e-8))
         .clamp(zmin, zmax);
     Rendered {
         rgb: col,
         depth,
         weights,
+    }
+}
+
+/// max(`total`, `floor`), or `total` itself (the same graph) when the floor is 0.
+fn guarded<T: Float>(total: Tensor<T>, floor: f64) -> Tensor<T> {
+    if floor > 0.0 {
+        total.clamp(floor, f64::INFINITY)
+    } else {
+        total
     }
 }
 
