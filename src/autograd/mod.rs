@@ -10,145 +10,19 @@
 
 pub mod checkpoint;
 pub mod gradcheck;
+pub mod mode;
 pub mod profile;
 
 pub use checkpoint::checkpoint;
+pub use mode::{NoGradGuard, enable_grad, is_grad_enabled, no_grad};
 
-use std::cell::Cell;
 use std::collections::{HashMap, HashSet};
-use std::sync::{Arc, Mutex};
 
-use crate::tensor::{Float, Tensor};
+pub use crate::tensor::{BackwardFn, GradFn};
+use crate::tensor::{Edge, Float, Tensor};
 
 /// What [`profile`] charges the sums of gradients that reach one value along several paths to.
 const SUMS: &str = "(gradient sums)";
-
-/// The backward closure of one op: `(grad_output, needs_grad_per_input) -> grad per input`.
-pub type BackwardFn<T> = Box<dyn FnOnce(&Tensor<T>, &[bool]) -> Vec<Option<Tensor<T>>> + Send>;
-
-/// One input of a recorded op as the graph sees it: identity, shape and node (none when it needs no grad).
-pub(crate) struct Edge<T: Float> {
-    id: u64,
-    shape: Vec<usize>,
-    node: Option<Arc<Node<T>>>,
-}
-
-impl<T: Float> Edge<T> {
-    fn of(t: &Tensor<T>) -> Self {
-        Self {
-            id: t.inner.id,
-            shape: t.inner.shape.clone(),
-            node: t.inner.node.clone(),
-        }
-    }
-}
-
-impl<T: Float> Clone for Edge<T> {
-    fn clone(&self) -> Self {
-        Self {
-            id: self.id,
-            shape: self.shape.clone(),
-            node: self.node.clone(),
-        }
-    }
-}
-
-/// The recorded history of one op result.
-pub struct GradFn<T: Float> {
-    /// The op's name (for error messages and traces).
-    pub name: &'static str,
-    inputs: Vec<Edge<T>>,
-    backward: BackwardFn<T>,
-}
-
-impl<T: Float> GradFn<T> {
-    pub(crate) fn new(
-        name: &'static str,
-        inputs: &[Tensor<T>],
-        backward: impl FnOnce(&Tensor<T>, &[bool]) -> Vec<Option<Tensor<T>>> + Send + 'static,
-    ) -> Self {
-        Self {
-            name,
-            inputs: inputs.iter().map(Edge::of).collect(),
-            backward: Box::new(backward),
-        }
-    }
-}
-
-/// The graph part of a tensor: an op's history (released after backward) or a leaf's gradient slot.
-pub(crate) struct Node<T: Float> {
-    pub(crate) grad_fn: Mutex<Option<GradFn<T>>>,
-    pub(crate) grad: Mutex<Option<Tensor<T>>>,
-    pub(crate) is_leaf: bool,
-}
-
-impl<T: Float> Node<T> {
-    pub(crate) fn leaf() -> Self {
-        Self {
-            grad_fn: Mutex::new(None),
-            grad: Mutex::new(None),
-            is_leaf: true,
-        }
-    }
-    pub(crate) fn op(f: GradFn<T>) -> Self {
-        Self {
-            grad_fn: Mutex::new(Some(f)),
-            grad: Mutex::new(None),
-            is_leaf: false,
-        }
-    }
-}
-
-thread_local! {
-    static NO_GRAD_DEPTH: Cell<usize> = const { Cell::new(0) };
-}
-
-/// True unless the current thread is inside a [`no_grad`] scope.
-pub fn is_grad_enabled() -> bool {
-    NO_GRAD_DEPTH.with(|d| d.get() == 0)
-}
-
-/// Guard that disables gradient recording on this thread until dropped.
-pub struct NoGradGuard(());
-
-impl NoGradGuard {
-    /// Enters a no-grad scope.
-    pub fn new() -> Self {
-        NO_GRAD_DEPTH.with(|d| d.set(d.get() + 1));
-        Self(())
-    }
-}
-
-impl Default for NoGradGuard {
-    fn default() -> Self {
-        Self::new()
-    }
-}
-
-impl Drop for NoGradGuard {
-    fn drop(&mut self) {
-        NO_GRAD_DEPTH.with(|d| d.set(d.get() - 1));
-    }
-}
-
-/// Runs `f` with gradient recording disabled on this thread (like `torch.no_grad()`).
-pub fn no_grad<R>(f: impl FnOnce() -> R) -> R {
-    let _g = NoGradGuard::new();
-    f()
-}
-
-/// Runs `f` with gradient recording enabled on this thread even inside a [`no_grad`] scope (backward of a
-/// [`checkpoint`] recomputes its function this way, like `torch.enable_grad()`).
-pub fn enable_grad<R>(f: impl FnOnce() -> R) -> R {
-    struct Restore(usize);
-    impl Drop for Restore {
-        fn drop(&mut self) {
-            NO_GRAD_DEPTH.with(|d| d.set(self.0));
-        }
-    }
-    let _restore = Restore(NO_GRAD_DEPTH.with(|d| d.replace(0)));
-    f()
-}
 
 /// Adds two gradients of the same shape (no graph): `a + b`, into `a`'s buffer when `a` is its only owner (a
 /// gradient usually is), so no new buffer and no zero-fill; the same sums in the same order either way.

@@ -6,7 +6,6 @@ use std::path::Path;
 
 use nalgebra::Matrix4;
 
-use crate::data::scene::DepthMap;
 use crate::error::{Context, Error, Result};
 
 /// Decodes an RGB image (JPEG or PNG).
@@ -21,6 +20,24 @@ pub fn read_rgb(path: &Path) -> Result<image::RgbImage> {
         .decode()
         .map_err(|e| Error::at(path, format!("cannot decode image: {e}")))?;
     Ok(img.to_rgb8())
+}
+
+/// A depth map in metres (0 where unknown).
+#[derive(Clone, Debug, PartialEq)]
+pub struct DepthMap {
+    /// Width in pixels.
+    pub width: usize,
+    /// Height in pixels.
+    pub height: usize,
+    /// Row-major depths in metres.
+    pub data: Vec<f32>,
+}
+
+impl DepthMap {
+    /// Depth at integer pixel (x, y).
+    pub fn at(&self, x: usize, y: usize) -> f32 {
+        self.data[y * self.width + x]
+    }
 }
 
 /// Decodes a 16-bit depth PNG into metres (value / `scale`; 0 stays 0 = unknown).

@@ -10,7 +10,8 @@ pub mod scannet;
 pub mod scene;
 pub mod synth;
 
-pub use scene::{DepthMap, Frame, GtBox, Layout, Scene};
+pub use io::DepthMap;
+pub use scene::{Frame, GtBox, Layout, Scene};
 
 /// Reads a scene in either layout.
 pub fn read_scene(

@@ -12,7 +12,8 @@ use std::sync::mpsc::{Receiver, sync_channel};
 
 use nalgebra::Matrix4;
 
-use crate::data::scene::{DepthMap, GtBox, Scene};
+use crate::data::io::DepthMap;
+use crate::data::scene::{GtBox, Scene};
 use crate::error::Result;
 use crate::geometry::Camera;
 use crate::tensor::{SeededRng, Tensor};

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use nalgebra::Matrix4;
 
-use crate::data::io::{read_depth_png, read_rgb};
+use crate::data::io::{DepthMap, read_depth_png, read_rgb};
 use crate::error::Result;
 use crate::geometry::{Aabb, Camera};
 
@@ -49,24 +49,6 @@ impl GtBox {
     /// As min/max corners.
     pub fn aabb(&self) -> Aabb {
         Aabb::from_center_size(self.center, self.size)
-    }
-}
-
-/// A depth map in metres (0 where unknown).
-#[derive(Clone, Debug, PartialEq)]
-pub struct DepthMap {
-    /// Width in pixels.
-    pub width: usize,
-    /// Height in pixels.
-    pub height: usize,
-    /// Row-major depths in metres.
-    pub data: Vec<f32>,
-}
-
-impl DepthMap {
-    /// Depth at integer pixel (x, y).
-    pub fn at(&self, x: usize, y: usize) -> f32 {
-        self.data[y * self.width + x]
     }
 }
 

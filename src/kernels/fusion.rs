@@ -1,20 +1,20 @@
 //! Multi-view voxel fusion kernels on channel-last feature maps (V, H, W, C), fused so the per-view volume
 //! (V × C × voxels) is never materialised (docs/decisions.md, "Memory and time at paper scale"):
 //!
-//! - [`gather_mean`]: nearest-pixel back-projection averaged over the valid views (NeRF-Det / ImVoxelNet);
-//! - [`bilinear_max`]: bilinear sampling at continuous points, channel-wise max over valid views, the winning
+//! - `ops::fusion::gather_mean`: nearest-pixel back-projection averaged over the valid views (NeRF-Det / ImVoxelNet);
+//! - `ops::fusion::bilinear_max`: bilinear sampling at continuous points, channel-wise max over valid views, the winning
 //!   view per channel (kept for backward), and per voxel the valid view whose sampled feature has the largest
 //!   L2 norm (PEOM Eqs. 5–8).
 //!
-//! Backward passes are parallel over views: each view's gradient plane is written by one task, in voxel order,
+//! Raw-slice forward and backward passes; the graph ops are in `ops::fusion`. Backward passes are parallel over views: each view's gradient plane is written by one task, in voxel order,
 //! so results are deterministic.
 
 use rayon::prelude::*;
 
 use crate::kernels::sample::{Corners, corners};
-use crate::tensor::{Float, Tensor};
+use crate::tensor::Float;
 
-/// Per-voxel results of [`bilinear_max`] that are not differentiable.
+/// Per-voxel results of `ops::fusion::bilinear_max` that are not differentiable.
 #[derive(Clone, Debug)]
 pub struct MaxFusionInfo {
     /// Valid views per voxel.
@@ -23,17 +23,18 @@ pub struct MaxFusionInfo {
     pub best_view: Vec<u32>,
 }
 
-/// Mean over valid views of the nearest-pixel features: `feat` (V, H, W, C), `pix[v * N + n]` the flat pixel
-/// index h·W + w of voxel n in view v (or None) -> (N, C), zero where no view is valid.
-pub fn gather_mean<T: Float>(feat: &Tensor<T>, pix: &[Option<u32>], n: usize) -> Tensor<T> {
-    assert_eq!(feat.rank(), 4, "gather_mean: features must be (V, H, W, C)");
-    let (v, h, w, c) = (feat.dim(0), feat.dim(1), feat.dim(2), feat.dim(3));
-    assert_eq!(pix.len(), v * n, "gather_mean: index size");
-    let plane = h * w * c;
+/// Forward of `ops::fusion::gather_mean` on raw slices: `feat` (V, H, W, C) of shape `(v, plane, c)`,
+/// `pix[v * N + n]` the flat pixel index of voxel n in view v (or None) -> the mean (N, C) and the valid-view
+/// count per voxel.
+pub fn gather_mean_forward<T: Float>(
+    fd: &[T],
+    (v, plane, c): (usize, usize, usize),
+    pix: &[Option<u32>],
+    n: usize,
+) -> (Vec<T>, Vec<u32>) {
     let count: Vec<u32> = (0..n)
         .map(|j| (0..v).filter(|&i| pix[i * n + j].is_some()).count() as u32)
         .collect();
-    let fd = feat.data();
     let mut out = vec![T::zero(); n * c];
     out.par_chunks_mut(c).enumerate().for_each(|(j, o)| {
         if count[j] == 0 {
@@ -48,30 +49,30 @@ pub fn gather_mean<T: Float>(feat: &Tensor<T>, pix: &[Option<u32>], n: usize) ->
         let inv = T::one() / (T::from_f64(count[j] as f64) + T::from_f64(1e-8));
         o.iter_mut().for_each(|a| *a *= inv);
     });
-    let pix = pix.to_vec();
-    let fshape = feat.shape().to_vec();
-    Tensor::from_op(
-        out,
-        vec![n, c],
-        "gather_mean",
-        vec![feat.clone()],
-        move |g, _| {
-            let gd = g.data();
-            let mut gf = vec![T::zero(); v * plane];
-            gf.par_chunks_mut(plane).enumerate().for_each(|(i, gp)| {
-                for j in 0..n {
-                    if let Some(p) = pix[i * n + j] {
-                        let inv = T::one() / (T::from_f64(count[j] as f64) + T::from_f64(1e-8));
-                        let dst = &mut gp[p as usize * c..(p as usize + 1) * c];
-                        dst.iter_mut()
-                            .zip(&gd[j * c..(j + 1) * c])
-                            .for_each(|(a, &b)| *a += b * inv);
-                    }
-                }
-            });
-            vec![Some(Tensor::from_vec(gf, &fshape))]
-        },
-    )
+    (out, count)
+}
+
+/// Backward of [`gather_mean_forward`]: the gradient `gd` (N, C) spread back to the views' pixels.
+pub fn gather_mean_backward<T: Float>(
+    gd: &[T],
+    (v, plane, c): (usize, usize, usize),
+    pix: &[Option<u32>],
+    count: &[u32],
+) -> Vec<T> {
+    let n = count.len();
+    let mut gf = vec![T::zero(); v * plane];
+    gf.par_chunks_mut(plane).enumerate().for_each(|(i, gp)| {
+        for j in 0..n {
+            if let Some(p) = pix[i * n + j] {
+                let inv = T::one() / (T::from_f64(count[j] as f64) + T::from_f64(1e-8));
+                let dst = &mut gp[p as usize * c..(p as usize + 1) * c];
+                dst.iter_mut()
+                    .zip(&gd[j * c..(j + 1) * c])
+                    .for_each(|(a, &b)| *a += b * inv);
+            }
+        }
+    });
+    gf
 }
 
 /// Shape of a channel-last stack of maps (V, H, W, C) and its points (V, N, 2), for the raw kernels.
@@ -90,25 +91,8 @@ pub struct MapsShape {
 }
 
 impl MapsShape {
-    /// The shape of `maps` (V, H, W, C) and `pts` (V, N, 2), checked; `name` is the kernel's, for the message.
-    fn of<T: Float>(maps: &Tensor<T>, pts: &Tensor<T>, name: &str) -> Self {
-        assert_eq!(maps.rank(), 4, "{name}: maps must be (V, H, W, C)");
-        let s = Self {
-            views: maps.dim(0),
-            h: maps.dim(1),
-            w: maps.dim(2),
-            c: maps.dim(3),
-            n: pts.dim(1),
-        };
-        assert!(
-            pts.rank() == 3 && pts.dim(0) == s.views && pts.dim(2) == 2,
-            "{name}: points must be (V, N, 2), got {:?}",
-            pts.shape()
-        );
-        s
-    }
-
-    fn plane(&self) -> usize {
+    /// Values per view map (H·W·C).
+    pub fn plane(&self) -> usize {
         self.h * self.w * self.c
     }
 
@@ -150,32 +134,7 @@ fn per_view_grads<T: Float>(
     (gm, gp)
 }
 
-/// The graph node of a multi-view kernel with inputs (maps, points): `backward(g, wanted)` returns the raw
-/// gradients of both, empty where not wanted.
-fn maps_points_op<T: Float>(
-    out: Vec<T>,
-    shape: Vec<usize>,
-    name: &'static str,
-    (maps, pts): (&Tensor<T>, &Tensor<T>),
-    backward: impl Fn(&[T], (bool, bool)) -> (Vec<T>, Vec<T>) + Send + Sync + 'static,
-) -> Tensor<T> {
-    let (mshape, pshape) = (maps.shape().to_vec(), pts.shape().to_vec());
-    Tensor::from_op(
-        out,
-        shape,
-        name,
-        vec![maps.clone(), pts.clone()],
-        move |g, needs| {
-            let (gm, gp) = backward(g.data(), (needs[0], needs[1]));
-            vec![
-                needs[0].then(|| Tensor::from_vec(gm, &mshape)),
-                needs[1].then(|| Tensor::from_vec(gp, &pshape)),
-            ]
-        },
-    )
-}
-
-/// Forward of [`bilinear_max`] on raw slices: the pooled features (N, C), the winning view per (voxel,
+/// Forward of `ops::fusion::bilinear_max` on raw slices: the pooled features (N, C), the winning view per (voxel,
 /// channel), and the per-voxel count and best view.
 pub fn bilinear_max_forward<T: Float>(
     s: MapsShape,
@@ -215,7 +174,7 @@ pub fn bilinear_max_forward<T: Float>(
     (pooled, winner, MaxFusionInfo { count, best_view })
 }
 
-/// Backward of [`bilinear_max`] on raw slices: each channel's gradient `g` (N, C) flows to its winning view only.
+/// Backward of `ops::fusion::bilinear_max` on raw slices: each channel's gradient `g` (N, C) flows to its winning view only.
 pub fn bilinear_max_backward<T: Float>(
     s: MapsShape,
     feat: &[T],
@@ -250,28 +209,6 @@ pub fn bilinear_max_backward<T: Float>(
             }
         }
     })
-}
-
-/// Bilinear sampling of `feat` (V, H, W, C) at `pts` (V, N, 2) pixel coordinates (x, y), max over the views
-/// with `valid[v * N + n]` -> pooled (N, C) (0 where no view is valid), differentiable in the features and the
-/// points; plus the per-voxel count and best view by feature norm (PEOM, paper Eqs. 5–8).
-pub fn bilinear_max<T: Float>(
-    feat: &Tensor<T>,
-    pts: &Tensor<T>,
-    valid: &[bool],
-) -> (Tensor<T>, MaxFusionInfo) {
-    let s = MapsShape::of(feat, pts, "bilinear_max");
-    assert_eq!(valid.len(), s.views * s.n, "bilinear_max: validity size");
-    let (pooled, winner, info) = bilinear_max_forward(s, feat.data(), pts.data(), valid);
-    let (f2, p2) = (feat.clone(), pts.clone());
-    let out = maps_points_op(
-        pooled,
-        vec![s.n, s.c],
-        "bilinear_max",
-        (feat, pts),
-        move |g, want| bilinear_max_backward(s, f2.data(), p2.data(), &winner, g, want),
-    );
-    (out, info)
 }
 
 /// The bilinear sample of one channel-last map plane at a stencil, written to `out` (C values).
@@ -325,7 +262,7 @@ fn sample_adjoint<T: Float>(
 /// ε of the masked mean and variance: both divide by (valid views + ε).
 const MEAN_VAR_EPS: f64 = 1e-8;
 
-/// Forward of [`bilinear_mean_var`] on raw slices: (P, 2C) = [mean, var] per point and the valid-view counts.
+/// Forward of `ops::fusion::bilinear_mean_var` on raw slices: (P, 2C) = [mean, var] per point and the valid-view counts.
 pub fn bilinear_mean_var_forward<T: Float>(
     s: MapsShape,
     maps: &[T],
@@ -368,7 +305,7 @@ pub fn bilinear_mean_var_forward<T: Float>(
     (out, count)
 }
 
-/// Backward of [`bilinear_mean_var`] on raw slices, from the forward's output `out` (for the means) and counts:
+/// Backward of `ops::fusion::bilinear_mean_var` on raw slices, from the forward's output `out` (for the means) and counts:
 /// the samples are recomputed, nothing per view was stored.
 pub fn bilinear_mean_var_backward<T: Float>(
     s: MapsShape,
@@ -406,40 +343,7 @@ pub fn bilinear_mean_var_backward<T: Float>(
     })
 }
 
-/// Bilinear sampling of `maps` (V, H, W, C) at `pts` (V, P, 2) pixel coordinates, then per point the masked
-/// mean and variance over the views with `valid[v * P + p]` (docs/decisions.md, "NeRF branch"; docs/reference.md,
-/// "Voxel opacity", "NeRF rendering"):
-/// mean = Σ f_v / (n + 1e-8), var = Σ (f_v − mean)² / (n + 1e-8), both over the n valid views only. Returns
-/// (P, 2C) = [mean, var] (zeros where no view is valid) and the valid-view count per point. Differentiable in
-/// the maps and the points; nothing per view is stored: backward recomputes the samples.
-pub fn bilinear_mean_var<T: Float>(
-    maps: &Tensor<T>,
-    pts: &Tensor<T>,
-    valid: &[bool],
-) -> (Tensor<T>, Vec<u32>) {
-    let s = MapsShape::of(maps, pts, "bilinear_mean_var");
-    assert_eq!(
-        valid.len(),
-        s.views * s.n,
-        "bilinear_mean_var: validity size"
-    );
-    let (out, count) = bilinear_mean_var_forward(s, maps.data(), pts.data(), valid);
-    let (m2, p2, valid, saved) = (maps.clone(), pts.clone(), valid.to_vec(), out.clone());
-    let cnt = count.clone();
-    let res = maps_points_op(
-        out,
-        vec![s.n, 2 * s.c],
-        "bilinear_mean_var",
-        (maps, pts),
-        move |g, want| {
-            let fwd = (saved.as_slice(), cnt.as_slice());
-            bilinear_mean_var_backward(s, m2.data(), p2.data(), &valid, fwd, g, want)
-        },
-    );
-    (res, count)
-}
-
-/// Forward of [`bilinear_pairs`] on raw slices: row p of the result (P, C) is the bilinear sample of view
+/// Forward of `ops::fusion::bilinear_pairs` on raw slices: row p of the result (P, C) is the bilinear sample of view
 /// `pairs[p].0` at point `pts[pairs[p].0, pairs[p].1]`.
 pub fn bilinear_pairs_forward<T: Float>(
     s: MapsShape,
@@ -458,7 +362,7 @@ pub fn bilinear_pairs_forward<T: Float>(
     out
 }
 
-/// Backward of [`bilinear_pairs`] on raw slices, given the output gradient `g` (P, C); a point read through
+/// Backward of `ops::fusion::bilinear_pairs` on raw slices, given the output gradient `g` (P, C); a point read through
 /// several pairs of the same view gets the sum.
 pub fn bilinear_pairs_backward<T: Float>(
     s: MapsShape,
@@ -486,31 +390,4 @@ pub fn bilinear_pairs_backward<T: Float>(
             }
         }
     })
-}
-
-/// Bilinear samples of `maps` (V, H, W, C) at chosen (view, point) pairs only: row p of the result (P, C) reads
-/// view `pairs[p].0` at `pts[pairs[p].0, pairs[p].1]` (`pts` (V, N, 2) pixel coordinates (x, y), zero padding).
-/// Differentiable in the maps and the points. OOM's per-view features of each voxel's K nearest views
-/// (paper Eqs. 19–22) use it instead of sampling every view at every voxel.
-pub fn bilinear_pairs<T: Float>(
-    maps: &Tensor<T>,
-    pts: &Tensor<T>,
-    pairs: &[(u32, u32)],
-) -> Tensor<T> {
-    let s = MapsShape::of(maps, pts, "bilinear_pairs");
-    assert!(
-        pairs
-            .iter()
-            .all(|&(i, j)| (i as usize) < s.views && (j as usize) < s.n),
-        "bilinear_pairs: pair out of range"
-    );
-    let out = bilinear_pairs_forward(s, maps.data(), pts.data(), pairs);
-    let (m2, p2, pairs) = (maps.clone(), pts.clone(), pairs.to_vec());
-    maps_points_op(
-        out,
-        vec![pairs.len(), s.c],
-        "bilinear_pairs",
-        (maps, pts),
-        move |g, want| bilinear_pairs_backward(s, m2.data(), p2.data(), &pairs, g, want),
-    )
 }

@@ -21,5 +21,6 @@ pub mod gemm;
 pub mod norm;
 pub mod packed;
 pub mod pool;
+pub mod reduce;
 pub mod sample;
 pub mod simd;

@@ -1,12 +1,13 @@
 //! Batch normalisation over (N, C, spatial...) maps, and the per-channel affine map that eval-mode BN reduces
-//! to. Statistics are accumulated per channel in f64, in a fixed order.
+//! to. Statistics are accumulated per channel in f64, in a fixed order. Raw (N, C, S) buffers; the graph ops
+//! are in `ops::norm`.
 
 use rayon::prelude::*;
 
 use super::alloc::par_filled;
 use super::gemm::as_f32;
 use super::simd::Isa;
-use crate::tensor::{Float, Tensor};
+use crate::tensor::Float;
 
 /// Batch statistics of a training-mode batch norm, for the running-stat update.
 #[derive(Clone, Debug)]
@@ -34,191 +35,50 @@ impl BatchStats {
     }
 }
 
-fn dims<T: Float>(x: &Tensor<T>) -> (usize, usize, usize) {
-    assert!(
-        x.rank() >= 2,
-        "batch norm input must be (N, C, ...), got {:?}",
-        x.shape()
-    );
-    let (n, c) = (x.dim(0), x.dim(1));
-    (n, c, x.numel() / (n * c).max(1))
+/// y = x · a[c] + b[c] over a raw (N, C, S) buffer (eval-mode BN and the per-channel affine map).
+pub fn channel_affine_forward<T: Float>(
+    x: &[T],
+    (_, c, s): (usize, usize, usize),
+    a: &[T],
+    b: &[T],
+) -> Vec<T> {
+    par_filled(x.len(), s, |pl, r: &mut [T]| {
+        let ch = pl % c;
+        let xp = &x[pl * s..(pl + 1) * s];
+        r.iter_mut()
+            .zip(xp)
+            .for_each(|(o, &v)| *o = v * a[ch] + b[ch]);
+    })
 }
 
-impl<T: Float> Tensor<T> {
-    /// y[n, c, ..] = x[n, c, ..] · scale[c] + shift[c]; gradients to x, scale and shift.
-    pub fn channel_affine(&self, scale: &Tensor<T>, shift: &Tensor<T>) -> Tensor<T> {
-        let (n, c, s) = dims(self);
-        assert!(
-            scale.shape() == [c] && shift.shape() == [c],
-            "channel_affine: scale/shift must be ({c})"
-        );
-        let (a, b) = (scale.to_vec(), shift.to_vec());
-        let x = self.data();
-        let y = par_filled(self.numel(), s, |pl, r: &mut [T]| {
-            let ch = pl % c;
-            let xp = &x[pl * s..(pl + 1) * s];
-            r.iter_mut()
-                .zip(xp)
-                .for_each(|(o, &v)| *o = v * a[ch] + b[ch]);
-        });
-        let xt = self.clone();
-        Tensor::from_op(
-            y,
-            self.shape().to_vec(),
-            "channel_affine",
-            vec![self.clone(), scale.clone(), shift.clone()],
-            move |g, needs| {
-                let gd = g.data();
-                let xd = xt.data();
-                let gx = needs[0].then(|| {
-                    let gx = par_filled(gd.len(), s, |pl, r: &mut [T]| {
-                        let ch = pl % c;
-                        r.iter_mut()
-                            .zip(&gd[pl * s..(pl + 1) * s])
-                            .for_each(|(o, &v)| *o = v * a[ch]);
-                    });
-                    Tensor::from_vec(gx, xt.shape())
-                });
-                let per_channel = |f: &(dyn Fn(usize) -> T + Sync)| -> Vec<T> {
-                    (0..c)
-                        .into_par_iter()
-                        .map(|ch| {
-                            let mut acc = T::zero();
-                            for b in 0..n {
-                                let pl = b * c + ch;
-                                for i in 0..s {
-                                    acc += f(pl * s + i);
-                                }
-                            }
-                            acc
-                        })
-                        .collect()
-                };
-                let ga = needs[1].then(|| Tensor::from_vec(per_channel(&|i| gd[i] * xd[i]), &[c]));
-                let gb = needs[2].then(|| Tensor::from_vec(per_channel(&|i| gd[i]), &[c]));
-                vec![gx, ga, gb]
-            },
-        )
-    }
+/// g · a[c] over a raw (N, C, S) buffer: the affine map's gradient to x.
+pub fn channel_scale<T: Float>(g: &[T], (_, c, s): (usize, usize, usize), a: &[T]) -> Vec<T> {
+    par_filled(g.len(), s, |pl, r: &mut [T]| {
+        let ch = pl % c;
+        r.iter_mut()
+            .zip(&g[pl * s..(pl + 1) * s])
+            .for_each(|(o, &v)| *o = v * a[ch]);
+    })
+}
 
-    /// Eval-mode batch norm with running statistics: y = (x - rm) / sqrt(rv + eps) · γ + β. γ and β may be
-    /// frozen (no grad) or trainable; the statistics are constants.
-    pub fn batch_norm_eval(
-        &self,
-        gamma: &Tensor<T>,
-        beta: &Tensor<T>,
-        running_mean: &[f64],
-        running_var: &[f64],
-        eps: f64,
-    ) -> Tensor<T> {
-        let (scale, shift) = Self::bn_eval_affine(gamma, beta, running_mean, running_var, eps);
-        self.channel_affine(&scale, &shift)
-    }
-
-    /// The per-channel affine map of an eval-mode batch norm, `y = x·scale + shift` with scale = γ / sqrt(rv +
-    /// eps) and shift = β - rm·scale, as differentiable functions of γ and β.
-    pub fn bn_eval_affine(
-        gamma: &Tensor<T>,
-        beta: &Tensor<T>,
-        running_mean: &[f64],
-        running_var: &[f64],
-        eps: f64,
-    ) -> (Tensor<T>, Tensor<T>) {
-        let c = gamma.numel();
-        let inv: Vec<f64> = running_var.iter().map(|v| 1.0 / (v + eps).sqrt()).collect();
-        let inv_t = Tensor::<T>::from_f64s(&inv, &[c]);
-        let rm = Tensor::<T>::from_f64s(running_mean, &[c]);
-        let scale = gamma.mul(&inv_t);
-        let shift = beta.sub(&rm.mul(&scale));
-        (scale, shift)
-    }
-
-    /// Training-mode batch norm with batch statistics (biased variance), y = x̂ · γ + β. Returns the output and
-    /// the batch statistics for [`BatchStats::update_running`]. Backward through x, γ and β.
-    pub fn batch_norm_train(
-        &self,
-        gamma: &Tensor<T>,
-        beta: &Tensor<T>,
-        eps: f64,
-    ) -> (Tensor<T>, BatchStats) {
-        self.batch_norm_train_act(gamma, beta, eps, false)
-    }
-
-    /// `relu(batch_norm_train(..))` as one op (docs/architecture.md "Wide elementwise loops"): the ReLU in
-    /// BN's output pass, and backward BN's passes with the output gradient kept only where
-    /// the output is positive, the ReLU's rule (the mask recomputed from x). The values of the two ops.
-    pub fn batch_norm_train_relu(
-        &self,
-        gamma: &Tensor<T>,
-        beta: &Tensor<T>,
-        eps: f64,
-    ) -> (Tensor<T>, BatchStats) {
-        self.batch_norm_train_act(gamma, beta, eps, true)
-    }
-
-    fn batch_norm_train_act(
-        &self,
-        gamma: &Tensor<T>,
-        beta: &Tensor<T>,
-        eps: f64,
-        relu: bool,
-    ) -> (Tensor<T>, BatchStats) {
-        let dims = dims(self);
-        let (n, c, s) = dims;
-        assert!(
-            gamma.shape() == [c] && beta.shape() == [c],
-            "batch_norm: gamma/beta must be ({c})"
-        );
-        assert!(n * s > 0, "batch_norm over an empty batch");
-        let (gm, bt) = (gamma.to_vec(), beta.to_vec());
-        let fwd = batch_norm_train_forward(self.data(), dims, &gm, &bt, eps, relu);
-        let shape = self.shape().to_vec();
-        // x̂ is recomputed from x where the backward reads it, not stored (one pass over memory fewer)
-        let (x, mean, inv) = (self.clone(), fwd.mean.clone(), fwd.inv.clone());
-        let out = Tensor::from_op(
-            fwd.y,
-            shape.clone(),
-            if relu {
-                "batch_norm_relu"
-            } else {
-                "batch_norm"
-            },
-            vec![self.clone(), gamma.clone(), beta.clone()],
-            move |g, needs| {
-                let relu = relu.then_some(&bt[..]);
-                let (gx, sums) = batch_norm_train_backward(
-                    g.data(),
-                    x.data(),
-                    &mean,
-                    &inv,
-                    &gm,
-                    relu,
-                    dims,
-                    needs[0],
-                );
-                let col = |k: usize| {
-                    Tensor::from_f64s(
-                        &sums.iter().map(|s| [s.0, s.1][k]).collect::<Vec<_>>(),
-                        &[c],
-                    )
-                };
-                vec![
-                    gx.map(|gx| Tensor::from_vec(gx, &shape)),
-                    needs[1].then(|| col(1)),
-                    needs[2].then(|| col(0)),
-                ]
-            },
-        );
-        let count = n * s;
-        (
-            out,
-            BatchStats {
-                mean: fwd.mean,
-                var: fwd.var,
-                count,
-            },
-        )
-    }
+/// Per channel, Σ over the batch and the positions of `f(i)` (i the flat index), in a fixed order.
+pub fn per_channel_sum<T: Float>(
+    (n, c, s): (usize, usize, usize),
+    f: &(dyn Fn(usize) -> T + Sync),
+) -> Vec<T> {
+    (0..c)
+        .into_par_iter()
+        .map(|ch| {
+            let mut acc = T::zero();
+            for b in 0..n {
+                let pl = b * c + ch;
+                for i in 0..s {
+                    acc += f(pl * s + i);
+                }
+            }
+            acc
+        })
+        .collect()
 }
 
 /// What the forward of training-mode batch norm computes (its backward reads x, the mean and `inv`).

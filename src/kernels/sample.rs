@@ -8,12 +8,12 @@
 
 use rayon::prelude::*;
 
-use crate::tensor::{Float, Tensor};
+use crate::tensor::Float;
 
 /// Interpolation stencil of one point, kept small (it is re-read once per channel): the offset of the lowest
 /// corner (may lie outside), the fractional position per axis, and which of the 2^d corners are inside.
 #[derive(Clone, Copy)]
-struct Stencil<T> {
+pub struct Stencil<T> {
     base: isize,
     frac: [T; 3],
     valid: u8,
@@ -132,7 +132,7 @@ pub(crate) fn corners<T: Float>(x: T, y: T, h: usize, w: usize) -> Corners<T> {
 }
 
 /// Samples `map` (N, C, *dims) at `pts` (N, P, d) -> (N, C, P).
-fn sample_forward<T: Float>(
+pub fn sample_forward<T: Float>(
     map: &[T],
     n: usize,
     c: usize,
@@ -167,144 +167,84 @@ fn sample_forward<T: Float>(
     (out, sts)
 }
 
-fn sample_op<T: Float>(
-    map: &Tensor<T>,
-    pts: &Tensor<T>,
-    d: usize,
-    name: &'static str,
-) -> Tensor<T> {
-    assert_eq!(
-        map.rank(),
-        d + 2,
-        "{name}: map must be (N, C, {d} spatial dims), got {:?}",
-        map.shape()
-    );
-    assert!(
-        pts.rank() == 3 && pts.dim(2) == d,
-        "{name}: points must be (N, P, {d}), got {:?}",
-        pts.shape()
-    );
-    let (n, c) = (map.dim(0), map.dim(1));
-    assert_eq!(
-        pts.dim(0),
-        n,
-        "{name}: batch sizes of map and points differ"
-    );
-    let p = pts.dim(1);
-    let dims = map.shape()[2..].to_vec();
-    let (out, sts) = sample_forward(map.data(), n, c, &dims, pts.data(), p);
-    let (m, pt) = (map.clone(), pts.clone());
-    Tensor::from_op(
-        out,
-        vec![n, c, p],
-        name,
-        vec![map.clone(), pts.clone()],
-        move |g, needs| {
-            let plane: usize = dims.iter().product();
-            let st = axis_strides(&dims);
-            let corners = 1usize << d;
-            let gd = g.data();
-            let gmap = needs[0].then(|| {
-                let mut gm = vec![T::zero(); m.numel()];
-                gm.par_chunks_mut(plane).enumerate().for_each(|(nc, gmp)| {
-                    let b = nc / c;
-                    let gr = &gd[nc * p..(nc + 1) * p];
-                    for (j, &gv) in gr.iter().enumerate() {
-                        let s = &sts[b * p + j];
-                        for k in 0..corners {
-                            if s.valid >> k & 1 == 1 {
-                                let (off, w) = corner(s, k, d, &st);
-                                gmp[off] += w * gv;
-                            }
-                        }
-                    }
-                });
-                Tensor::from_vec(gm, m.shape())
-            });
-            let gpts = needs[1].then(|| {
-                let md = m.data();
-                let mut gp = vec![T::zero(); pt.numel()];
-                gp.par_chunks_mut(d)
-                    .with_min_len(256)
-                    .enumerate()
-                    .for_each(|(bj, gq)| {
-                        let (b, j) = (bj / p, bj % p);
-                        let s = &sts[bj];
-                        let offs: Vec<(usize, usize)> = (0..corners)
-                            .filter(|k| s.valid >> k & 1 == 1)
-                            .map(|k| (k, corner(s, k, d, &st).0))
-                            .collect();
-                        let dws: Vec<[T; 3]> = offs
-                            .iter()
-                            .map(|&(k, _)| {
-                                [0, 1, 2].map(|a| {
-                                    if a < d {
-                                        corner_dw(s, k, d, a)
-                                    } else {
-                                        T::zero()
-                                    }
-                                })
-                            })
-                            .collect();
-                        for ch in 0..c {
-                            let gv = gd[(b * c + ch) * p + j];
-                            if gv == T::zero() {
-                                continue;
-                            }
-                            let mp = &md[(b * c + ch) * plane..(b * c + ch + 1) * plane];
-                            for (&(_, off), dw) in offs.iter().zip(&dws) {
-                                let v = mp[off] * gv;
-                                for a in 0..d {
-                                    gq[a] += dw[a] * v;
-                                }
-                            }
-                        }
-                    });
-                Tensor::from_vec(gp, pt.shape())
-            });
-            vec![gmap, gpts]
-        },
-    )
+/// The map's gradient of [`sample_forward`]: the output gradient `gd` (N, C, P) spread to the stencils'
+/// corners of a zero map of `numel` values.
+pub fn sample_backward_map<T: Float>(
+    gd: &[T],
+    (numel, c, p): (usize, usize, usize),
+    dims: &[usize],
+    sts: &[Stencil<T>],
+) -> Vec<T> {
+    let d = dims.len();
+    let plane: usize = dims.iter().product();
+    let st = axis_strides(dims);
+    let corners = 1usize << d;
+    let mut gm = vec![T::zero(); numel];
+    gm.par_chunks_mut(plane).enumerate().for_each(|(nc, gmp)| {
+        let b = nc / c;
+        let gr = &gd[nc * p..(nc + 1) * p];
+        for (j, &gv) in gr.iter().enumerate() {
+            let s = &sts[b * p + j];
+            for k in 0..corners {
+                if s.valid >> k & 1 == 1 {
+                    let (off, w) = corner(s, k, d, &st);
+                    gmp[off] += w * gv;
+                }
+            }
+        }
+    });
+    gm
 }
 
-impl<T: Float> Tensor<T> {
-    /// Bilinear sampling of `self` (N, C, H, W) at pixel-index points `pts` (N, P, 2) given as (x, y), with zero
-    /// padding -> (N, C, P). Differentiable in the map and the points. Same values as `grid_sample` with
-    /// `align_corners=True` after mapping x = (gx + 1)/2 · (W - 1).
-    pub fn bilinear_sample(&self, pts: &Tensor<T>) -> Tensor<T> {
-        sample_op(self, pts, 2, "bilinear_sample")
-    }
-
-    /// Trilinear sampling of `self` (N, C, D, H, W) at index points `pts` (N, P, 3) given as (x, y, z) (x along
-    /// W, z along D), with zero padding -> (N, C, P). Differentiable in the grid and the points.
-    pub fn trilinear_sample(&self, pts: &Tensor<T>) -> Tensor<T> {
-        sample_op(self, pts, 3, "trilinear_sample")
-    }
-
-    /// PyTorch `grid_sample(input, grid, mode="bilinear", padding_mode="zeros", align_corners)` for
-    /// input (N, C, H, W) and grid (N, Ho, Wo, 2) in normalised [-1, 1] coordinates -> (N, C, Ho, Wo).
-    pub fn grid_sample(&self, grid: &Tensor<T>, align_corners: bool) -> Tensor<T> {
-        assert!(
-            grid.rank() == 4 && grid.dim(3) == 2,
-            "grid_sample: grid must be (N, Ho, Wo, 2)"
-        );
-        let (h, w) = (self.dim(2) as f64, self.dim(3) as f64);
-        // x = a_x gx + b_x, y = a_y gy + b_y
-        let (ax, bx, ay, by) = if align_corners {
-            (
-                (w - 1.0) / 2.0,
-                (w - 1.0) / 2.0,
-                (h - 1.0) / 2.0,
-                (h - 1.0) / 2.0,
-            )
-        } else {
-            (w / 2.0, (w - 1.0) / 2.0, h / 2.0, (h - 1.0) / 2.0)
-        };
-        let scale = Tensor::from_f64s(&[ax, ay], &[2]);
-        let shift = Tensor::from_f64s(&[bx, by], &[2]);
-        let (n, ho, wo) = (grid.dim(0), grid.dim(1), grid.dim(2));
-        let pix = grid.mul(&scale).add(&shift).reshape(&[n, ho * wo, 2]);
-        self.bilinear_sample(&pix)
-            .reshape(&[n, self.dim(1), ho, wo])
-    }
+/// The points' gradient of [`sample_forward`]: d(out)/d(point) of every stencil, contracted with `gd`
+/// (N, C, P) over the channels of `md` (the map).
+pub fn sample_backward_points<T: Float>(
+    gd: &[T],
+    md: &[T],
+    (c, p): (usize, usize),
+    dims: &[usize],
+    sts: &[Stencil<T>],
+) -> Vec<T> {
+    let d = dims.len();
+    let plane: usize = dims.iter().product();
+    let st = axis_strides(dims);
+    let corners = 1usize << d;
+    let mut gp = vec![T::zero(); sts.len() * d];
+    gp.par_chunks_mut(d)
+        .with_min_len(256)
+        .enumerate()
+        .for_each(|(bj, gq)| {
+            let (b, j) = (bj / p, bj % p);
+            let s = &sts[bj];
+            let offs: Vec<(usize, usize)> = (0..corners)
+                .filter(|k| s.valid >> k & 1 == 1)
+                .map(|k| (k, corner(s, k, d, &st).0))
+                .collect();
+            let dws: Vec<[T; 3]> = offs
+                .iter()
+                .map(|&(k, _)| {
+                    [0, 1, 2].map(|a| {
+                        if a < d {
+                            corner_dw(s, k, d, a)
+                        } else {
+                            T::zero()
+                        }
+                    })
+                })
+                .collect();
+            for ch in 0..c {
+                let gv = gd[(b * c + ch) * p + j];
+                if gv == T::zero() {
+                    continue;
+                }
+                let mp = &md[(b * c + ch) * plane..(b * c + ch + 1) * plane];
+                for (&(_, off), dw) in offs.iter().zip(&dws) {
+                    let v = mp[off] * gv;
+                    for a in 0..d {
+                        gq[a] += dw[a] * v;
+                    }
+                }
+            }
+        });
+    gp
 }

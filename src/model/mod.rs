@@ -9,6 +9,7 @@ pub mod head;
 pub mod neck3d;
 pub mod nerf;
 pub mod peom;
+pub mod projection;
 pub mod volume;
 
 pub use detector::Detector;

@@ -8,15 +8,17 @@
 //!   lifted back to 3D at that view's depth;
 //! - Eq. 9, lifting: V_encoded(p) = V_pooled(p) + Enc(PE(p_s)), with p_s in the frame `peom_encoding` says.
 //!
-//! The fused sampling / max / argmax kernels are `kernels::fusion::bilinear_max` and `bilinear_mean_var`.
+//! The fused sampling / max / argmax kernels are `ops::fusion::bilinear_max` and `bilinear_mean_var`.
 
 use crate::config::{PeomEncoding, PeomPool, VolumeConfig};
 use crate::geometry::Camera;
-use crate::kernels::fusion::{bilinear_max, bilinear_mean_var};
 use crate::model::nerf::mlp::encoded_dim;
-use crate::model::volume::{FEATURE_STRIDE, Projected, Projection, VolumeOut, positional_encoding};
+use crate::model::projection::{
+    FEATURE_STRIDE, Projected, Projection, VolumeOut, positional_encoding,
+};
 use crate::nn::layers::{Init, Linear};
 use crate::nn::{Ctx, ParamStore};
+use crate::ops::fusion::{bilinear_max, bilinear_mean_var};
 use crate::tensor::{Float, SeededRng, Tensor};
 
 /// PEOM parameters (paper §3.2): the offset MLP (Eq. 4) and the position encoder (Eq. 9).

@@ -2,7 +2,7 @@
 //! back in `forward`.
 
 use super::{Ctx, ParamStore, init};
-use crate::kernels::conv::ConvEpilogue;
+use crate::ops::conv::ConvEpilogue;
 use crate::tensor::{Float, SeededRng, Tensor};
 
 /// How a conv's weight is initialised.

@@ -3,20 +3,9 @@
 use rayon::prelude::*;
 
 use super::{CHUNK, par_map, par_zip_map, par_zip3_map};
-use crate::ops::reduce::sum_to_shape;
-use crate::tensor::shape::{broadcast_shapes, broadcast_strides, for_each_strided, numel};
+use crate::ops::broadcast::{expand_raw, sum_to_shape};
+use crate::tensor::shape::broadcast_shapes;
 use crate::tensor::{Float, Tensor};
-
-/// Materialises `data` (shape `src`) broadcast to shape `dst`.
-pub(crate) fn expand_raw<T: Float>(data: &[T], src: &[usize], dst: &[usize]) -> Vec<T> {
-    if src == dst {
-        return data.to_vec();
-    }
-    let st = broadcast_strides(src, dst);
-    let mut out = vec![T::zero(); numel(dst)];
-    for_each_strided(dst, &st, |i, off| out[i] = data[off]);
-    out
-}
 
 /// Which values an elementwise op's backward rule reads, so that only those are kept for backward (the
 /// others are passed to the rule as zero).

@@ -230,7 +230,7 @@ impl<T: Float> Tensor<T> {
             if needs.len() == 3 {
                 res.push(needs[2].then(|| {
                     Tensor::from_vec(
-                        crate::ops::reduce::sum_axis_raw(g.data(), &[rows, nout], 0),
+                        crate::kernels::reduce::sum_axis_raw(g.data(), &[rows, nout], 0),
                         &[nout],
                     )
                 }));

@@ -3,11 +3,17 @@
 //! Parallel loops split work into fixed-size chunks that do not depend on the thread count, and every
 //! reduction sums in a fixed order, so results are bit-identical at any number of threads.
 
+pub mod broadcast;
+pub mod conv;
 pub mod elementwise;
 pub mod encoding;
+pub mod fusion;
 pub mod index;
 pub mod linalg;
+pub mod norm;
+pub mod pool;
 pub mod reduce;
+pub mod sample;
 pub mod scan;
 pub mod shape_ops;
 pub mod sort;

@@ -3,65 +3,10 @@
 
 use rayon::prelude::*;
 
+use crate::kernels::reduce::sum_axis_raw;
+use crate::ops::broadcast::expand_raw;
 use crate::tensor::shape::{norm_axis, numel, split_at_axis};
 use crate::tensor::{Float, Tensor};
-
-/// Block length for splitting one long sum into partial sums (combined in order).
-const SUM_BLOCK: usize = 1 << 13;
-
-/// Sums `data` (shape `shape`) over `axis`, returning the data of shape with that axis removed.
-pub(crate) fn sum_axis_raw<T: Float>(data: &[T], shape: &[usize], axis: usize) -> Vec<T> {
-    let (outer, len, inner) = split_at_axis(shape, axis);
-    if inner == 1 {
-        let mut out = vec![T::zero(); outer];
-        if outer == 1 && len > SUM_BLOCK {
-            let partial: Vec<T> = data
-                .par_chunks(SUM_BLOCK)
-                .map(|c| c.iter().fold(T::zero(), |a, &b| a + b))
-                .collect();
-            out[0] = partial.iter().fold(T::zero(), |a, &b| a + b);
-        } else {
-            out.par_iter_mut()
-                .with_min_len(64)
-                .enumerate()
-                .for_each(|(o, r)| {
-                    *r = data[o * len..(o + 1) * len]
-                        .iter()
-                        .fold(T::zero(), |a, &b| a + b);
-                });
-        }
-        return out;
-    }
-    let mut out = vec![T::zero(); outer * inner];
-    out.par_chunks_mut(inner).enumerate().for_each(|(o, row)| {
-        for k in 0..len {
-            let src = &data[(o * len + k) * inner..(o * len + k + 1) * inner];
-            row.iter_mut().zip(src).for_each(|(r, &s)| *r += s);
-        }
-    });
-    out
-}
-
-/// Sums a gradient of shape `from` down to the broadcast-compatible shape `to` (undoes broadcasting).
-pub(crate) fn sum_to_shape<T: Float>(data: &[T], from: &[usize], to: &[usize]) -> Vec<T> {
-    if from == to {
-        return data.to_vec();
-    }
-    let off = from.len() - to.len();
-    let mut cur = data.to_vec();
-    let mut shape = from.to_vec();
-    // reduce from the last axis backwards so axis indices stay valid
-    for ax in (0..from.len()).rev() {
-        let target = if ax < off { 1 } else { to[ax - off] };
-        if shape[ax] != target {
-            assert_eq!(target, 1, "sum_to_shape: {from:?} cannot reduce to {to:?}");
-            cur = sum_axis_raw(&cur, &shape, ax);
-            shape[ax] = 1;
-        }
-    }
-    assert_eq!(cur.len(), numel(to));
-    cur
-}
 
 impl<T: Float> Tensor<T> {
     /// Sum of all elements (a scalar).
@@ -85,7 +30,7 @@ impl<T: Float> Tensor<T> {
         kshape[ax] = 1;
         let oshape = out_shape(&in_shape, ax, keepdim);
         Tensor::from_op(out, oshape, "sum", vec![self.clone()], move |g, _| {
-            let e = super::elementwise::expand_raw(g.data(), &kshape, &in_shape);
+            let e = expand_raw(g.data(), &kshape, &in_shape);
             vec![Some(Tensor::from_vec(e, &in_shape))]
         })
     }

@@ -2,7 +2,7 @@
 
 use rayon::prelude::*;
 
-use crate::ops::reduce::sum_to_shape;
+use crate::ops::broadcast::sum_to_shape;
 use crate::tensor::shape::{norm_axis, numel, split_at_axis, strides};
 use crate::tensor::{Float, Tensor};
 
@@ -204,7 +204,7 @@ impl<T: Float> Tensor<T> {
         if shape == self.shape() {
             return self.clone();
         }
-        let out = super::elementwise::expand_raw(self.data(), self.shape(), shape);
+        let out = crate::ops::broadcast::expand_raw(self.data(), self.shape(), shape);
         let (src, dst) = (self.shape().to_vec(), shape.to_vec());
         Tensor::from_op(
             out,

@@ -7,15 +7,93 @@ pub mod element;
 pub mod rng;
 pub mod shape;
 
-use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 
-use crate::autograd::{self, GradFn, Node};
+use crate::autograd::{mode, profile};
 pub use element::Float;
 pub use rng::{RngState, SeededRng};
 pub use shape::numel;
 
 static NEXT_ID: AtomicU64 = AtomicU64::new(1);
+
+// The graph record a tensor carries (its walk in backward is in `crate::autograd`).
+
+/// The backward closure of one op: `(grad_output, needs_grad_per_input) -> grad per input`.
+pub type BackwardFn<T> = Box<dyn FnOnce(&Tensor<T>, &[bool]) -> Vec<Option<Tensor<T>>> + Send>;
+
+/// One input of a recorded op as the graph sees it: identity, shape and node (none when it needs no grad).
+pub(crate) struct Edge<T: Float> {
+    pub(crate) id: u64,
+    pub(crate) shape: Vec<usize>,
+    pub(crate) node: Option<Arc<Node<T>>>,
+}
+
+impl<T: Float> Edge<T> {
+    pub(crate) fn of(t: &Tensor<T>) -> Self {
+        Self {
+            id: t.inner.id,
+            shape: t.inner.shape.clone(),
+            node: t.inner.node.clone(),
+        }
+    }
+}
+
+impl<T: Float> Clone for Edge<T> {
+    fn clone(&self) -> Self {
+        Self {
+            id: self.id,
+            shape: self.shape.clone(),
+            node: self.node.clone(),
+        }
+    }
+}
+
+/// The recorded history of one op result.
+pub struct GradFn<T: Float> {
+    /// The op's name (for error messages and traces).
+    pub name: &'static str,
+    pub(crate) inputs: Vec<Edge<T>>,
+    pub(crate) backward: BackwardFn<T>,
+}
+
+impl<T: Float> GradFn<T> {
+    pub(crate) fn new(
+        name: &'static str,
+        inputs: &[Tensor<T>],
+        backward: impl FnOnce(&Tensor<T>, &[bool]) -> Vec<Option<Tensor<T>>> + Send + 'static,
+    ) -> Self {
+        Self {
+            name,
+            inputs: inputs.iter().map(Edge::of).collect(),
+            backward: Box::new(backward),
+        }
+    }
+}
+
+/// The graph part of a tensor: an op's history (released after backward) or a leaf's gradient slot.
+pub(crate) struct Node<T: Float> {
+    pub(crate) grad_fn: Mutex<Option<GradFn<T>>>,
+    pub(crate) grad: Mutex<Option<Tensor<T>>>,
+    pub(crate) is_leaf: bool,
+}
+
+impl<T: Float> Node<T> {
+    pub(crate) fn leaf() -> Self {
+        Self {
+            grad_fn: Mutex::new(None),
+            grad: Mutex::new(None),
+            is_leaf: true,
+        }
+    }
+    pub(crate) fn op(f: GradFn<T>) -> Self {
+        Self {
+            grad_fn: Mutex::new(Some(f)),
+            grad: Mutex::new(None),
+            is_leaf: false,
+        }
+    }
+}
 
 /// A dense, contiguous, row-major tensor of `f32` or `f64` with optional reverse-mode gradient tracking.
 pub struct Tensor<T: Float> {
@@ -148,8 +226,8 @@ impl<T: Float> Tensor<T> {
         inputs: Vec<Tensor<T>>,
         backward: impl FnOnce(&Tensor<T>, &[bool]) -> Vec<Option<Tensor<T>>> + Send + 'static,
     ) -> Self {
-        autograd::profile::forward(name);
-        let track = autograd::is_grad_enabled() && inputs.iter().any(|t| t.requires_grad());
+        profile::forward(name);
+        let track = mode::is_grad_enabled() && inputs.iter().any(|t| t.requires_grad());
         let node = if track {
             Some(Node::op(GradFn::new(name, &inputs, backward)))
         } else {
@@ -166,8 +244,8 @@ impl<T: Float> Tensor<T> {
         inputs: Vec<Tensor<T>>,
         backward: impl FnOnce(&Tensor<T>, &[bool]) -> Vec<Option<Tensor<T>>> + Send + 'static,
     ) -> Self {
-        autograd::profile::forward(name);
-        let track = autograd::is_grad_enabled() && inputs.iter().any(|t| t.requires_grad());
+        profile::forward(name);
+        let track = mode::is_grad_enabled() && inputs.iter().any(|t| t.requires_grad());
         let node = if track {
             Some(Node::op(GradFn::new(name, &inputs, backward)))
         } else {

@@ -3,7 +3,8 @@
 
 use crate::common::*;
 use go_n3rdet::Tensor;
-use go_n3rdet::kernels::conv::{ConvEpilogue, set_thread_im2col_budget};
+use go_n3rdet::kernels::conv::set_thread_im2col_budget;
+use go_n3rdet::ops::conv::ConvEpilogue;
 use proptest::prelude::*;
 
 proptest! {
@@ -133,7 +134,7 @@ proptest! {
 
     #[test]
     fn multi_view_mean_var_gradients(v in 1usize..4, c in 1usize..4, h in 2usize..6, w in 2usize..6, p in 1usize..10, seed in any::<u64>()) {
-        use go_n3rdet::kernels::fusion::bilinear_mean_var;
+        use go_n3rdet::ops::fusion::bilinear_mean_var;
         let maps = rt(&[v, h, w, c], -1.0, 1.0, seed);
         let mut r = go_n3rdet::SeededRng::new(seed ^ 7);
         let pts: Vec<f64> = (0..v * p * 2).map(|i| {
@@ -149,7 +150,7 @@ proptest! {
 
     #[test]
     fn pair_sampling_gradients(v in 1usize..4, c in 1usize..4, h in 2usize..6, w in 2usize..6, n in 1usize..8, seed in any::<u64>()) {
-        use go_n3rdet::kernels::fusion::bilinear_pairs;
+        use go_n3rdet::ops::fusion::bilinear_pairs;
         let maps = rt(&[v, h, w, c], -1.0, 1.0, seed);
         let mut r = go_n3rdet::SeededRng::new(seed ^ 7);
         // points partly outside the map, fractional parts away from the kinks

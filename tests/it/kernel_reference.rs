@@ -1051,7 +1051,7 @@ fn eval_batch_norm_folded_into_the_conv_matches_the_three_ops() {
 
 #[test]
 fn multi_view_mean_var_matches_brute_force() {
-    use go_n3rdet::kernels::fusion::bilinear_mean_var;
+    use go_n3rdet::ops::fusion::bilinear_mean_var;
     let (v, h, w, c, p) = (3, 4, 5, 2, 6);
     let mut r = go_n3rdet::SeededRng::new(3);
     let maps = Tensor::<f64>::rand_uniform(&[v, h, w, c], -1.0, 1.0, &mut r);
@@ -1080,7 +1080,7 @@ fn multi_view_mean_var_matches_brute_force() {
 
 #[test]
 fn pair_sampling_matches_sampling_every_view() {
-    use go_n3rdet::kernels::fusion::bilinear_pairs;
+    use go_n3rdet::ops::fusion::bilinear_pairs;
     let (v, h, w, c, n) = (3, 4, 5, 3, 7);
     let mut r = go_n3rdet::SeededRng::new(5);
     let maps = Tensor::<f64>::rand_uniform(&[v, h, w, c], -1.0, 1.0, &mut r);

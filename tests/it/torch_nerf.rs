@@ -6,11 +6,11 @@
 use crate::common::{formula, input};
 
 use go_n3rdet::config::Config;
-use go_n3rdet::kernels::fusion::bilinear_mean_var;
 use go_n3rdet::model::nerf::mlp::VanillaNerf;
 use go_n3rdet::model::nerf::render::volume_render;
 use go_n3rdet::nn::weights::read_safetensors;
 use go_n3rdet::nn::{Ctx, ParamStore};
+use go_n3rdet::ops::fusion::bilinear_mean_var;
 use go_n3rdet::{Float, SeededRng, Tensor};
 use std::collections::HashMap;
 

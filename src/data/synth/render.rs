@@ -6,7 +6,7 @@ use image::RgbImage;
 use nalgebra::Vector3;
 use rayon::prelude::*;
 
-use crate::data::scene::DepthMap;
+use crate::data::io::DepthMap;
 use crate::data::synth::room::{Material, Pattern, Room};
 use crate::geometry::Camera;
 

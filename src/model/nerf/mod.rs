@@ -22,10 +22,10 @@ use nalgebra::Vector4;
 
 use crate::config::{NerfConfig, Sampler};
 use crate::data::pipeline::ViewBatch;
-use crate::kernels::fusion::bilinear_mean_var;
 use crate::model::volume::VolumeOut;
 use crate::nn::layers::{Init, Linear};
 use crate::nn::{Ctx, ParamStore};
+use crate::ops::fusion::bilinear_mean_var;
 use crate::tensor::{Float, SeededRng, Tensor};
 use mlp::VanillaNerf;
 use render::{masked_losses, stratified_depths, volume_render_floor};

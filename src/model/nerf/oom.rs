@@ -12,10 +12,10 @@
 use rayon::prelude::*;
 
 use crate::data::pipeline::ViewBatch;
-use crate::kernels::fusion::bilinear_pairs;
 use crate::model::nerf::{NerfBranch, SourceMaps, VoxelOpacity};
 use crate::model::volume::VolumeOut;
 use crate::nn::Ctx;
+use crate::ops::fusion::bilinear_pairs;
 use crate::tensor::{Float, Tensor};
 
 /// OOM's per-voxel combination of per-view opacities `alpha` (P, 1) of pairs (view, `voxel[p]`) at camera
