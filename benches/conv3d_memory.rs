@@ -6,6 +6,11 @@
 use go_n3rdet::sysinfo::peak_rss_bytes;
 use go_n3rdet::{SeededRng, Tensor};
 
+/// Large freed buffers are reused instead of being returned to the system (`kernels::alloc`).
+#[global_allocator]
+static GLOBAL: go_n3rdet::kernels::alloc::RecyclingAllocator =
+    go_n3rdet::kernels::alloc::RecyclingAllocator;
+
 fn main() {
     let mut r = SeededRng::new(1);
     let before = peak_rss_bytes().unwrap_or(0);

@@ -20,6 +20,11 @@ use go_n3rdet::model::neck3d::Neck3d;
 use go_n3rdet::nn::{Ctx, ParamStore};
 use go_n3rdet::{SeededRng, Tensor};
 
+/// Large freed buffers are reused instead of being returned to the system (`kernels::alloc`).
+#[global_allocator]
+static GLOBAL: go_n3rdet::kernels::alloc::RecyclingAllocator =
+    go_n3rdet::kernels::alloc::RecyclingAllocator;
+
 fn batch_for(cfg: &Config, w: usize, h: usize, views: usize) -> (tempfile::TempDir, ViewBatch) {
     let dir = tempfile::tempdir().unwrap();
     let s = one_scene(dir.path(), views, w, h, 0).unwrap();
@@ -115,7 +120,7 @@ fn bench_neck(c: &mut Criterion, name: &str, cin: usize, cout: usize) {
 
 /// With `GO_N3RDET_OP_PROFILE` set: one warm-up step, then the wall time per op of [`PROFILED_STEPS`] steps.
 fn print_op_profile(name: &str, step: impl Fn()) {
-    if std::env::var_os("GO_N3RDET_OP_PROFILE").is_none() {
+    if !go_n3rdet::kernels::tuning::op_profile_requested() {
         return;
     }
     step();

@@ -10,6 +10,11 @@ use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use go_n3rdet::kernels::gemm::{gemm, gemm_par};
 use go_n3rdet::{SeededRng, Tensor};
 
+/// Large freed buffers are reused instead of being returned to the system (`kernels::alloc`).
+#[global_allocator]
+static GLOBAL: go_n3rdet::kernels::alloc::RecyclingAllocator =
+    go_n3rdet::kernels::alloc::RecyclingAllocator;
+
 fn rand(shape: &[usize], seed: u64) -> Tensor<f32> {
     Tensor::rand_uniform(shape, -1.0, 1.0, &mut SeededRng::new(seed))
 }

@@ -18,9 +18,14 @@ use go_n3rdet::kernels::conv::{
     ConvGeom, conv_backward_data, conv_backward_weight, conv_forward,
     runs_broadcast_weight_gradient, runs_direct, set_thread_broadcast_conv, set_thread_direct_conv,
 };
+use go_n3rdet::kernels::gemm::Kernel;
 use go_n3rdet::kernels::gemm::{gemm, gemm_par};
-use go_n3rdet::kernels::packed::Kernel;
 use go_n3rdet::{SeededRng, Tensor};
+
+/// Large freed buffers are reused instead of being returned to the system (`kernels::alloc`).
+#[global_allocator]
+static GLOBAL: go_n3rdet::kernels::alloc::RecyclingAllocator =
+    go_n3rdet::kernels::alloc::RecyclingAllocator;
 
 /// One conv of a piece: its name, how often the piece runs it, and its geometry (input size, kernel, stride);
 /// `frozen` convs (ResNet stem and layer1) run forward only.

@@ -15,6 +15,11 @@ use go_n3rdet::data::synth::one_scene;
 use go_n3rdet::model::Detector;
 use go_n3rdet::nn::Ctx;
 
+/// Large freed buffers are reused instead of being returned to the system (`kernels::alloc`).
+#[global_allocator]
+static GLOBAL: go_n3rdet::kernels::alloc::RecyclingAllocator =
+    go_n3rdet::kernels::alloc::RecyclingAllocator;
+
 fn bench_render(c: &mut Criterion) {
     let mut cfg = Config::load("small").unwrap();
     {

@@ -21,6 +21,11 @@ use go_n3rdet::nn::Ctx;
 use go_n3rdet::sysinfo::{peak_rss_bytes, reset_peak_rss, rss_bytes};
 use go_n3rdet::train::optim::{AdamW, AdamWConfig, clip_grad_norm};
 
+/// Large freed buffers are reused instead of being returned to the system (`kernels::alloc`).
+#[global_allocator]
+static GLOBAL: go_n3rdet::kernels::alloc::RecyclingAllocator =
+    go_n3rdet::kernels::alloc::RecyclingAllocator;
+
 fn gb(b: Option<u64>) -> f64 {
     b.unwrap_or(0) as f64 / 1e9
 }

@@ -9,6 +9,11 @@ use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use go_n3rdet::data::Layout;
 use go_n3rdet::data::synth::{SynthOptions, build_scene, generate, render_view};
 
+/// Large freed buffers are reused instead of being returned to the system (`kernels::alloc`).
+#[global_allocator]
+static GLOBAL: go_n3rdet::kernels::alloc::RecyclingAllocator =
+    go_n3rdet::kernels::alloc::RecyclingAllocator;
+
 fn bench_render(c: &mut Criterion) {
     let opts = SynthOptions {
         scenes: 1,

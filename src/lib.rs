@@ -13,6 +13,14 @@
 //! loss.backward();
 //! assert_eq!(w.grad().unwrap().shape(), [8, 3, 3, 3]);
 //! ```
+//!
+//! The library sets no global allocator. A program that wants ours (the system allocator with a cache of large
+//! freed blocks, [`kernels::alloc`]; the `go-n3rdet` binary, the benches and the tests use it) declares it:
+//!
+//! ```ignore
+//! #[global_allocator]
+//! static GLOBAL: go_n3rdet::kernels::alloc::RecyclingAllocator = go_n3rdet::kernels::alloc::RecyclingAllocator;
+//! ```
 
 #![allow(clippy::needless_range_loop, clippy::manual_is_multiple_of)]
 
@@ -36,7 +44,4 @@ pub mod viz;
 
 pub use autograd::{NoGradGuard, no_grad};
 
-/// Large freed buffers are reused instead of being returned to the system (see [`kernels::alloc`]).
-#[global_allocator]
-static GLOBAL: kernels::alloc::RecyclingAllocator = kernels::alloc::RecyclingAllocator;
 pub use tensor::{Float, SeededRng, Tensor};

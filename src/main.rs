@@ -15,6 +15,11 @@ use go_n3rdet::config::Config;
 use go_n3rdet::error::Result;
 use go_n3rdet::sysinfo::{build_profile, simd_level};
 
+/// Large freed buffers are reused instead of being returned to the system (`kernels::alloc`).
+#[global_allocator]
+static GLOBAL: go_n3rdet::kernels::alloc::RecyclingAllocator =
+    go_n3rdet::kernels::alloc::RecyclingAllocator;
+
 #[derive(Parser)]
 #[command(
     name = "go-n3rdet",
@@ -83,6 +88,14 @@ fn run(cmd: Cmd) -> Result<()> {
                 go_n3rdet::kernels::simd::Isa::detected().name()
             );
             say!("profile: {}", build_profile());
+            say!("environment knobs (docs/architecture.md, \"Tuning\"):");
+            for (k, v) in go_n3rdet::kernels::tuning::report() {
+                say!("  {}={v}  [{}] {}", k.var, k.values, k.about);
+            }
+            say!("per-shape rules of the conv paths and the GEMM (src/kernels/tuning.rs):");
+            for (name, v) in go_n3rdet::kernels::tuning::rules() {
+                say!("  {name} = {v}");
+            }
             Ok(())
         }
         Cmd::Config { preset } => {
@@ -110,6 +123,10 @@ fn run(cmd: Cmd) -> Result<()> {
 
 fn main() {
     let cli = Cli::parse();
+    if let Err(e) = go_n3rdet::kernels::tuning::check_environment() {
+        eprintln!("error: {e}");
+        std::process::exit(2);
+    }
     if let Some(t) = cli.threads
         && let Err(e) = rayon::ThreadPoolBuilder::new()
             .num_threads(t)

@@ -43,9 +43,9 @@ impl Isa {
                 .into_iter()
                 .find(|i| i.is_supported())
                 .unwrap_or(Isa::Baseline);
-            match std::env::var("GO_N3RDET_SIMD").as_deref() {
-                Ok("baseline") => Isa::Baseline,
-                Ok("avx2") if Isa::Avx2.is_supported() => Isa::Avx2,
+            match crate::kernels::tuning::simd_request() {
+                Some("baseline") => Isa::Baseline,
+                Some("avx2") if Isa::Avx2.is_supported() => Isa::Avx2,
                 _ => best,
             }
         })

@@ -8,8 +8,8 @@ use go_n3rdet::kernels::conv::{
     runs_broadcast, runs_direct, set_thread_broadcast_conv, set_thread_direct_conv,
     set_thread_im2col_budget,
 };
+use go_n3rdet::kernels::gemm::Kernel;
 use go_n3rdet::kernels::gemm::{RowEpilogue, gemm, gemm_into_strided, gemm_matrixmultiply};
-use go_n3rdet::kernels::packed::Kernel;
 
 /// Every tap of a conv over x of shape `xs` that falls inside x: `f(b, c, q, r, xi)` for item b, input channel c,
 /// output position q (row-major over the output's D x H x W), kernel offset r (row-major over k) and input

@@ -31,3 +31,8 @@ mod torch_golden;
 mod torch_nerf;
 mod train_optim;
 mod train_run;
+
+/// Large freed buffers are reused instead of being returned to the system (`kernels::alloc`).
+#[global_allocator]
+static GLOBAL: go_n3rdet::kernels::alloc::RecyclingAllocator =
+    go_n3rdet::kernels::alloc::RecyclingAllocator;

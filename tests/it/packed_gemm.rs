@@ -6,7 +6,7 @@ use crate::common::in_pool;
 use faer::linalg::matmul::matmul;
 use faer::mat::{MatMut, MatRef};
 use faer::{Accum, Par};
-use go_n3rdet::kernels::packed::{
+use go_n3rdet::kernels::gemm::{
     Epilogue, KC, Kernel, PackedA, Rhs, RowSource, View, gemm_packed, gemm_prepacked,
 };
 

@@ -1,15 +1,56 @@
 //! GEMM for row-major buffers: `C = alpha * op(A) * op(B) (+ C)`.
 //!
-//! f32 products run on our packed microkernel ([`crate::kernels::packed`]) when the CPU has AVX-512 or
+//! f32 products run on our packed microkernel ([`crate::kernels::gemm`]) when the CPU has AVX-512 or
 //! AVX2 + FMA; f64 products, and f32 on other CPUs (or with `GO_N3RDET_GEMM=faer`), run on faer. Neither
 //! splits the reduction dimension k by thread count, so the result is bit-identical for 1 and N threads
 //! (guarded by a test).
+//!
+//! The packed f32 GEMM, one idea a file, kept apart as BLIS keeps its driver, microkernels and block sizes:
+//! `kernel` (which microkernel, its tile), `microkernel` (the driver-kernel contracts), `avx512` and `avx2` (the
+//! microkernels), `pack` (A and B panels), `driver` (the loop nest), `broadcast` (the broadcast product of the
+//! conv path); the block sizes that are tuning, not contract, are in `kernels::tuning`.
+//!
+//! Our own packed f32 GEMM: `C (+)= alpha · A · B` with a register-blocked FMA microkernel (AVX-512 or
+//! AVX2 + FMA, chosen at run time), cache blocking for the shapes our convolutions produce, and a fused
+//! epilogue (per-row bias, ReLU) applied in the microkernel's store. See docs/architecture.md "The packed
+//! GEMM".
+//!
+//! Layout (BLIS's loop nest with the roles of A and B swapped, because our C is row-major and its long
+//! dimension is n, the spatial positions):
+//! - A (m x k) is packed once per call into panels of [`MR`] rows: for each k block of [`KC`], each panel is
+//!   `kc x MR` contiguous (alpha folded in), zero-padded past m (≤ 12 KB).
+//! - B (k x n) is packed per task into `NR`-column panels: a stored B one panel at a time, a generated one
+//!   (implicit im2col) a `kc x nc` block (≤ 480 KB) at a time. The task walks the panels, and under each one
+//!   all its row panels: the B panel (`kc x NR`, 16 KB on AVX2) stays in L1 while the A panels stream past
+//!   it. A [`Shifted`] B (a direct convolution) is not packed at all.
+//! - The microkernel sums one k block of an `MR x NR` tile of C in registers from zero, then adds it to C
+//!   (prefetched during the loop) or stores it.
+//!
+//! Determinism: every element of C is `((C0 + S_0) + S_1) + …`, where S_b is block b's sum of
+//! `alpha·a_ip·b_pj`, accumulated by FMA in increasing p from zero, and the k blocks sit at fixed multiples of
+//! [`KC`]. Neither the thread count nor the tile an element falls in
+//! changes that sequence, so the result is bit-identical at any thread count, and the AVX-512 and AVX2
+//! kernels give the same bits as each other.
+
+#[cfg(target_arch = "x86_64")]
+mod avx2;
+#[cfg(target_arch = "x86_64")]
+mod avx512;
+mod broadcast;
+mod driver;
+mod kernel;
+mod microkernel;
+mod pack;
+
+pub use broadcast::{ChannelPanels, broadcast_conv};
+pub use driver::{Epilogue, gemm_packed, gemm_prepacked};
+pub use kernel::{KC, Kernel};
+pub use pack::{PackedA, Rhs, RowSource, Shifted, View};
 
 use faer::linalg::matmul::matmul;
 use faer::mat::{MatMut, MatRef};
 use faer::{Accum, Par};
 
-use crate::kernels::packed::{Epilogue, Kernel, PackedA, Rhs, View, gemm_packed, gemm_prepacked};
 use crate::tensor::Float;
 
 /// The f32 GEMM in use, for `go-n3rdet info`: the packed kernel's name, or faer.
