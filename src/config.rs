@@ -3,7 +3,6 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::data::pipeline::PipelineConfig;
 use crate::error::{Error, Result};
 
 /// The presets: (name, TOML text).
@@ -252,6 +251,41 @@ pub enum DensityActivation {
     Relu,
     /// ln(1 + eˣ): positive gradient everywhere.
     Softplus,
+}
+
+/// The training-time data pipeline (docs/reference.md, "Multi-view pipeline"): frames drawn per scene, NeRF
+/// targets, image size, padding, ray margin, the grid origin and its training shift.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PipelineConfig {
+    /// Frames drawn per scene (sources + targets): 101 train / 201 test in the paper.
+    pub n_images: usize,
+    /// Of those, NeRF target views (30 train / 1 test); they never appear among the sources.
+    pub nerf_target_views: usize,
+    /// Resize target (W, H) = (480, 360): s = min(W/max(h,w), H/min(h,w)).
+    pub image_size: [usize; 2],
+    /// Pad height and width to a multiple of this (10).
+    pub pad_divisor: usize,
+    /// Pixels skipped at each border of a target view's ray grid (10).
+    pub margin: usize,
+    /// Grid origin in the aligned frame ([0, 0, 0.5]).
+    pub origin: [f64; 3],
+    /// Std of the training-time Gaussian shift of the origin in x and y (0.7 m).
+    pub origin_shift_std: f64,
+}
+
+impl Default for PipelineConfig {
+    fn default() -> Self {
+        Self {
+            n_images: 101,
+            nerf_target_views: 30,
+            image_size: [480, 360],
+            pad_divisor: 10,
+            margin: 10,
+            origin: [0.0, 0.0, 0.5],
+            origin_shift_std: 0.7,
+        }
+    }
 }
 
 /// Optimiser and schedule (docs/reference.md, "Optimiser", "Schedule").

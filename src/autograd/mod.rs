@@ -8,13 +8,13 @@
 //! closure (and the buffers it saved) as soon as it has run. Tensors built from inputs that need no gradient
 //! (frozen parameters, data) carry no node and cost no backward work.
 
-pub mod checkpoint;
 pub mod gradcheck;
 pub mod mode;
 pub mod profile;
+pub mod recompute;
 
-pub use checkpoint::checkpoint;
 pub use mode::{NoGradGuard, enable_grad, is_grad_enabled, no_grad};
+pub use recompute::recompute;
 
 use std::collections::{HashMap, HashSet};
 

@@ -42,7 +42,7 @@ pub fn no_grad<R>(f: impl FnOnce() -> R) -> R {
 }
 
 /// Runs `f` with gradient recording enabled on this thread even inside a [`no_grad`] scope (backward of a
-/// [`super::checkpoint`] recomputes its function this way, like `torch.enable_grad()`).
+/// [`super::recompute`] recomputes its function this way, like `torch.enable_grad()`).
 pub fn enable_grad<R>(f: impl FnOnce() -> R) -> R {
     struct Restore(usize);
     impl Drop for Restore {

@@ -12,6 +12,7 @@ use std::sync::mpsc::{Receiver, sync_channel};
 
 use nalgebra::Matrix4;
 
+pub use crate::config::PipelineConfig;
 use crate::data::io::DepthMap;
 use crate::data::scene::{GtBox, Scene};
 use crate::error::Result;
@@ -22,40 +23,6 @@ use crate::tensor::{SeededRng, Tensor};
 pub const IMAGENET_MEAN: [f64; 3] = [123.675, 116.28, 103.53];
 /// ImageNet std (RGB, 0..255).
 pub const IMAGENET_STD: [f64; 3] = [58.395, 57.12, 57.375];
-
-/// Pipeline settings.
-#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct PipelineConfig {
-    /// Frames drawn per scene (sources + targets): 101 train / 201 test in the paper.
-    pub n_images: usize,
-    /// Of those, NeRF target views (30 train / 1 test); they never appear among the sources.
-    pub nerf_target_views: usize,
-    /// Resize target (W, H) = (480, 360): s = min(W/max(h,w), H/min(h,w)).
-    pub image_size: [usize; 2],
-    /// Pad height and width to a multiple of this (10).
-    pub pad_divisor: usize,
-    /// Pixels skipped at each border of a target view's ray grid (10).
-    pub margin: usize,
-    /// Grid origin in the aligned frame ([0, 0, 0.5]).
-    pub origin: [f64; 3],
-    /// Std of the training-time Gaussian shift of the origin in x and y (0.7 m).
-    pub origin_shift_std: f64,
-}
-
-impl Default for PipelineConfig {
-    fn default() -> Self {
-        Self {
-            n_images: 101,
-            nerf_target_views: 30,
-            image_size: [480, 360],
-            pad_divisor: 10,
-            margin: 10,
-            origin: [0.0, 0.0, 0.5],
-            origin_shift_std: 0.7,
-        }
-    }
-}
 
 /// The rays of one NeRF target view: one per pixel of the grid inside the margin, row-major.
 #[derive(Clone, Debug)]

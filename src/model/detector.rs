@@ -161,7 +161,7 @@ impl Detector {
     }
 
     /// P2 (cropped) and the backbone's C2..C5. With `backbone.recompute` and gradients enabled, the views run
-    /// one at a time through [`crate::autograd::checkpoint`] (docs/decisions.md, "Memory and time at paper scale")
+    /// one at a time through [`crate::autograd::recompute`] (docs/decisions.md, "Memory and time at paper scale")
     /// and C2..C5 are not returned (they are
     /// not kept).
     pub fn features_with_levels<T: Float>(
@@ -210,7 +210,7 @@ impl Detector {
                 let mut inputs = vec![imgs.narrow(0, v, 1)];
                 inputs.extend(params.iter().cloned());
                 let shared = shared.clone();
-                crate::autograd::checkpoint(&inputs, move |x| {
+                crate::autograd::recompute(&inputs, move |x| {
                     let (backbone, fpn, store, names) = &*shared;
                     let mut store = store.clone();
                     for (n, t) in names.iter().zip(&x[1..]) {

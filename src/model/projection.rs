@@ -1,5 +1,5 @@
-//! The projected grid both fusions share (docs/reference.md, "Head: location points", "Voxel
-//! back-projection"): the grid of min-corner points, the projection of every voxel into every source view at
+//! The projected grid both fusions share
+//! (docs/reference.md, "Head: location points", "Voxel back-projection"): the grid of min-corner points, the projection of every voxel into every source view at
 //! the stride-4 feature resolution ([`Projection`], [`Projected`]), and what a fusion returns ([`VolumeOut`]).
 
 use nalgebra::{Matrix4, Vector4};

@@ -1,5 +1,5 @@
-//! The multi-view fusion kernels of `kernels::fusion` as graph ops (docs/decisions.md, "Memory and time at paper
-//! scale"): nearest-pixel mean, bilinear max with the winning view, the bilinear masked mean and variance over
+//! The multi-view fusion kernels of `kernels::fusion` as graph ops
+//! (docs/decisions.md, "Memory and time at paper scale"): nearest-pixel mean, bilinear max with the winning view, the bilinear masked mean and variance over
 //! views, and bilinear samples at chosen (view, point) pairs.
 
 use crate::kernels::fusion::{

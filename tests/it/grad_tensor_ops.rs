@@ -1,8 +1,8 @@
 //! Finite-difference gradient properties (f64) of reductions, shape ops, indexing, scans and matrix products.
 
 use crate::common::*;
-use go_n3rdet::autograd::checkpoint;
 use go_n3rdet::autograd::gradcheck::GradcheckOpts;
+use go_n3rdet::autograd::recompute;
 use go_n3rdet::{SeededRng, Tensor};
 use proptest::prelude::*;
 
@@ -91,12 +91,12 @@ proptest! {
         let x = rt(&[m, k], -1.0, 1.0, seed);
         let w = rt(&[k, n], -1.0, 1.0, seed ^ 1);
         let f = |t: &[Tensor<f64>]| t[0].matmul(&t[1]).tanh().mul(&t[0].narrow(1, 0, 1)).sum_axis(1, false);
-        check(|t| checkpoint(t, f), vec![x.clone(), w.clone()]);
+        check(|t| recompute(t, f), vec![x.clone(), w.clone()]);
         // the same gradients as without checkpointing, and no gradient asked of an input that needs none
         let (xl, wl) = (x.with_grad(), w.clone());
         f(&[xl.clone(), wl.clone()]).sum_all().backward();
         let (xc, wc) = (x.with_grad(), w.clone());
-        checkpoint(&[xc.clone(), wc.clone()], f).sum_all().backward();
+        recompute(&[xc.clone(), wc.clone()], f).sum_all().backward();
         prop_assert!(xl.grad().unwrap().max_abs_diff(&xc.grad().unwrap()) <= 1e-14);
         prop_assert!(wc.grad().is_none());
     }

@@ -22,6 +22,7 @@ mod grad_tensor_ops;
 mod head;
 mod interchange_cli;
 mod kernel_reference;
+mod layout;
 mod nerf;
 mod nerf_couplings;
 mod packed_gemm;

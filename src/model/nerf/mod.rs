@@ -199,8 +199,8 @@ impl NerfBranch {
     }
 
     /// The factor that scales the volume (Eq. 22): the opacity α (N, 1), blended from 1 towards α over the
-    /// first `gate_warmup_steps` training steps, (1 − t) + t·α with t = step / K (docs/decisions.md, "NeRF
-    /// couplings"). Outside training (`step` = `None`) and after the warm-up it is α.
+    /// first `gate_warmup_steps` training steps, (1 − t) + t·α with t = step / K
+    /// (docs/decisions.md, "NeRF couplings"). Outside training (`step` = `None`) and after the warm-up it is α.
     pub fn gate<T: Float>(&self, opacity: &Tensor<T>, step: Option<u64>) -> Tensor<T> {
         let k = self.cfg.gate_warmup_steps;
         match step {

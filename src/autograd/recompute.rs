@@ -1,4 +1,4 @@
-//! Gradient checkpointing: run a pure function of its inputs without recording a graph, and recompute it with
+//! Recomputation in backward (gradient checkpointing): run a pure function of its inputs without recording a graph, and recompute it with
 //! recording when its gradient is needed (`torch.utils.checkpoint`). Memory then holds only the function's
 //! inputs and output between forward and backward, at the price of a second forward in backward.
 
@@ -12,7 +12,7 @@ use crate::tensor::{Float, Tensor};
 /// `f` must compute its result from `inputs` alone (parameters included: pass them as inputs) and be
 /// deterministic, so that the recomputation equals the forward bit for bit. Gradients then equal those of
 /// running `f` directly up to the order in which contributions are summed.
-pub fn checkpoint<T, F>(inputs: &[Tensor<T>], f: F) -> Tensor<T>
+pub fn recompute<T, F>(inputs: &[Tensor<T>], f: F) -> Tensor<T>
 where
     T: Float,
     F: Fn(&[Tensor<T>]) -> Tensor<T> + Send + 'static,
@@ -22,7 +22,7 @@ where
     Tensor::from_op_shared(
         out.data_arc(),
         out.shape().to_vec(),
-        "checkpoint",
+        "recompute",
         inputs.to_vec(),
         move |g, needs| {
             let leaves: Vec<Tensor<T>> = saved
