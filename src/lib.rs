@@ -23,6 +23,7 @@
 //! ```
 
 #![allow(clippy::needless_range_loop, clippy::manual_is_multiple_of)]
+#![warn(clippy::too_many_lines)]
 
 pub mod ablate;
 pub mod autograd;

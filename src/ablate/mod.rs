@@ -301,6 +301,30 @@ pub(super) fn pretrain(
     Ok(out)
 }
 
+/// Seconds the runs still to do will take: one measured step per row with runs left, times their steps, plus
+/// the evaluation of `n_val` held-out rooms.
+fn estimate_seconds(
+    opts: &AblateOptions,
+    configs: &[Config],
+    runs: &[(usize, u64)],
+    todo: &[bool],
+    (data, n_val): (&Path, usize),
+) -> Result<f64> {
+    let mut est = 0.0;
+    for (r, cfg) in configs.iter().enumerate() {
+        let left = runs
+            .iter()
+            .zip(todo)
+            .filter(|((rr, _), t)| *rr == r && **t)
+            .count();
+        if left > 0 {
+            let sps = crate::demo::step_seconds(cfg, data)?;
+            est += left as f64 * (opts.steps as f64 * sps * 1.1 + n_val as f64 * sps * 2.0);
+        }
+    }
+    Ok(est)
+}
+
 /// Runs (or resumes) an ablation and writes its table and chart. Returns the rows' summaries.
 pub fn run(opts: &AblateOptions, on_event: &mut dyn FnMut(AblateEvent)) -> Result<Vec<RowSummary>> {
     if opts.rows.is_empty() || opts.seeds == 0 || opts.steps == 0 {
@@ -363,22 +387,10 @@ pub fn run(opts: &AblateOptions, on_event: &mut dyn FnMut(AblateEvent)) -> Resul
         .map(|&(r, s)| !dir_of(r, s).join("result.json").is_file())
         .collect();
 
-    // estimate: one measured step per distinct row still to run, times its steps
     on_event(AblateEvent::Phase(
         "measuring the training speed of each row",
     ));
-    let mut est = 0.0;
-    for (r, cfg) in configs.iter().enumerate() {
-        let left = runs
-            .iter()
-            .zip(&todo)
-            .filter(|((rr, _), t)| *rr == r && **t)
-            .count();
-        if left > 0 {
-            let sps = crate::demo::step_seconds(cfg, &data)?;
-            est += left as f64 * (opts.steps as f64 * sps * 1.1 + val.len() as f64 * sps * 2.0);
-        }
-    }
+    let est = estimate_seconds(opts, &configs, &runs, &todo, (&data, val.len()))?;
     on_event(AblateEvent::Plan {
         todo: todo.iter().filter(|t| **t).count(),
         total: runs.len(),

@@ -87,6 +87,7 @@ fn ts_key(ts: f64) -> i64 {
 }
 
 /// Reads one ARKitScenes scene.
+#[allow(clippy::too_many_lines)] // the ARKitScenes reader: each file of the layout in turn, every error naming its file (docs/architecture.md, "Long functions")
 pub fn read_scene(root: &Path, scene: &str) -> Result<Scene> {
     let dir = scene_dir(root, scene)?;
     let fdir = dir.join(format!("{scene}_frames"));

@@ -174,9 +174,7 @@ fn the_depth_floor_bounds_the_depth_of_a_nearly_empty_ray() {
     let sig = Tensor::<f64>::full(&[1, 4], 1e-4).with_grad();
     let rgb = Tensor::<f64>::full(&[1, 4, 3], 0.5);
     let a = 1.0 - (-1e-4f64).exp();
-    let w: Vec<f64> = (0..4)
-        .map(|j| a * (1.0 - a + 1e-10f64).powi(j as i32))
-        .collect();
+    let w: Vec<f64> = (0..4).map(|j| a * (1.0 - a + 1e-10f64).powi(j)).collect();
     let (sw, swz) = (
         w.iter().sum::<f64>(),
         w.iter().zip(z).map(|(w, z)| w * z).sum::<f64>(),

@@ -168,6 +168,7 @@ fn class_material(rng: &mut SeededRng, label: usize) -> Material {
 
 /// Builds a floor object of `label` with footprint [x0, x1] x [y0, y1]; `back` is the side facing a wall
 /// (0: y-, 1: x+, 2: y+, 3: x-), used for headboards, backs and tanks.
+#[allow(clippy::too_many_lines)] // one `match` over the furniture classes, an arm per object kind (docs/architecture.md, "Long functions")
 fn floor_object(rng: &mut SeededRng, label: usize, fp: [f64; 4], h: f64, back: usize) -> Object {
     let [x0, y0, x1, y1] = fp;
     let m = class_material(rng, label);
@@ -498,6 +499,7 @@ pub fn camera_path(room: &Room, views: usize, rng: &mut SeededRng) -> Vec<nalgeb
 
 /// Furnishes `room` with wall and floor objects that do not interpenetrate each other or come within 0.35 m
 /// of a camera position.
+#[allow(clippy::too_many_lines)] // the room's layout rules in the order they apply (docs/architecture.md, "Long functions")
 pub fn furnish(room: &mut Room, index: usize, cameras: &[Vector3<f64>], rng: &mut SeededRng) {
     let [sx, sy, _] = room.size;
     let mut placed: Vec<Aabb> = Vec::new();
