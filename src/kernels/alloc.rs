@@ -8,18 +8,16 @@
 //! of the same class, already mapped. On Linux, fresh blocks of at least 4 MiB are advised to use transparent
 //! huge pages (`madvise(MADV_HUGEPAGE)`, which this kind of host honours only when asked): the packed GEMM
 //! streams weight panels of up to 9.4 MB and activations of tens of MB, and 2 MiB pages cut the TLB misses of
-//! those passes (ResNet-18's layer4 GEMM alone, one thread, best of 15 alternated: 69.5–73.5 vs 67.7–70.8
-//! GFLOP/s in 3 of 4 pairs). Nothing here changes any computed value.
+//! those passes (docs/performance-log.md, "Measurements moved out of the kernels' comments"). Nothing here
+//! changes any computed value.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::Mutex;
 
-/// Smallest block size that is cached (smaller ones go straight to the system allocator). 256 KiB: the
-/// activations of ResNet-18's layer4 and the buffers of its small downsample convs (0.4–0.8 MB) were below the
-/// earlier 1 MiB, and glibc mapped and unmapped them on every call; with them cached, the ResNet-18 piece took
-/// 2.3 times fewer page faults. The paper-scale step's peak rose from 9.06 to 9.62 GB with it, and stayed
-/// there with the cached blocks below 1 MiB capped at 64 MB, so the cache's blocks are not the rise
-/// (docs/performance-log.md, Zen 5, the afternoon of 2026-12-21).
+/// Smallest block size that is cached (smaller ones go straight to the system allocator). 256 KiB, so that the
+/// activations of ResNet-18's layer4 and the buffers of its small downsample convs (0.4–0.8 MB), which glibc
+/// maps and unmaps on every call, are reused too
+/// (docs/performance-log.md, "Measurements moved out of the kernels' comments").
 pub const MIN_CACHED: usize = 256 << 10;
 /// Most bytes kept in the cache at once.
 pub const MAX_CACHED_BYTES: usize = 1 << 30;
@@ -81,10 +79,8 @@ impl RecyclingAllocator {
 /// one shorter) is set to `T::default()` and then handed to `fill(i, chunk)`, on the rayon pool when there is
 /// more than one chunk.
 ///
-/// `vec![0.0; n]` zeroes a block this allocator recycles with one `memset` on the calling thread: in the neck 64
-/// piece those zero fills were 2% of all samples, all on the main thread while the pool's workers waited
-/// (docs/performance-log.md, the Zen 5 EPYC, 2026-12-24). Here each chunk is zeroed by the thread that fills it,
-/// while the chunk is in its cache. Which thread runs a chunk never changes a value.
+/// `vec![0.0; n]` zeroes a block this allocator recycles with one `memset` on the calling thread, while the
+/// pool's workers wait. Here each chunk is zeroed by the thread that fills it, while the chunk is in its cache. Which thread runs a chunk never changes a value.
 pub fn par_filled<T: Copy + Default + Send>(
     n: usize,
     chunk: usize,

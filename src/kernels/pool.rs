@@ -68,9 +68,9 @@ pub fn max_pool2d_forward<T: Float>(
                 continue;
             }
             // values only: separably, the window's rows first (a running maximum across whole input rows,
-            // which vectorises), then its columns from that row (5.5 -> 3.2 ms in the op profile for the
-            // ResNet-18 stem's pool of 20x64x60x80, against a running maximum tap by tap across each output
-            // row). The maximum takes a NaN whenever it meets one, so a window with a NaN gives NaN.
+            // which vectorises), then its columns from that row, rather than a running maximum tap by tap
+            // across each output row. The maximum takes a NaN whenever it meets one, so a window with a NaN
+            // gives NaN.
             let rows = &mut cmax;
             rows.copy_from_slice(&xp[row(ky0)..row(ky0) + w]);
             for ky in ky0 + 1..ky1 {

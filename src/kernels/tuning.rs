@@ -63,7 +63,7 @@ pub const IM2COL_BUDGET_BYTES: usize = 16 << 20;
 /// per item would be too small to spread over the threads.
 pub const DIRECT_MIN_POSITIONS: usize = 1024;
 /// Columns a direct 3D conv at stride 1 may compute and drop, as a share of its outputs, and still run direct
-/// (the neck's 40x40x16 level drops 4.8%; its 20x20x8 level, 12%, measured slower direct).
+/// (enough for the neck's largest level, not for its 20x20x8 level).
 pub const DIRECT_MAX_EXTRA: f64 = 0.08;
 /// Output channels up to which every conv's forward runs as a broadcast product on AVX-512 (the inputs are
 /// re-read once per panel of 32 channels, so wider convs read them from L3).

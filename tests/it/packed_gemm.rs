@@ -1,4 +1,4 @@
-//! The packed f32 GEMM (`kernels::packed`) at awkward shapes against an f64 naive product and faer, every
+//! The packed f32 GEMM (`kernels::gemm`) at awkward shapes against an f64 naive product and faer, every
 //! transpose combination, strided output, the fused epilogue, both microkernels, 1 vs 2 threads, and a B whose
 //! rows are generated on the fly.
 

@@ -58,8 +58,7 @@ fn output_origins(g: &ConvGeom, starts: &[usize]) -> Vec<usize> {
 /// tiles' positions (window origin t in dY zero-padded by `pad`), the rows (o, m) the reduction, the channels
 /// c the vectors; the result is scattered to the phase's places in dX. None unless both channel counts are at
 /// most [`BROADCAST_MAX_CHANNELS`] (cin the product's channels, cout·taps its reduction, over a dY that the
-/// tiles reread: with 256 output channels, ResNet-18's layer3.0.conv1 and the neck's down2.conv0 ran 1.2x and
-/// 1.7x slower than on col2im), on the AVX-512 kernel, T is f32, and `broadcast_applies`.
+/// tiles reread, so wide convs reread it from L3), on the AVX-512 kernel, T is f32, and `broadcast_applies`.
 pub(super) fn conv_backward_data_broadcast<T: Float>(
     dy: &[T],
     w: &[T],

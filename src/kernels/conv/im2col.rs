@@ -416,9 +416,8 @@ impl RowSource for Im2col<'_, f32> {
 
 /// `dst[j] = xc[idx[j]]`, or zero where `idx[j]` is past `xc` (the padding), by AVX-512 masked gathers of 16
 /// lanes, when T is f32 and the AVX-512 kernel is in use; false (nothing written) otherwise. Same values as
-/// the scalar loop of [`Im2col::fill_row`]. On the AVX-512 Xeon the row filling went from 8.3% to 6.7% of the
-/// ResNet-18 piece's samples (docs/architecture.md "The packed GEMM", convolutions); AMD's Zen 3 gathers were
-/// slower than scalar loads.
+/// the scalar loop of [`Im2col::fill_row`]. Only on the AVX-512 kernel: gathers on AVX2-only CPUs are slower
+/// than scalar loads (docs/architecture.md "The packed GEMM", convolutions).
 fn gather_avx512<T: Float>(xc: &[T], idx: &[u32], dst: &mut [T]) -> bool {
     #[cfg(target_arch = "x86_64")]
     if Kernel::detected() == Some(Kernel::Avx512)

@@ -70,8 +70,7 @@ pub fn runs_broadcast(g: &ConvGeom) -> bool {
 
 /// Whether the weight gradient of this conv runs as a broadcast product on this CPU
 /// ([`conv_backward_weight_broadcast`]): the packed kernel is AVX-512 and `broadcast_applies`, at every size
-/// (measured even or faster at all of ResNet-18's and the necks' sizes but the 10x10x4 level's stride-1
-/// convs, within 10% there).
+/// (docs/architecture.md "The packed GEMM", broadcast convolutions).
 pub fn runs_broadcast_weight_gradient(g: &ConvGeom) -> bool {
     broadcast_applies(g, true)
 }

@@ -72,8 +72,8 @@ impl ChannelPanels {
     /// The panels of a same-size conv's adjoint weights, straight from the conv's weights `w` (cout x cin x
     /// kk): the cin x cout·kk matrix with element (c, o·kk + r) = `w[o][c][kk - 1 - r]` (as
     /// [`PackedA::flipped_transposed`]). Each panel reads, for each o, its 32 input channels' kk taps as one
-    /// contiguous block of w, and writes them as one contiguous block of the panel (from_fn's element by
-    /// element walk read w at a stride: ResNet-18's layer4 dX on the broadcast path 8.2-17.1 -> 7.1-12.4 ms).
+    /// contiguous block of w, and writes them as one contiguous block of the panel (an element-by-element walk
+    /// would read w at a stride).
     pub fn flipped(w: &[f32], cout: usize, cin: usize, kk: usize) -> Self {
         assert_eq!(w.len(), cout * cin * kk, "channel panels: conv weight size");
         let k = cout * kk;

@@ -105,7 +105,7 @@ fn packed<T: Float>(
 }
 
 /// Tall, skinny products (an MLP layer over 262144 rows x 256 outputs) stay on faer: the packed kernel packs
-/// all of A up front, a pass over A that only n / NR tiles reuse (measured: 1.4x slower than faer there).
+/// all of A up front, a pass over A that only n / NR tiles reuse.
 fn tall(m: usize, n: usize) -> bool {
     m > 8 * n
 }
