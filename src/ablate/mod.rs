@@ -147,13 +147,18 @@ fn volume_stats(
     })
 }
 
-/// The gate at step 0 of a run (its seeded init, then `init` loaded by name) on `scene`: (mean, share < 0.05).
+/// The gate at step 0 of a run (its seeded init, then `init` loaded by name) on `scene`: (mean, share < 0.05);
+/// `None` when the volume is not gated.
 fn gate_at_start(
     cfg: &Config,
     seed: u64,
     init: Option<&Path>,
     scene: &Arc<Scene>,
 ) -> Result<Option<[f64; 2]>> {
+    // without opacity scaling nothing gates the volume
+    if !cfg.nerf.as_ref().is_some_and(|n| n.opacity_scaling) {
+        return Ok(None);
+    }
     let (det, mut store) = Detector::new::<f32>(cfg, seed);
     if let Some(p) = init {
         crate::nn::weights::load_by_name(&mut store, p)?;

@@ -36,9 +36,21 @@ fn peom(c: &mut Config) {
     c.volume.fusion = Fusion::Peom;
 }
 
+/// The paper's couplings of the NeRF branch (docs/decisions.md, "NeRF couplings"), whatever the base sets, so
+/// that a row means the same on every base: NeRF gradient into PEOM's offsets, no gate warm-up, the zero density
+/// bias, ReLU opacity, no depth floor. The coupling rows then change one or more of them.
+fn literal_couplings(n: &mut crate::config::NerfConfig) {
+    n.offset_gradient = true;
+    n.gate_warmup_steps = 0;
+    n.density_bias_init = 0.0;
+    n.opacity_activation = DensityActivation::Relu;
+    n.depth_weight_floor = 0.0;
+}
+
 /// NeRF branch rendering its uniform samples only (NeRF-Det), no OOM.
 fn nerf_uniform(c: &mut Config) -> Result<()> {
     let n = nerf(c)?;
+    literal_couplings(n);
     n.sampler = Sampler::Uniform;
     n.oom = false;
     Ok(())
@@ -47,6 +59,7 @@ fn nerf_uniform(c: &mut Config) -> Result<()> {
 /// The NeRF branch with DIS; `oom` as given.
 fn nerf_dis(c: &mut Config, oom: bool) -> Result<()> {
     let n = nerf(c)?;
+    literal_couplings(n);
     n.sampler = Sampler::Dis;
     n.oom = oom;
     Ok(())
@@ -59,7 +72,8 @@ fn full(c: &mut Config) -> Result<()> {
 }
 
 /// The reference's couplings and the fixes of the absorbing states, as one set
-/// (docs/decisions.md, "NeRF couplings"): no NeRF gradient into PEOM's offsets, the gate opened over the first 100 steps, the voxel
+/// (docs/decisions.md, "NeRF couplings"): no NeRF gradient into PEOM's offsets, the gate opened over the first
+/// 100 steps, the voxel
 /// opacity through softplus and the depth's Σ w floored at 0.1.
 fn stable(c: &mut Config) -> Result<()> {
     let n = nerf(c)?;

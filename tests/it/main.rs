@@ -12,6 +12,7 @@ mod data_errors;
 mod data_geometry;
 mod data_pipeline;
 mod data_roundtrip;
+mod demo;
 mod detector;
 mod detector_gradcheck;
 mod determinism;
@@ -32,6 +33,7 @@ mod torch_golden;
 mod torch_nerf;
 mod train_optim;
 mod train_run;
+mod tuning;
 
 /// Large freed buffers are reused instead of being returned to the system (`kernels::alloc`).
 #[global_allocator]

@@ -373,3 +373,50 @@ fn the_finetune_protocol_is_the_references() {
         (t.lr, t.backbone_lr_mult, c.backbone.frozen_stages)
     );
 }
+
+#[test]
+fn rows_set_the_couplings_they_name_whatever_the_base() {
+    // a base that already runs the stable couplings: `full` must still be the paper's reading
+    let mut base = Config::load("small").unwrap();
+    {
+        let n = base.nerf.as_mut().unwrap();
+        n.offset_gradient = false;
+        n.gate_warmup_steps = 7;
+        n.density_bias_init = 1.0;
+        n.opacity_activation = DensityActivation::Softplus;
+        n.depth_weight_floor = 0.2;
+    }
+    let couplings = |row: &str| {
+        let n = row_config(&base, row).unwrap().nerf.unwrap();
+        (
+            n.offset_gradient,
+            n.gate_warmup_steps,
+            n.density_bias_init,
+            n.opacity_activation,
+            n.depth_weight_floor,
+        )
+    };
+    let literal = (true, 0, 0.0, DensityActivation::Relu, 0.0);
+    assert_eq!(couplings("full"), literal);
+    assert_eq!(couplings("nerf-det"), literal);
+    let stable = (
+        false,
+        go_n3rdet::ablate::GATE_WARMUP,
+        0.0,
+        DensityActivation::Softplus,
+        go_n3rdet::ablate::DEPTH_FLOOR,
+    );
+    assert_eq!(couplings("full-stable"), stable);
+    assert_eq!(couplings("nerf-det-stable"), stable);
+    assert_eq!(couplings("full-no-offset-grad").0, false);
+    assert_eq!(
+        couplings("full-gate-warmup").1,
+        go_n3rdet::ablate::GATE_WARMUP
+    );
+    assert_eq!(couplings("full-gate-bias").2, go_n3rdet::ablate::GATE_BIAS);
+    let ctl = row_config(&base, "nerf-det-detach-no-opacity")
+        .unwrap()
+        .nerf
+        .unwrap();
+    assert!(ctl.detach_features && !ctl.opacity_scaling);
+}
