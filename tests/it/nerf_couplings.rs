@@ -408,7 +408,7 @@ fn rows_set_the_couplings_they_name_whatever_the_base() {
     );
     assert_eq!(couplings("full-stable"), stable);
     assert_eq!(couplings("nerf-det-stable"), stable);
-    assert_eq!(couplings("full-no-offset-grad").0, false);
+    assert!(!couplings("full-no-offset-grad").0);
     assert_eq!(
         couplings("full-gate-warmup").1,
         go_n3rdet::ablate::GATE_WARMUP
