@@ -115,22 +115,13 @@ impl StepPace {
 /// missed the prefetch thread's share of the cores and ran 10% faster than the loop on two hosts).
 pub fn loop_step_seconds(cfg: &Config, data: &Path, seed: u64, dir: &Path) -> Result<f64> {
     let _ = std::fs::remove_dir_all(dir);
-    let opts = TrainOptions {
-        config: cfg.clone(),
-        data: data.to_path_buf(),
-        layout: Layout::Scannet,
-        out: dir.to_path_buf(),
-        length: Length::Steps(CALIBRATION_STEPS),
+    let opts = TrainOptions::new(
+        cfg.clone(),
+        data,
+        dir,
+        Length::Steps(CALIBRATION_STEPS),
         seed,
-        resume: false,
-        checkpoint_every: 0,
-        validate: false,
-        backbone_weights: None,
-        init: None,
-        stop_after: None,
-        deadline: None,
-        skip_bad_frames: false,
-    };
+    );
     let mut pace = StepPace::default();
     train::<f32>(&opts, &mut |e| pace.see(&e))?;
     let _ = std::fs::remove_dir_all(dir);
@@ -194,23 +185,17 @@ pub fn run(opts: &DemoOptions, on_event: &mut dyn FnMut(DemoEvent)) -> Result<De
 
     on_event(DemoEvent::Phase("training"));
     let topts = TrainOptions {
-        config: cfg.clone(),
-        data: data.clone(),
-        layout: Layout::Scannet,
-        out: run_dir.clone(),
-        length: Length::Steps(steps),
-        seed: opts.seed,
-        resume: false,
-        checkpoint_every: 0,
-        validate: false,
-        backbone_weights: None,
-        init: None,
-        stop_after: None,
         deadline: opts
             .steps
             .is_none()
             .then(|| Instant::now() + std::time::Duration::from_secs_f64(train_end)),
-        skip_bad_frames: false,
+        ..TrainOptions::new(
+            cfg.clone(),
+            &data,
+            &run_dir,
+            Length::Steps(steps),
+            opts.seed,
+        )
     };
     let mut pace = StepPace::default();
     let summary = train::<f32>(&topts, &mut |e| {

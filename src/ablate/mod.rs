@@ -247,20 +247,10 @@ fn run_options(
     init: Option<PathBuf>,
 ) -> TrainOptions {
     TrainOptions {
-        config: cfg,
-        data: data.to_path_buf(),
-        layout: Layout::Scannet,
-        out: dir.to_path_buf(),
-        length: Length::Steps(steps),
-        seed,
         resume: !crate::train::checkpoint::list(&dir.join("checkpoints")).is_empty(),
         checkpoint_every: 50,
-        validate: false,
-        backbone_weights: None,
         init,
-        stop_after: None,
-        deadline: None,
-        skip_bad_frames: false,
+        ..TrainOptions::new(cfg, data, dir, Length::Steps(steps), seed)
     }
 }
 

@@ -66,6 +66,30 @@ pub struct TrainOptions {
     pub skip_bad_frames: bool,
 }
 
+impl TrainOptions {
+    /// A run of `config` for `length` on the ScanNet-layout data at `data` into `out` with `seed`, and the
+    /// defaults of `train` without flags: a fresh start (no resume, no initial weights), checkpoints at epoch
+    /// ends and at the end, no validation, no deadline, bad frames stopping the run.
+    pub fn new(config: Config, data: &Path, out: &Path, length: Length, seed: u64) -> Self {
+        Self {
+            config,
+            data: data.to_path_buf(),
+            layout: Layout::Scannet,
+            out: out.to_path_buf(),
+            length,
+            seed,
+            resume: false,
+            checkpoint_every: 0,
+            validate: false,
+            backbone_weights: None,
+            init: None,
+            stop_after: None,
+            deadline: None,
+            skip_bad_frames: false,
+        }
+    }
+}
+
 /// Progress after each step.
 #[derive(Clone, Debug)]
 pub struct StepReport {

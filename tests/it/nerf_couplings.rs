@@ -227,22 +227,7 @@ fn make_rooms(dir: &Path, scenes: usize, seed: u64) {
 }
 
 fn run_opts(cfg: Config, data: &Path, out: &Path, steps: u64) -> TrainOptions {
-    TrainOptions {
-        config: cfg,
-        data: data.to_path_buf(),
-        layout: Layout::Scannet,
-        out: out.to_path_buf(),
-        length: Length::Steps(steps),
-        seed: 3,
-        resume: false,
-        checkpoint_every: 0,
-        validate: false,
-        backbone_weights: None,
-        init: None,
-        stop_after: None,
-        deadline: None,
-        skip_bad_frames: false,
-    }
+    TrainOptions::new(cfg, data, out, Length::Steps(steps), 3)
 }
 
 #[test]

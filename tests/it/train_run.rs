@@ -25,22 +25,7 @@ fn make_data(dir: &Path, scenes: usize, views: usize) {
 }
 
 fn options(data: &Path, out: &Path, cfg: Config, steps: u64) -> TrainOptions {
-    TrainOptions {
-        config: cfg,
-        data: data.to_path_buf(),
-        layout: Layout::Scannet,
-        out: out.to_path_buf(),
-        length: Length::Steps(steps),
-        seed: 11,
-        resume: false,
-        checkpoint_every: 0,
-        validate: false,
-        backbone_weights: None,
-        init: None,
-        stop_after: None,
-        deadline: None,
-        skip_bad_frames: false,
-    }
+    TrainOptions::new(cfg, data, out, Length::Steps(steps), 11)
 }
 
 /// A freshly initialised `tiny` model (seed 1) and its AdamW, for checkpoint writes.
