@@ -312,6 +312,15 @@ pub struct TrainConfig {
     pub keep_checkpoints: usize,
 }
 
+impl TrainConfig {
+    /// Stretches the epochs and milestones over `steps` steps on `n_train` scenes: `repeat` = steps / (epochs ·
+    /// scenes), rounded, at least one pass (the demo and the ablation rows train a fixed number of steps).
+    pub fn fit_repeat(&mut self, steps: u64, n_train: usize) {
+        let per_epoch = (steps as f64 / self.epochs as f64).max(1.0);
+        self.repeat = ((per_epoch / n_train as f64).round() as usize).max(1);
+    }
+}
+
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {

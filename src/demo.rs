@@ -179,9 +179,7 @@ pub fn run(opts: &DemoOptions, on_event: &mut dyn FnMut(DemoEvent)) -> Result<De
     let sps = loop_step_seconds(&cfg, &data, opts.seed, &opts.out.join("calibration"))?;
     let (steps, train_end) =
         plan_steps(opts, &cfg, sps, n_val, budget - t0.elapsed().as_secs_f64());
-    // fit the config's epochs to the step count: repeat = steps / (epochs · scenes), at least one pass
-    let per_epoch = (steps as f64 / cfg.train.epochs as f64).max(1.0);
-    cfg.train.repeat = ((per_epoch / n_train as f64).round() as usize).max(1);
+    cfg.train.fit_repeat(steps, n_train);
 
     on_event(DemoEvent::Phase("training"));
     let topts = TrainOptions {

@@ -83,7 +83,8 @@ pub fn trace_tensors<T: Float>(
     batch: &ViewBatch,
 ) -> Result<Vec<NamedArray>> {
     let (det, store) = Detector::new::<T>(config, seed);
-    let ctx = Ctx::new(&store, true);
+    // the pass of training step 0 (schedules inside the model, such as the gate's warm-up, at their start)
+    let ctx = Ctx::new(&store, true).at_step(0);
     let out = det.forward(&ctx, batch);
     let total = out.total_loss();
     total.backward();

@@ -229,13 +229,6 @@ fn prepare_data(opts: &AblateOptions, base: &Config) -> Result<(PathBuf, usize, 
     Ok((data, n_train, val))
 }
 
-/// Stretches the base's epochs and milestones over `steps` steps on `n_train` rooms (`train.repeat` fitted), as
-/// the demo does.
-fn fit_repeat(cfg: &mut Config, steps: u64, n_train: usize) {
-    let per_epoch = (steps as f64 / cfg.train.epochs as f64).max(1.0);
-    cfg.train.repeat = ((per_epoch / n_train as f64).round() as usize).max(1);
-}
-
 /// Options of one `train` run of the ablation (no validation, a checkpoint every 50 steps, resumed when the
 /// folder has one).
 fn run_options(
@@ -287,7 +280,7 @@ pub(super) fn pretrain(
             opts.pretrain_steps
         )));
         let mut cfg = row_config(base, row)?;
-        fit_repeat(&mut cfg, opts.pretrain_steps, n_train);
+        cfg.train.fit_repeat(opts.pretrain_steps, n_train);
         let topts = run_options(cfg, &data, &dir, opts.pretrain_steps, 0, None);
         let summary = train::<f32>(&topts, &mut |e| on_event(AblateEvent::Train(e)))?;
         write_json(&done, &summary.checkpoint)?;
@@ -407,7 +400,7 @@ pub fn run(opts: &AblateOptions, on_event: &mut dyn FnMut(AblateEvent)) -> Resul
             total: runs.len(),
         });
         let mut cfg = configs[r].clone();
-        fit_repeat(&mut cfg, opts.steps, n_train);
+        cfg.train.fit_repeat(opts.steps, n_train);
         // the pretrained protocol: the row's fusion's start, fine-tuned at the reference's rates
         let init = starts
             .iter()

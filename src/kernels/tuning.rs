@@ -2,8 +2,9 @@
 //! read and documented here once (docs/architecture.md, "Tuning"). The kernels ask this module; nothing else
 //! reads the environment. `go-n3rdet info` prints [`report`], the value of each in force, and every program
 //! of ours calls [`check_environment`] first, so a misspelt value is refused with an error instead of being
-//! ignored. None of the knobs changes a result: each picks among paths with the same bits (the tests in
-//! tests/it/kernel_reference.rs compare them). How the rules were measured is in docs/performance-log.md.
+//! ignored. The SIMD, direct and broadcast knobs and the choice between our two GEMM microkernels pick among
+//! paths with the same bits (tests/it/kernel_reference.rs and tests/it/packed_gemm.rs compare them);
+//! `GO_N3RDET_GEMM=faer` runs faer's GEMM, whose sums round differently. How the rules were measured is in docs/performance-log.md.
 
 use std::sync::OnceLock;
 

@@ -91,6 +91,10 @@ fn the_gate_is_one_at_step_zero_of_the_warm_up_and_alpha_after_it() {
     };
     assert_eq!(at(0), o0.loss("cls_loss").unwrap().item());
     assert_ne!(at(4), o0.loss("cls_loss").unwrap().item());
+    // a trace is the pass of training step 0, so it sees the open gate too
+    let arrays = go_n3rdet::interchange::trace_tensors::<f64>(&cfg, 1, &batch).unwrap();
+    let traced = arrays.iter().find(|a| a.name == "loss.cls_loss").unwrap();
+    assert_eq!(traced.data, [at(0)]);
 }
 
 /// Mean opacity and the share of exactly-zero opacities at initialisation.
@@ -105,18 +109,9 @@ fn opacity_at_init(cfg: &Config) -> (f64, f64) {
         .unwrap()
         .1
         .to_vec();
-    let seen: Vec<f64> = a.into_iter().filter(|&x| x > 0.0).collect();
-    let n = out
-        .intermediates
-        .iter()
-        .find(|x| x.0 == "nerf.voxel_opacity")
-        .unwrap()
-        .1
-        .numel();
-    (
-        seen.iter().sum::<f64>() / n as f64,
-        1.0 - seen.len() as f64 / n as f64,
-    )
+    let n = a.len() as f64;
+    let open = a.iter().filter(|&&x| x > 0.0).count() as f64;
+    (a.iter().sum::<f64>() / n, 1.0 - open / n)
 }
 
 #[test]
