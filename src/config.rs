@@ -310,6 +310,14 @@ pub struct TrainConfig {
     pub repeat: usize,
     /// Checkpoints kept in a run directory (the newest N).
     pub keep_checkpoints: usize,
+    /// Scenes per optimiser step (docs/decisions.md, "Batches"): their gradients are averaged in scene order,
+    /// BN statistics stay per scene. An epoch is ⌊scenes · repeat / batch_size⌋ steps.
+    #[serde(default = "one")]
+    pub batch_size: usize,
+}
+
+fn one() -> usize {
+    1
 }
 
 impl TrainConfig {
@@ -333,6 +341,7 @@ impl Default for TrainConfig {
             gamma: 0.1,
             repeat: 8,
             keep_checkpoints: 2,
+            batch_size: 1,
         }
     }
 }
@@ -595,8 +604,14 @@ impl TrainConfig {
                 "train.weight_decay, train.backbone_lr_mult and train.grad_clip must be non-negative",
             );
         }
-        if self.epochs == 0 || self.repeat == 0 || self.keep_checkpoints == 0 {
-            return bad("train.epochs, train.repeat and train.keep_checkpoints must be positive");
+        if self.epochs == 0
+            || self.repeat == 0
+            || self.keep_checkpoints == 0
+            || self.batch_size == 0
+        {
+            return bad(
+                "train.epochs, train.repeat, train.keep_checkpoints and train.batch_size must be positive",
+            );
         }
         if self.milestones.windows(2).any(|w| w[0] >= w[1]) {
             return bad(format!(

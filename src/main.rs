@@ -38,7 +38,8 @@ struct Cli {
 enum Cmd {
     /// Print the thread count, the detected SIMD level and the build profile.
     Info,
-    /// Print a preset's TOML (to copy and edit), or validate a config file and print it normalised.
+    /// Print a preset's TOML (to copy and edit), or validate a config file and print it normalised; the
+    /// parameter count on stderr.
     Config {
         /// Preset name (tiny, imvoxelnet-r50) or a TOML file.
         preset: String,
@@ -88,6 +89,7 @@ fn run(cmd: Cmd) -> Result<()> {
                 go_n3rdet::kernels::simd::Isa::detected().name()
             );
             say!("profile: {}", build_profile());
+            say!("mpi: {}", cli::mpi_info());
             say!("environment knobs (docs/architecture.md, \"Tuning\"):");
             for (k, v) in go_n3rdet::kernels::tuning::report() {
                 say!("  {}={v}  [{}] {}", k.var, k.values, k.about);
@@ -99,10 +101,18 @@ fn run(cmd: Cmd) -> Result<()> {
             Ok(())
         }
         Cmd::Config { preset } => {
+            let cfg = Config::load(&preset)?;
             match Config::preset_text(&preset) {
                 Some(text) => say_raw!("{text}"),
-                None => say_raw!("{}", Config::load(&preset)?.to_toml()),
+                None => say_raw!("{}", cfg.to_toml()),
             }
+            // on stderr, so that the TOML can be redirected to a file as it is
+            let (_, store) = go_n3rdet::model::detector::Detector::new::<f32>(&cfg, 0);
+            let (trainable, all) = store.count();
+            eprintln!(
+                "{}: {all} parameters, {trainable} of them trainable",
+                cfg.name
+            );
             Ok(())
         }
         Cmd::Synth(a) => cmd_synth(a),

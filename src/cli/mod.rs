@@ -25,6 +25,7 @@ use go_n3rdet::data::{Layout, detect_layout};
 use go_n3rdet::error::Result;
 use go_n3rdet::model::detector::Detector;
 use go_n3rdet::train::checkpoint::{self, Checkpoint};
+use go_n3rdet::train::collective::{Collective, Single};
 use go_n3rdet::train::trainer::StepReport;
 use indicatif::{ProgressBar, ProgressStyle};
 
@@ -100,6 +101,39 @@ pub fn loss_terms(r: &StepReport) -> String {
         .map(|(n, v)| format!("{}={v:.3}", n.trim_end_matches("_loss")))
         .collect::<Vec<_>>()
         .join(" ")
+}
+
+/// The processes of this run: the ranks of an MPI job when an MPI launcher started this binary and it was
+/// built with the `mpi` feature, else this process alone.
+pub fn processes() -> Result<Box<dyn Collective>> {
+    #[cfg(feature = "mpi")]
+    if go_n3rdet::train::mpi::launched_by_mpi() {
+        return Ok(Box::new(go_n3rdet::train::mpi::MpiWorld::init()?));
+    }
+    Ok(Box::new(Single))
+}
+
+/// Runs `job` on the processes `comm`. With more than one, a failure ends every rank (`MPI_Abort`), since
+/// the others may be waiting for this one in an exchange; the error is printed first, with the rank.
+pub fn run_shared<R>(comm: &dyn Collective, job: impl FnOnce() -> Result<R>) -> Result<R> {
+    match job() {
+        Err(e) if comm.size() > 1 => {
+            eprintln!("error ({}): {e}", comm.describe());
+            comm.abort(1)
+        }
+        r => r,
+    }
+}
+
+/// What `info` says about multi-process training.
+pub fn mpi_info() -> String {
+    #[cfg(feature = "mpi")]
+    return format!(
+        "built with the mpi feature: {} (start with mpirun or srun)",
+        go_n3rdet::train::mpi::library()
+    );
+    #[cfg(not(feature = "mpi"))]
+    "not built (cargo build --release --features mpi; README \"Training on a cluster\")".to_string()
 }
 
 /// A checkpoint and the model its config describes.

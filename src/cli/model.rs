@@ -10,14 +10,15 @@ use go_n3rdet::data::pipeline::prepare;
 use go_n3rdet::data::read_scene;
 use go_n3rdet::error::{Error, Result};
 use go_n3rdet::eval::detect::{
-    format_table, predict_scenes, render_pipeline, render_scenes, render_scores, score, to_json,
+    format_table, predict_scenes, predict_shared, render_pipeline, render_scenes, render_scores,
+    score, to_json,
 };
 use go_n3rdet::train::trainer::load_split;
 use go_n3rdet::viz::preview::detection_sheet;
 use go_n3rdet::viz::render_sheet;
 use serde_json::json;
 
-use super::{LayoutArg, layout_of, load_model, progress_bar};
+use super::{LayoutArg, layout_of, load_model, processes, progress_bar, run_shared};
 
 /// Flags of `eval`.
 #[derive(Args)]
@@ -90,12 +91,19 @@ pub fn cmd_eval(a: EvalArgs) -> Result<()> {
     let layout = layout_of(a.layout, &a.data);
     let (ck, det) = load_model(&a.checkpoint)?;
     let scenes = load_split(&a.data, &a.split, layout)?;
+    let comm = processes()?;
+    let comm = comm.as_ref();
     let bar = progress_bar("eval {bar:30} {pos}/{len} scenes  {elapsed}");
-    bar.set_length(scenes.len() as u64);
-    let preds = predict_scenes(&det, &ck.store, &scenes, &mut |d, _| {
-        bar.set_position(d as u64)
+    let preds = run_shared(comm, || {
+        predict_shared(&det, &ck.store, &scenes, comm, &mut |d, n| {
+            bar.set_length(n as u64);
+            bar.set_position(d as u64)
+        })
     })?;
     bar.finish_and_clear();
+    if !comm.is_root() {
+        return Ok(()); // rank 0 reports
+    }
     let r = score(&preds, &scenes);
     let classes = scenes[0].classes.clone();
     say_raw!("{}", format_table(&r, &classes));

@@ -10,9 +10,12 @@ use go_n3rdet::ablate::{AblateEvent, AblateOptions};
 use go_n3rdet::config::Config;
 use go_n3rdet::demo::{DemoEvent, DemoOptions};
 use go_n3rdet::error::Result;
-use go_n3rdet::train::trainer::{Event, Length, StepReport, TrainOptions, train};
+use go_n3rdet::train::collective::Collective;
+use go_n3rdet::train::trainer::{Event, Length, StepReport, TrainOptions, train_on};
 
-use super::{DtypeArg, LayoutArg, layout_of, loss_terms, note, progress_bar};
+use super::{
+    DtypeArg, LayoutArg, layout_of, loss_terms, note, processes, progress_bar, run_shared,
+};
 
 /// Flags of `train`.
 #[derive(Args)]
@@ -58,6 +61,10 @@ pub struct TrainArgs {
     /// backbone x0.1, clip 35, stem and layer1 frozen, BN in eval mode.
     #[arg(long)]
     finetune: bool,
+    /// Scenes per optimiser step, their gradients averaged in scene order (default: the config's
+    /// train.batch_size). Under mpirun the ranks share each batch; their count must divide it.
+    #[arg(long, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
+    batch_size: Option<usize>,
     /// Layout (default: detected).
     #[arg(long, value_enum)]
     layout: Option<LayoutArg>,
@@ -139,6 +146,9 @@ pub fn cmd_train(a: TrainArgs) -> Result<()> {
     if a.finetune {
         config.use_finetune_protocol();
     }
+    if let Some(b) = a.batch_size {
+        config.train.batch_size = b;
+    }
     let opts = TrainOptions {
         config,
         layout: layout_of(a.layout, &a.data),
@@ -159,10 +169,11 @@ pub fn cmd_train(a: TrainArgs) -> Result<()> {
         deadline: None,
         skip_bad_frames: a.skip_bad_frames,
     };
-    match a.dtype {
-        DtypeArg::F32 => train_with::<f32>(&opts),
-        DtypeArg::F64 => train_with::<f64>(&opts),
-    }
+    let comm = processes()?;
+    run_shared(comm.as_ref(), || match a.dtype {
+        DtypeArg::F32 => train_with::<f32>(&opts, comm.as_ref()),
+        DtypeArg::F64 => train_with::<f64>(&opts, comm.as_ref()),
+    })
 }
 
 /// The full log line of a step, printed when there is no terminal for the bar.
@@ -183,15 +194,26 @@ fn step_line(r: &StepReport) -> String {
     )
 }
 
-fn train_with<T: Float>(opts: &TrainOptions) -> Result<()> {
+fn train_with<T: Float>(opts: &TrainOptions, comm: &dyn Collective) -> Result<()> {
+    if !comm.is_root() {
+        // rank 0 reports for the run; the others say only what goes wrong
+        train_on::<T>(opts, comm, &mut |_| {})?;
+        return Ok(());
+    }
     let bar = progress_bar("{bar:30} {pos}/{len} steps  {elapsed} (eta {eta})  {msg}");
     let mut rate = 0.0f64;
-    let summary = train::<T>(opts, &mut |ev| match ev {
+    let summary = train_on::<T>(opts, comm, &mut |ev| match ev {
         Event::Start(done, total) => {
             bar.set_length(total);
             bar.set_position(done);
             if done > 0 {
                 note(&bar, format!("resuming at step {done}"));
+            }
+            if comm.size() > 1 {
+                note(
+                    &bar,
+                    format!("{} processes share each batch (MPI)", comm.size()),
+                );
             }
         }
         Event::Step(r) => {

@@ -12,6 +12,7 @@ use crate::model::detector::Detector;
 use crate::model::head::Detection;
 use crate::nn::{Ctx, ParamStore};
 use crate::tensor::Float;
+use crate::train::collective::{Collective, Single};
 
 /// The IoU thresholds reported everywhere.
 pub const THRESHOLDS: [f64; 2] = [0.25, 0.5];
@@ -40,7 +41,7 @@ pub fn test_seed(i: usize) -> u64 {
 }
 
 /// One scene's predictions.
-#[derive(Clone, Debug, serde::Serialize)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct ScenePrediction {
     /// Scene id.
     pub scene: String,
@@ -57,12 +58,26 @@ pub fn predict_scenes<T: Float>(
     scenes: &[std::sync::Arc<Scene>],
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<Vec<ScenePrediction>> {
-    let jobs = scenes
+    predict_shared(det, store, scenes, &Single, progress)
+}
+
+/// [`predict_scenes`] shared by the processes of `comm` (docs/distributed.md): rank r predicts scenes r, r + N,
+/// r + 2N, ... (each with its own test seed, so a scene's detections do not depend on who predicts it), and every
+/// rank gets all predictions in scene order. `progress` counts this rank's scenes.
+pub fn predict_shared<T: Float>(
+    det: &Detector,
+    store: &ParamStore<T>,
+    scenes: &[std::sync::Arc<Scene>],
+    comm: &dyn Collective,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<Vec<ScenePrediction>> {
+    let (n, r) = (comm.size(), comm.rank());
+    let mine: Vec<usize> = (r..scenes.len()).step_by(n).collect();
+    let jobs = mine
         .iter()
-        .enumerate()
-        .map(|(i, s)| (s.clone(), test_seed(i)))
+        .map(|&i| (scenes[i].clone(), test_seed(i)))
         .collect();
-    let mut out = Vec::with_capacity(scenes.len());
+    let mut out = Vec::with_capacity(mine.len());
     for batch in Prefetcher::new(jobs, test_pipeline(&det.cfg), false) {
         let batch = batch?;
         let ctx = Ctx::new(store, false);
@@ -72,9 +87,59 @@ pub fn predict_scenes<T: Float>(
             detections: o.detections,
             source_frames: batch.source_frames.clone(),
         });
-        progress(out.len(), scenes.len());
+        progress(out.len(), mine.len());
     }
-    Ok(out)
+    if n == 1 {
+        return Ok(out);
+    }
+    // floats as their bits: the gathered predictions are exactly the ones computed
+    let bits: Vec<serde_json::Value> = out.iter().map(prediction_bits).collect();
+    let mine_json = serde_json::to_vec(&bits).expect("predictions serialise");
+    let mut all: Vec<Option<ScenePrediction>> = vec![None; scenes.len()];
+    for (rank, bytes) in comm.all_gather(&mine_json).iter().enumerate() {
+        let preds: Vec<serde_json::Value> =
+            serde_json::from_slice(bytes).expect("predictions from a rank");
+        for (k, p) in preds.iter().enumerate() {
+            all[rank + k * n] = Some(prediction_from_bits(p));
+        }
+    }
+    Ok(all
+        .into_iter()
+        .map(|p| p.expect("every scene predicted"))
+        .collect())
+}
+
+fn prediction_bits(p: &ScenePrediction) -> serde_json::Value {
+    let b = |x: &[f64]| x.iter().map(|v| v.to_bits()).collect::<Vec<u64>>();
+    let dets: Vec<serde_json::Value> = p
+        .detections
+        .iter()
+        .map(|d| serde_json::json!([b(&d.center), b(&d.size), d.score.to_bits(), d.label]))
+        .collect();
+    serde_json::json!({"scene": p.scene, "frames": p.source_frames, "dets": dets})
+}
+
+fn prediction_from_bits(v: &serde_json::Value) -> ScenePrediction {
+    let f = |x: &serde_json::Value| f64::from_bits(x.as_u64().expect("bits"));
+    let v3 = |x: &serde_json::Value| -> [f64; 3] {
+        let a = x.as_array().expect("3 values");
+        [f(&a[0]), f(&a[1]), f(&a[2])]
+    };
+    ScenePrediction {
+        scene: v["scene"].as_str().expect("scene").to_string(),
+        source_frames: serde_json::from_value(v["frames"].clone()).expect("frames"),
+        detections: v["dets"]
+            .as_array()
+            .expect("detections")
+            .iter()
+            .map(|d| Detection {
+                center: v3(&d[0]),
+                size: v3(&d[1]),
+                score: f(&d[2]),
+                label: d[3].as_u64().expect("label") as usize,
+            })
+            .collect(),
+    }
 }
 
 /// mAP@0.25 / 0.5 of predictions against their scenes' GT.

@@ -10,7 +10,7 @@ use super::simd::Isa;
 use crate::tensor::Float;
 
 /// Batch statistics of a training-mode batch norm, for the running-stat update.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct BatchStats {
     /// Per-channel mean.
     pub mean: Vec<f64>,

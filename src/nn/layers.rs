@@ -287,14 +287,7 @@ impl BatchNorm {
         } else {
             x.batch_norm_train(&g, &b, BN_EPS)
         };
-        let (mut m2, mut v2) = self.running(ctx);
-        st.update_running(&mut m2, &mut v2, BN_MOMENTUM);
-        let c = m2.len();
-        let nb = ctx.p(&n("num_batches_tracked")).item().as_f64() + 1.0;
-        let mut up = ctx.buffer_updates.borrow_mut();
-        up.push((n("running_mean"), Tensor::from_f64s(&m2, &[c])));
-        up.push((n("running_var"), Tensor::from_f64s(&v2, &[c])));
-        up.push((n("num_batches_tracked"), Tensor::from_f64s(&[nb], &[])));
+        ctx.bn_stats.borrow_mut().push((self.name.clone(), st));
         y
     }
 
@@ -318,11 +311,46 @@ impl BatchNorm {
     }
 
     fn running<T: Float>(&self, ctx: &Ctx<T>) -> (Vec<f64>, Vec<f64>) {
-        (
-            ctx.p(&format!("{}.running_mean", self.name)).to_f64_vec(),
-            ctx.p(&format!("{}.running_var", self.name)).to_f64_vec(),
-        )
+        running_of(ctx.store, &self.name)
     }
+}
+
+fn running_of<T: Float>(store: &ParamStore<T>, name: &str) -> (Vec<f64>, Vec<f64>) {
+    (
+        store.get(&format!("{name}.running_mean")).to_f64_vec(),
+        store.get(&format!("{name}.running_var")).to_f64_vec(),
+    )
+}
+
+/// Writes the running-statistics updates of one training pass into `store` (PyTorch's update with momentum
+/// [`BN_MOMENTUM`], `num_batches_tracked` + 1). Every new value is computed from the store as it was before
+/// this pass, then all are written, so a layer applied twice in one pass keeps its last update. A batch of
+/// scenes applies its passes one after another in scene order (docs/decisions.md, "Batches").
+pub fn apply_running_stats<T: Float>(
+    store: &mut ParamStore<T>,
+    stats: &[(String, crate::kernels::norm::BatchStats)],
+) -> crate::error::Result<()> {
+    let mut updates = Vec::with_capacity(3 * stats.len());
+    for (name, st) in stats {
+        let (mut m2, mut v2) = running_of(store, name);
+        st.update_running(&mut m2, &mut v2, BN_MOMENTUM);
+        let c = m2.len();
+        let nb = store
+            .get(&format!("{name}.num_batches_tracked"))
+            .item()
+            .as_f64()
+            + 1.0;
+        updates.push((format!("{name}.running_mean"), Tensor::from_f64s(&m2, &[c])));
+        updates.push((format!("{name}.running_var"), Tensor::from_f64s(&v2, &[c])));
+        updates.push((
+            format!("{name}.num_batches_tracked"),
+            Tensor::from_f64s(&[nb], &[]),
+        ));
+    }
+    for (n, v) in updates {
+        store.set(&n, v)?;
+    }
+    Ok(())
 }
 
 /// A trainable linear layer `name.weight` (out, in) + `name.bias` (every linear layer of the model has both).

@@ -173,14 +173,15 @@ impl<T: Float> ParamStore<T> {
     }
 }
 
-/// Forward-pass context: the store, train/eval mode, and the BN running-stat updates produced in training.
+/// Forward-pass context: the store, train/eval mode, and the BN batch statistics produced in training.
 pub struct Ctx<'a, T: Float> {
     /// The parameters.
     pub store: &'a ParamStore<T>,
     /// Training mode (batch statistics in non-frozen BN).
     pub training: bool,
-    /// (name, new value) of buffers to write back after the step.
-    pub buffer_updates: RefCell<Vec<(String, Tensor<T>)>>,
+    /// (layer name, batch statistics) of every training-mode batch norm of the pass, in call order: the
+    /// running-statistics updates that [`layers::apply_running_stats`] writes after the step.
+    pub bn_stats: RefCell<Vec<(String, crate::kernels::norm::BatchStats)>>,
     /// The training step this pass belongs to (0-based), for schedules inside the model such as the opacity
     /// gate's warm-up; `None` outside the training loop (evaluation, traces), where they count as finished.
     pub step: Option<u64>,
@@ -192,7 +193,7 @@ impl<'a, T: Float> Ctx<'a, T> {
         Self {
             store,
             training,
-            buffer_updates: RefCell::new(Vec::new()),
+            bn_stats: RefCell::new(Vec::new()),
             step: None,
         }
     }
@@ -204,11 +205,5 @@ impl<'a, T: Float> Ctx<'a, T> {
     /// Parameter by name.
     pub fn p(&self, name: &str) -> Tensor<T> {
         self.store.get(name)
-    }
-    /// Writes the collected buffer updates into `store`.
-    pub fn apply_buffer_updates(self, store: &mut ParamStore<T>) {
-        for (n, v) in self.buffer_updates.into_inner() {
-            store.set(&n, v).expect("buffer update");
-        }
     }
 }

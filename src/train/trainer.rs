@@ -16,10 +16,11 @@ use crate::data::{Layout, Scene};
 use crate::error::{Error, Result};
 use crate::eval::map::MapResult;
 use crate::model::detector::Detector;
-use crate::nn::{Ctx, ParamStore};
+use crate::nn::ParamStore;
 use crate::tensor::{Float, SeededRng};
 use crate::train::checkpoint::{self, RunState};
-use crate::train::optim::{AdamW, AdamWConfig, clip_grad_norm, multistep_lr};
+use crate::train::collective::{Collective, Single, Traffic, agree, fnv1a};
+use crate::train::optim::{AdamW, AdamWConfig, multistep_lr};
 
 /// How long to train.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -107,6 +108,8 @@ pub struct StepReport {
     pub grad_norm: f64,
     /// Seconds of this step.
     pub seconds: f64,
+    /// What this rank exchanged in the step when several processes share it (docs/distributed.md).
+    pub exchange: Option<Traffic>,
 }
 
 /// Events reported to the caller.
@@ -254,88 +257,109 @@ pub fn validate<T: Float>(
     store: &ParamStore<T>,
     scenes: &[Arc<Scene>],
 ) -> Result<MapResult> {
-    let preds = crate::eval::detect::predict_scenes(det, store, scenes, &mut |_, _| {})?;
+    validate_shared(det, store, scenes, &Single)
+}
+
+/// [`validate`] with the scenes shared by the processes of `comm`; every rank gets the result.
+pub fn validate_shared<T: Float>(
+    det: &Detector,
+    store: &ParamStore<T>,
+    scenes: &[Arc<Scene>],
+    comm: &dyn Collective,
+) -> Result<MapResult> {
+    let preds = crate::eval::detect::predict_shared(det, store, scenes, comm, &mut |_, _| {})?;
     Ok(crate::eval::detect::score(&preds, scenes))
 }
 
-/// Trains (or resumes) a run. Every step is reported through `on_event`.
+/// Trains (or resumes) a run in this process. Every step is reported through `on_event`.
 pub fn train<T: Float>(
     opts: &TrainOptions,
     on_event: &mut dyn FnMut(Event),
 ) -> Result<TrainSummary> {
-    let t0 = Instant::now();
-    let (train_scenes, val_scenes) = training_scenes(opts, on_event)?;
-    let ckpt_dir = opts.out.join("checkpoints");
-    std::fs::create_dir_all(&ckpt_dir)
-        .map_err(|e| Error::at(&ckpt_dir, format!("cannot create run directory: {e}")))?;
-    let log_path = opts.out.join("log.jsonl");
-    let val_path = opts.out.join("val.jsonl");
+    train_on::<T>(opts, &Single, on_event)
+}
 
+/// Steps between the ranks' checks that their weights agree (docs/distributed.md).
+pub const AGREE_EVERY: u64 = 50;
+
+/// Trains (or resumes) a run whose batches the processes of `comm` share (docs/distributed.md): rank r runs
+/// scenes r·b .. (r+1)·b of every batch of B = ranks · b scenes, and every rank applies the same update. Rank 0
+/// alone writes the run directory. The result is bit-identical at every rank count that divides B.
+pub fn train_on<T: Float>(
+    opts: &TrainOptions,
+    comm: &dyn Collective,
+    on_event: &mut dyn FnMut(Event),
+) -> Result<TrainSummary> {
+    let t0 = Instant::now();
+    let root = comm.is_root();
+    let (train_scenes, val_scenes) = training_scenes(opts, on_event)?;
+    let [ckpt_dir, log_path, val_path] = run_files(&opts.out, root)?;
     let (cfg, mut store, mut opt, mut state, init) =
-        initial_state::<T>(opts, &ckpt_dir, &log_path, &val_path)?;
-    if let Some(r) = &init {
-        let text = serde_json::to_string_pretty(r).expect("the init report serialises");
-        crate::data::io::write_atomic(&opts.out.join("init.json"), text.as_bytes())?;
-        on_event(Event::Note(&init_note(r)));
+        initial_state::<T>(opts, &ckpt_dir, &log_path, &val_path, root)?;
+    if let Some(r) = init.as_ref().filter(|_| root) {
+        write_init_report(opts, r, on_event)?;
     }
     let (det, _) = Detector::new::<T>(&cfg, 0);
     let tc = cfg.train.clone();
-    let spe = (train_scenes.len() * tc.repeat) as u64;
+    let (batch, per_rank) = (tc.batch_size, scenes_per_rank(tc.batch_size, comm)?);
+    let spe = steps_per_epoch(train_scenes.len(), tc.repeat, batch)?;
     let total = total_steps(opts, spe);
-    write_manifest(opts, T::NAME, &cfg, &train_scenes, spe, total)?;
+    check_ranks_agree(comm, &cfg, &train_scenes, &store, state.step)?;
+    if root {
+        write_manifest(opts, T::NAME, &cfg, &train_scenes, spe, total)?;
+    }
     on_event(Event::Start(state.step, total));
 
     let mut last_ckpt: Option<PathBuf> = checkpoint::list(&ckpt_dir).last().map(|c| c.1.clone());
     let mut last_val = None;
-    let mut stop = opts.stop_after.unwrap_or(u64::MAX).min(total);
-    let mut stopped_at_deadline = false;
+    let asked = opts.stop_after.unwrap_or(u64::MAX).min(total);
+    let mut stop = asked;
     let save = |store: &ParamStore<T>, opt: &AdamW<T>, state: &RunState| -> Result<PathBuf> {
         let p = ckpt_dir.join(checkpoint::file_name(state.step));
-        checkpoint::save(&p, &cfg, store, opt, state)?;
-        checkpoint::prune(&ckpt_dir, tc.keep_checkpoints)?;
+        if root {
+            checkpoint::save(&p, &cfg, store, opt, state)?;
+            checkpoint::prune(&ckpt_dir, tc.keep_checkpoints)?;
+        }
         Ok(p)
     };
+    let mine = comm.rank() * per_rank..(comm.rank() + 1) * per_rank;
     while state.step < stop {
         let mut epoch_rng = SeededRng::from_state(&state.data_rng);
         let plan = epoch_plan(train_scenes.len(), tc.repeat, &mut epoch_rng);
-        let first = (state.step - state.epoch as u64 * spe) as usize;
-        let last = ((stop - state.epoch as u64 * spe) as usize).min(plan.len());
-        let jobs = plan[first..last]
-            .iter()
+        let first = state.step - state.epoch as u64 * spe;
+        let last = (stop - state.epoch as u64 * spe).min(spe);
+        let jobs = (first..last)
+            .flat_map(|k| &plan[k as usize * batch..][mine.clone()])
             .map(|&(s, seed)| (train_scenes[s].clone(), seed))
             .collect();
         let lr = multistep_lr(tc.lr, state.epoch, &tc.milestones, tc.gamma);
-        for batch in Prefetcher::new(jobs, cfg.data.clone(), true) {
-            let batch = match batch {
-                Ok(b) => b,
+        let mut local: Vec<ViewBatch> = Vec::with_capacity(per_rank);
+        for prepared in Prefetcher::new(jobs, cfg.data.clone(), true) {
+            match prepared {
+                Ok(b) => local.push(b),
                 Err(e) => {
                     // a file that passed the screening failed now (changed on disk): keep every completed step
                     let here = ckpt_dir.join(checkpoint::file_name(state.step));
-                    let p = match last_ckpt {
-                        Some(p) if p == here => p,
-                        _ => save(&store, &opt, &state)?,
-                    };
+                    let p = last_ckpt.filter(|p| *p == here);
+                    let p = p.map_or_else(|| save(&store, &opt, &state), Ok)?;
                     return Err(bad_batch_error(&e, state.step, &p));
                 }
-            };
-            let ts = Instant::now();
-            let (losses, grad_norm) = optimizer_step(
+            }
+            if local.len() < per_rank {
+                continue;
+            }
+            let (ts, tr) = (Instant::now(), comm.traffic());
+            let (losses, grad_norm) = super::batch::step(
                 &det,
                 &mut store,
                 &mut opt,
-                &batch,
+                comm,
+                &local,
                 (state.step, lr),
                 tc.grad_clip,
             )
-            .map_err(|e| {
-                let kept = last_ckpt
-                    .as_ref()
-                    .map_or("none yet".to_string(), |p| p.display().to_string());
-                Error::msg(format!(
-                    "step {}: {e}; training stopped. Last good checkpoint: {kept}",
-                    state.step + 1
-                ))
-            })?;
+            .map_err(|e| step_error(&e, state.step, last_ckpt.as_deref()))?;
+            local.clear();
             state.step += 1;
             let report = StepReport {
                 step: state.step,
@@ -345,22 +369,24 @@ pub fn train<T: Float>(
                 losses,
                 grad_norm,
                 seconds: ts.elapsed().as_secs_f64(),
+                exchange: (comm.size() > 1).then(|| comm.traffic().since(tr)),
             };
-            append_line(&log_path, &step_json(&report))?;
-            on_event(Event::Step(&report));
+            record_step(&log_path, root, &report, on_event)?;
             let epoch_done = state.step == (state.epoch as u64 + 1) * spe;
             if epoch_done {
                 state.epoch += 1;
                 state.data_rng = epoch_rng.state();
                 if !val_scenes.is_empty() {
-                    let r = validate_and_log(&det, &store, &val_scenes, &val_path, &state)?;
+                    let r = validate_and_log(&det, &store, (&val_scenes, comm), &val_path, &state)?;
                     on_event(Event::Validation(state.epoch, &r));
                     last_val = Some(r);
                 }
             }
-            if opts.deadline.is_some_and(|d| Instant::now() >= d) && state.step < stop {
-                stop = state.step;
-                stopped_at_deadline = true;
+            if deadline_passed(opts, comm) {
+                stop = stop.min(state.step);
+            }
+            if state.step % AGREE_EVERY == 0 {
+                check_ranks_agree(comm, &cfg, &train_scenes, &store, state.step)?;
             }
             let periodic = opts.checkpoint_every > 0 && state.step % opts.checkpoint_every == 0;
             if epoch_done || periodic || state.step == stop {
@@ -376,7 +402,7 @@ pub fn train<T: Float>(
     if last_ckpt.is_none() {
         last_ckpt = Some(save(&store, &opt, &state)?);
     }
-    if log_path.exists() {
+    if root && log_path.exists() {
         plot_losses(&opts.out)?;
     }
     Ok(TrainSummary {
@@ -384,8 +410,120 @@ pub fn train<T: Float>(
         checkpoint: last_ckpt.expect("a checkpoint exists"),
         last_val,
         seconds: t0.elapsed().as_secs_f64(),
-        stopped_at_deadline,
+        stopped_at_deadline: state.step < asked,
     })
+}
+
+/// Appends a step to the log (rank 0) and reports it.
+fn record_step(
+    log: &Path,
+    root: bool,
+    r: &StepReport,
+    on_event: &mut dyn FnMut(Event),
+) -> Result<()> {
+    if root {
+        append_line(log, &step_json(r))?;
+    }
+    on_event(Event::Step(r));
+    Ok(())
+}
+
+/// The run directory's checkpoint folder (created by rank 0), step log and validation log.
+fn run_files(out: &Path, root: bool) -> Result<[PathBuf; 3]> {
+    let ckpt_dir = out.join("checkpoints");
+    if root {
+        std::fs::create_dir_all(&ckpt_dir)
+            .map_err(|e| Error::at(&ckpt_dir, format!("cannot create run directory: {e}")))?;
+    }
+    Ok([ckpt_dir, out.join("log.jsonl"), out.join("val.jsonl")])
+}
+
+/// Writes what `--init` loaded to `init.json` and says it.
+fn write_init_report(
+    opts: &TrainOptions,
+    r: &crate::nn::weights::InitReport,
+    on_event: &mut dyn FnMut(Event),
+) -> Result<()> {
+    let text = serde_json::to_string_pretty(r).expect("the init report serialises");
+    crate::data::io::write_atomic(&opts.out.join("init.json"), text.as_bytes())?;
+    on_event(Event::Note(&init_note(r)));
+    Ok(())
+}
+
+/// Steps of an epoch of `scenes · repeat` plan entries in batches of `batch` (the tail skipped); none is an error.
+fn steps_per_epoch(scenes: usize, repeat: usize, batch: usize) -> Result<u64> {
+    match (scenes * repeat / batch) as u64 {
+        0 => Err(Error::msg(format!(
+            "train.batch_size = {batch} is larger than an epoch ({scenes} scenes x repeat {repeat})"
+        ))),
+        n => Ok(n),
+    }
+}
+
+/// The error of step `done` + 1, naming the last good checkpoint.
+fn step_error(e: &Error, done: u64, last: Option<&Path>) -> Error {
+    let kept = last.map_or("none yet".to_string(), |p| p.display().to_string());
+    Error::msg(format!(
+        "step {}: {e}; training stopped. Last good checkpoint: {kept}",
+        done + 1
+    ))
+}
+
+/// Scenes of each batch that one rank runs: B / ranks, refused unless the ranks divide B.
+fn scenes_per_rank(batch: usize, comm: &dyn Collective) -> Result<usize> {
+    let n = comm.size();
+    if batch % n != 0 {
+        return Err(Error::msg(format!(
+            "train.batch_size = {batch} cannot be shared by {n} processes: the process count must divide the \
+             batch size (for example --batch-size {})",
+            n * batch.div_ceil(n)
+        )));
+    }
+    Ok(batch / n)
+}
+
+/// Rank 0's deadline decides for every rank, so that they stop at the same step.
+fn deadline_passed(opts: &TrainOptions, comm: &dyn Collective) -> bool {
+    let passed = opts.deadline.is_some_and(|d| Instant::now() >= d);
+    if comm.size() == 1 {
+        return passed;
+    }
+    comm.all_gather(&[u8::from(passed)])[0] == [1]
+}
+
+/// The ranks' fingerprints of the config, the training data and the weights after `step` steps must agree
+/// (checked at the start and every [`AGREE_EVERY`] steps; one process has nothing to check).
+fn check_ranks_agree<T: Float>(
+    comm: &dyn Collective,
+    cfg: &Config,
+    scenes: &[Arc<Scene>],
+    store: &ParamStore<T>,
+    step: u64,
+) -> Result<()> {
+    if comm.size() == 1 {
+        return Ok(());
+    }
+    agree(
+        comm,
+        "config",
+        &format!("{:016x}", fnv1a(cfg.to_toml().into_bytes())),
+    )?;
+    let data = scenes.iter().flat_map(|s| {
+        let frames = s.frames.len() as u64;
+        s.name.bytes().chain(frames.to_le_bytes())
+    });
+    agree(comm, "training data", &format!("{:016x}", fnv1a(data)))?;
+    let weights = store.entries().iter().flat_map(|e| {
+        e.value
+            .data()
+            .iter()
+            .flat_map(|x| x.to_bits_u64().to_le_bytes())
+    });
+    agree(
+        comm,
+        &format!("weights after step {step}"),
+        &format!("{:016x}", fnv1a(weights)),
+    )
 }
 
 /// Loaded scenes, shared with the prefetch thread.
@@ -472,6 +610,7 @@ fn initial_state<T: Float>(
     ckpt_dir: &Path,
     log_path: &Path,
     val_path: &Path,
+    root: bool,
 ) -> Result<Initial<T>> {
     Ok(match checkpoint::list(ckpt_dir).last() {
         Some((_, path)) if opts.resume => {
@@ -483,8 +622,10 @@ fn initial_state<T: Float>(
                 ));
             }
             let opt = ck.optimizer(AdamWConfig::from_train(&ck.config.train), path)?;
-            truncate_log(log_path, ck.state.step)?;
-            truncate_log(val_path, ck.state.step)?;
+            if root {
+                truncate_log(log_path, ck.state.step)?;
+                truncate_log(val_path, ck.state.step)?;
+            }
             (ck.config, ck.store, opt, ck.state, None)
         }
         Some((_, path)) if !opts.resume => {
@@ -516,27 +657,31 @@ fn initial_state<T: Float>(
                 seed: opts.seed,
                 data_rng: SeededRng::new(opts.seed ^ 0xda7a_5eed).state(),
             };
-            for p in [log_path, val_path] {
-                let _ = std::fs::remove_file(p);
+            if root {
+                for p in [log_path, val_path] {
+                    let _ = std::fs::remove_file(p);
+                }
             }
             (cfg, store, opt, state, init)
         }
     })
 }
 
-/// Validates on `val` after an epoch and appends the result to `val.jsonl`.
+/// Validates on `val` after an epoch, shared by the ranks, and appends the result to `val.jsonl` (rank 0).
 fn validate_and_log<T: Float>(
     det: &Detector,
     store: &ParamStore<T>,
-    val: &[Arc<Scene>],
+    (val, comm): (&[Arc<Scene>], &dyn Collective),
     val_path: &Path,
     state: &RunState,
 ) -> Result<MapResult> {
-    let r = validate(det, store, val)?;
-    append_line(
-        val_path,
-        &serde_json::json!({"step": state.step, "epoch": state.epoch, "mAP": r.map, "mAR": r.mar}),
-    )?;
+    let r = validate_shared(det, store, val, comm)?;
+    if comm.is_root() {
+        append_line(
+            val_path,
+            &serde_json::json!({"step": state.step, "epoch": state.epoch, "mAP": r.map, "mAR": r.mar}),
+        )?;
+    }
     Ok(r)
 }
 
@@ -550,47 +695,6 @@ fn bad_batch_error(e: &Error, done: u64, checkpoint: &Path) -> Error {
     ))
 }
 
-/// One optimiser step on `batch` at (0-based step, learning rate) `at`: forward, backward, BN buffer updates,
-/// gradient-norm clipping (`grad_clip` ≤ 0: measured only), AdamW. Returns the loss terms and the gradient norm
-/// before clipping; a non-finite loss is an error before anything is updated.
-fn optimizer_step<T: Float>(
-    det: &Detector,
-    store: &mut ParamStore<T>,
-    opt: &mut AdamW<T>,
-    batch: &ViewBatch,
-    at: (u64, f64),
-    grad_clip: f64,
-) -> Result<(Vec<(String, f64)>, f64)> {
-    let (step, lr) = at;
-    let ctx = Ctx::new(store, true).at_step(step);
-    let out = det.forward(&ctx, batch);
-    let losses: Vec<(String, f64)> = out
-        .losses
-        .iter()
-        .map(|(n, l)| (n.clone(), l.item().as_f64()))
-        .collect();
-    if let Some((name, v)) = losses.iter().find(|(_, v)| !v.is_finite()) {
-        return Err(Error::msg(format!(
-            "loss {name} is {v} (scene {})",
-            batch.scene
-        )));
-    }
-    out.total_loss().backward();
-    drop(out);
-    let updates = ctx.buffer_updates.into_inner();
-    for (n, v) in updates {
-        store.set(&n, v)?;
-    }
-    let grad_norm = if grad_clip > 0.0 {
-        clip_grad_norm(store, grad_clip)
-    } else {
-        clip_grad_norm(store, f64::INFINITY)
-    };
-    opt.step(store, lr);
-    store.zero_grad();
-    Ok((losses, grad_norm))
-}
-
 fn step_json(r: &StepReport) -> serde_json::Value {
     let losses: serde_json::Map<String, serde_json::Value> = r
         .losses
@@ -601,10 +705,15 @@ fn step_json(r: &StepReport) -> serde_json::Value {
             serde_json::json!(r.losses.iter().map(|l| l.1).sum::<f64>()),
         )))
         .collect();
-    serde_json::json!({
+    let mut v = serde_json::json!({
         "step": r.step, "epoch": r.epoch, "lr": r.lr, "grad_norm": r.grad_norm,
         "seconds": r.seconds, "losses": losses,
-    })
+    });
+    if let Some(t) = r.exchange {
+        v["exchange_bytes"] = serde_json::json!(t.bytes);
+        v["exchange_seconds"] = serde_json::json!(t.seconds);
+    }
+    v
 }
 
 fn write_manifest(

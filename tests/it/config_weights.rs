@@ -177,7 +177,10 @@ fn stem_and_layer1_modes(cfg: &Config) -> (bool, bool, bool, bool) {
     let ctx = Ctx::new(&store, true);
     let out = det.forward(&ctx, &batch);
     out.total_loss().backward();
-    let updated = |n: &str| ctx.buffer_updates.borrow().iter().any(|(b, _)| b == n);
+    let updated = |n: &str| {
+        let layer = n.strip_suffix(".running_mean").expect("a running mean");
+        ctx.bn_stats.borrow().iter().any(|(b, _)| b == layer)
+    };
     let has_grad = |n: &str| {
         store
             .entries()

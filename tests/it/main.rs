@@ -5,6 +5,7 @@ mod common;
 
 mod ablate;
 mod autograd;
+mod batch;
 mod citations;
 mod config_weights;
 mod data_check;
@@ -24,6 +25,8 @@ mod head;
 mod interchange_cli;
 mod kernel_reference;
 mod layout;
+#[cfg(feature = "mpi")]
+mod mpi;
 mod nerf;
 mod nerf_couplings;
 mod packed_gemm;
