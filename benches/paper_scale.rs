@@ -8,7 +8,8 @@
 //!
 //! Run: `cargo bench --bench paper_scale` (both cases), or pass a case and options after `--`:
 //! `cargo bench --bench paper_scale -- train --views 20 --no-recompute` (fewer source views, and the graph keeping
-//! every view's backbone activations, to measure what recomputation saves).
+//! every view's backbone activations, to measure what recomputation saves); `--config go-n3rdet-r50` times another
+//! preset's step.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
@@ -68,15 +69,15 @@ fn forward() {
     println!("  {} boxes", out.detections.len());
 }
 
-fn train(views: usize, recompute: bool) {
-    let mut cfg = Config::load("go-n3rdet-r101").unwrap();
+fn train(preset: &str, views: usize, recompute: bool) {
+    let mut cfg = Config::load(preset).unwrap();
     cfg.backbone.recompute = recompute;
     let targets = cfg.data.nerf_target_views;
     cfg.data.n_images = views + targets;
     let (_dir, s) = scene(views + targets);
     let batch = prepare(&s, &cfg.data, 0, true).unwrap();
     println!(
-        "go-n3rdet-r101 training step, {} source + {} target views at {}x{}, recompute = {recompute}:",
+        "{preset} training step, {} source + {} target views at {}x{}, recompute = {recompute}:",
         batch.cameras.len(),
         batch.targets.len(),
         batch.image_hw.1,
@@ -118,9 +119,14 @@ fn main() {
         .map(|v| v.parse().expect("--views takes a number"))
         .unwrap_or(71);
     let recompute = !args.iter().any(|a| a == "--no-recompute");
+    let preset = args
+        .iter()
+        .position(|a| a == "--config")
+        .and_then(|i| args.get(i + 1))
+        .map_or("go-n3rdet-r101", String::as_str);
     match args.first().map(String::as_str) {
         Some("forward") => forward(),
-        Some("train") => train(views, recompute),
+        Some("train") => train(preset, views, recompute),
         _ => {
             // each case in its own process, so that each peak is its own
             let exe = std::env::current_exe().unwrap();

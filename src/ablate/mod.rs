@@ -26,6 +26,7 @@ use crate::data::{Layout, Scene};
 use crate::error::{Error, Result};
 use crate::eval::detect::{predict_scenes, render_scenes, render_scores, score};
 use crate::model::detector::Detector;
+use crate::train::collective::{Collective, Single, barrier};
 use crate::train::trainer::{Event, Length, TrainOptions, load_split, train};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -315,6 +316,12 @@ fn estimate_seconds(
 
 /// Runs (or resumes) an ablation and writes its table and chart. Returns the rows' summaries.
 pub fn run(opts: &AblateOptions, on_event: &mut dyn FnMut(AblateEvent)) -> Result<Vec<RowSummary>> {
+    run_shared(opts, &Single, on_event)
+}
+
+/// Checks the options and, on rank 0, the folder: a resumed ablation must have been made with the same data
+/// options. Writes `ablate.json`.
+fn check_folder(opts: &AblateOptions, root: bool) -> Result<()> {
     if opts.rows.is_empty() || opts.seeds == 0 || opts.steps == 0 {
         return Err(Error::msg(
             "ablate: --rows, --seeds and --steps must not be empty or 0",
@@ -325,12 +332,9 @@ pub fn run(opts: &AblateOptions, on_event: &mut dyn FnMut(AblateEvent)) -> Resul
             "ablate: --scenes must be at least 3 (train and held-out rooms)",
         ));
     }
-    let base = Config::load(&opts.base)?;
-    let configs: Vec<Config> = opts
-        .rows
-        .iter()
-        .map(|r| row_config(&base, r))
-        .collect::<Result<_>>()?;
+    if !root {
+        return Ok(());
+    }
     std::fs::create_dir_all(&opts.out)
         .map_err(|e| Error::at(&opts.out, format!("cannot create output folder: {e}")))?;
     // resuming must not mix runs of other options
@@ -351,15 +355,42 @@ pub fn run(opts: &AblateOptions, on_event: &mut dyn FnMut(AblateEvent)) -> Resul
             ));
         }
     }
-    write_json(&manifest, opts)?;
+    write_json(&manifest, opts)
+}
 
+/// [`run`] with the runs shared by the processes of `comm` (docs/distributed.md): rank 0 generates the rooms and
+/// pretrains, then the runs still to do are dealt out in turn, each trained and evaluated by one rank in one
+/// process (so a run's result does not depend on who ran it), and rank 0 writes the table from every run's
+/// `result.json`.
+pub fn run_shared(
+    opts: &AblateOptions,
+    comm: &dyn Collective,
+    on_event: &mut dyn FnMut(AblateEvent),
+) -> Result<Vec<RowSummary>> {
+    let root = comm.is_root();
+    check_folder(opts, root)?;
+    let base = Config::load(&opts.base)?;
+    let configs: Vec<Config> = opts
+        .rows
+        .iter()
+        .map(|r| row_config(&base, r))
+        .collect::<Result<_>>()?;
     on_event(AblateEvent::Phase("generating synthetic rooms"));
-    let (data, n_train, val) = prepare_data(opts, &base)?;
-    let starts = if opts.pretrain_steps > 0 {
-        pretrain(opts, &base, &configs, on_event)?
-    } else {
-        Vec::new()
-    };
+    // rank 0 first; the others then find the rooms and the pretrained starts made
+    let mut prepared = None;
+    for turn in [true, false] {
+        if root == turn {
+            let (data, n_train, val) = prepare_data(opts, &base)?;
+            let starts = if opts.pretrain_steps > 0 {
+                pretrain(opts, &base, &configs, on_event)?
+            } else {
+                Vec::new()
+            };
+            prepared = Some((data, n_train, val, starts));
+        }
+        barrier(comm);
+    }
+    let (data, n_train, val, starts) = prepared.expect("every rank prepared");
 
     let runs: Vec<(usize, u64)> = (0..configs.len())
         .flat_map(|r| (0..opts.seeds as u64).map(move |s| (r, s)))
@@ -374,31 +405,28 @@ pub fn run(opts: &AblateOptions, on_event: &mut dyn FnMut(AblateEvent)) -> Resul
         .iter()
         .map(|&(r, s)| !dir_of(r, s).join("result.json").is_file())
         .collect();
-
-    on_event(AblateEvent::Phase(
-        "measuring the training speed of each row",
-    ));
-    let est = estimate_seconds(opts, &configs, &runs, &todo, (&data, val.len()))?;
-    on_event(AblateEvent::Plan {
-        todo: todo.iter().filter(|t| **t).count(),
-        total: runs.len(),
-        seconds: est,
-    });
-
-    let mut results: Vec<RunResult> = Vec::with_capacity(runs.len());
-    for (index, &(r, seed)) in runs.iter().enumerate() {
-        let dir = dir_of(r, seed);
-        let result_path = dir.join("result.json");
-        if !todo[index] {
-            results.push(read_json(&result_path)?);
-            continue;
-        }
+    if root {
+        on_event(AblateEvent::Phase(
+            "measuring the training speed of each row",
+        ));
+        let est = estimate_seconds(opts, &configs, &runs, &todo, (&data, val.len()))?;
+        on_event(AblateEvent::Plan {
+            todo: todo.iter().filter(|t| **t).count(),
+            total: runs.len(),
+            seconds: est / comm.size() as f64,
+        });
+    }
+    barrier(comm);
+    let to_do = (0..runs.len()).filter(|&i| todo[i]);
+    for index in to_do.skip(comm.rank()).step_by(comm.size()) {
+        let (r, seed) = runs[index];
         on_event(AblateEvent::Run {
             row: &opts.rows[r],
             seed,
             index,
             total: runs.len(),
         });
+        let dir = dir_of(r, seed);
         let mut cfg = configs[r].clone();
         cfg.train.fit_repeat(opts.steps, n_train);
         // the pretrained protocol: the row's fusion's start, fine-tuned at the reference's rates
@@ -421,11 +449,17 @@ pub fn run(opts: &AblateOptions, on_event: &mut dyn FnMut(AblateEvent)) -> Resul
             &val,
         )?;
         res.gate_step0 = gate0;
-        write_json(&result_path, &res)?;
+        write_json(&dir.join("result.json"), &res)?;
         on_event(AblateEvent::Done(&res));
-        results.push(res);
     }
-
+    barrier(comm);
+    if !root {
+        return Ok(Vec::new());
+    }
+    let results: Vec<RunResult> = runs
+        .iter()
+        .map(|&(r, s)| read_json(&dir_of(r, s).join("result.json")))
+        .collect::<Result<_>>()?;
     let summaries = summarise(&opts.rows, &results);
     let gt: usize = val.iter().map(|s| s.boxes.len()).sum();
     let md = table_markdown(opts, &summaries, val.len(), gt);

@@ -317,15 +317,41 @@ pub fn cmd_ablate(a: AblateArgs) -> Result<()> {
     };
     let bar = progress_bar("{prefix} {bar:30} {pos}/{len} steps  {elapsed} (eta {eta})");
     let t = Instant::now();
-    let stamp = || format!("[{:>5.0} s]", t.elapsed().as_secs_f64());
-    go_n3rdet::ablate::run(&opts, &mut |e| match e {
-        AblateEvent::Phase(p) => note(&bar, format!("{} {p}", stamp())),
+    let comm = processes()?;
+    let comm = comm.as_ref();
+    let rank = if comm.size() > 1 {
+        format!(" rank {}", comm.rank())
+    } else {
+        String::new()
+    };
+    let stamp = || format!("[{:>5.0} s{rank}]", t.elapsed().as_secs_f64());
+    run_shared(comm, || ablate_with(&opts, comm, &bar, &stamp))?;
+    bar.finish_and_clear();
+    if comm.is_root() {
+        say_raw!(
+            "{}",
+            std::fs::read_to_string(opts.out.join("table.md")).unwrap_or_default()
+        );
+        say!("wrote {}", opts.out.join("table.md").display());
+    }
+    Ok(())
+}
+
+/// The ablation on the processes `comm`, each reporting its runs.
+fn ablate_with(
+    opts: &AblateOptions,
+    comm: &dyn Collective,
+    bar: &indicatif::ProgressBar,
+    stamp: &dyn Fn() -> String,
+) -> Result<()> {
+    go_n3rdet::ablate::run_shared(opts, comm, &mut |e| match e {
+        AblateEvent::Phase(p) => note(bar, format!("{} {p}", stamp())),
         AblateEvent::Plan {
             todo,
             total,
             seconds,
         } => note(
-            &bar,
+            bar,
             format!(
                 "{todo} of {total} runs to do, estimated {:.0} min on this machine",
                 seconds / 60.0
@@ -340,7 +366,7 @@ pub fn cmd_ablate(a: AblateArgs) -> Result<()> {
             bar.reset();
             bar.set_prefix(format!("run {}/{total} {row} seed {seed}", index + 1));
             note(
-                &bar,
+                bar,
                 format!("{} run {}/{total}: {row}, seed {seed}", stamp(), index + 1),
             );
         }
@@ -354,22 +380,16 @@ pub fn cmd_ablate(a: AblateArgs) -> Result<()> {
                 eprintln!("  step {}/{}", r.step, r.total);
             }
         }
-        AblateEvent::Train(Event::Warning(w)) => note(&bar, format!("warning: {w}")),
-        AblateEvent::Train(Event::Note(n)) => note(&bar, format!("  {n}")),
+        AblateEvent::Train(Event::Warning(w)) => note(bar, format!("warning: {w}")),
+        AblateEvent::Train(Event::Note(n)) => note(bar, format!("  {n}")),
         AblateEvent::Train(_) => {}
         AblateEvent::Done(r) => note(
-            &bar,
+            bar,
             format!(
                 "  {} seed {}: mAP@0.25 {:.4}, mAP@0.5 {:.4}, {:.2} s/step",
                 r.row, r.seed, r.map[0], r.map[1], r.seconds_per_step
             ),
         ),
     })?;
-    bar.finish_and_clear();
-    say_raw!(
-        "{}",
-        std::fs::read_to_string(opts.out.join("table.md")).unwrap_or_default()
-    );
-    say!("wrote {}", opts.out.join("table.md").display());
     Ok(())
 }

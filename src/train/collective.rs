@@ -74,6 +74,13 @@ impl Collective for Single {
     }
 }
 
+/// Waits until every rank has come here.
+pub fn barrier(comm: &dyn Collective) {
+    if comm.size() > 1 {
+        comm.all_gather(&[]);
+    }
+}
+
 /// Checks that every rank holds the same `value` of `what` (a config hash, a data fingerprint, a weights hash):
 /// the error names rank 0 and the first rank that differs, with both values. Every rank gets the same answer,
 /// so they stop together.

@@ -125,7 +125,8 @@ impl MpiWorld {
         self.world.all_gather_into(&len, &mut lens[..]);
         let (counts, displs) = counts(lens.iter().map(|&c| c as usize));
         let total: usize = counts.iter().map(|&c| c as usize).sum();
-        let mut buf = vec![0u8; total];
+        // never empty: Open MPI refuses a receive buffer at the address of an empty send buffer
+        let mut buf = vec![0u8; total.max(1)];
         {
             let mut part = PartitionMut::new(&mut buf[..], &counts[..], &displs[..]);
             self.world.all_gather_varcount_into(mine, &mut part);
@@ -140,7 +141,8 @@ impl MpiWorld {
         let (recv_counts, recv_displs) = counts(recv_counts.iter().map(|&c| c as usize));
         let send: Vec<u8> = to.concat();
         let total: usize = recv_counts.iter().map(|&c| c as usize).sum();
-        let mut buf = vec![0u8; total];
+        // never empty: Open MPI refuses a receive buffer at the address of an empty send buffer
+        let mut buf = vec![0u8; total.max(1)];
         {
             let part = Partition::new(&send[..], &send_counts[..], &send_displs[..]);
             let mut rpart = PartitionMut::new(&mut buf[..], &recv_counts[..], &recv_displs[..]);

@@ -181,7 +181,10 @@ fn log_lines(run: &Path) -> Vec<serde_json::Value> {
         .lines()
         .map(|l| {
             let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
-            v.as_object_mut().unwrap().remove("seconds");
+            // timings, and what ranks exchanged (threads here: nothing counted)
+            for k in ["seconds", "exchange_bytes", "exchange_seconds"] {
+                v.as_object_mut().unwrap().remove(k);
+            }
             v
         })
         .collect()
@@ -335,4 +338,55 @@ fn a_batch_updates_bn_scene_after_scene_and_logs_the_mean_losses() {
     for e in seq.entries().iter().filter(|e| e.name.contains("running_")) {
         assert!(e.value.bit_eq(&store.get(&e.name)), "{}", e.name);
     }
+}
+
+#[test]
+fn an_ablation_shared_by_two_ranks_gives_the_table_of_one_process() {
+    let dir = tempfile::tempdir().unwrap();
+    let opts = |out: &str| go_n3rdet::ablate::AblateOptions {
+        out: dir.path().join(out),
+        rows: vec!["naive".into()],
+        seeds: 2,
+        steps: 4,
+        scenes: 4,
+        views: 6,
+        base: "tiny".into(),
+        data_seed: 1,
+        pretrain_steps: 0,
+    };
+    let one = go_n3rdet::ablate::run(&opts("one"), &mut |_| {}).unwrap();
+    let shared = opts("shared");
+    // rank 1 trains seed 1 while rank 0 trains seed 0
+    let seen = on_ranks(2, |r| {
+        let mut runs = Vec::new();
+        go_n3rdet::ablate::run_shared(&shared, r, &mut |e| {
+            if let go_n3rdet::ablate::AblateEvent::Run { seed, .. } = e {
+                runs.push(seed)
+            }
+        })
+        .unwrap();
+        runs
+    });
+    assert_eq!(seen, vec![vec![0], vec![1]]);
+    let table = |out: &str| -> serde_json::Value {
+        let text = std::fs::read_to_string(dir.path().join(out).join("table.json")).unwrap();
+        serde_json::from_str(&text).unwrap()
+    };
+    let (a, b) = (table("one"), table("shared"));
+    for (ra, rb) in a["runs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(b["runs"].as_array().unwrap())
+    {
+        assert_eq!(ra["map"], rb["map"]);
+        assert_eq!(ra["seed"], rb["seed"]);
+    }
+    assert_eq!(a["runs"].as_array().unwrap().len(), 2);
+    let rows = b["rows"].as_array().unwrap();
+    assert_eq!(
+        rows[0]["seeds_map25"],
+        serde_json::json!(one[0].seeds_map25)
+    );
+    assert_eq!(rows[0]["map25"], serde_json::json!(one[0].map25));
 }

@@ -295,3 +295,55 @@ fn ranks_with_different_configs_refuse_to_train_and_name_both() {
     );
     assert!(checkpoint::list(&out_dir.join("checkpoints")).is_empty());
 }
+
+#[test]
+fn an_ablation_on_two_ranks_writes_the_table_of_one_process() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = |out: &Path| -> Vec<String> {
+        let o = out.display().to_string();
+        [
+            "--threads",
+            "1",
+            "ablate",
+            "--base",
+            "tiny",
+            "--rows",
+            "naive",
+            "--seeds",
+            "2",
+            "--steps",
+            "3",
+            "--scenes",
+            "4",
+            "--views",
+            "6",
+            "--out",
+            &o,
+        ]
+        .map(String::from)
+        .to_vec()
+    };
+    let (one, two) = (dir.path().join("one"), dir.path().join("two"));
+    run(Command::new(BIN).args(args(&one)), "ablate in 1 process");
+    let out = run(
+        mpirun().args(["-np", "2", BIN]).args(args(&two)),
+        "ablate on 2 ranks",
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("rank 1]") && err.contains("naive, seed 1"),
+        "{err}"
+    );
+    let maps = |d: &Path| -> Vec<serde_json::Value> {
+        let t: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(d.join("table.json")).unwrap()).unwrap();
+        t["runs"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|r| r["map"].clone())
+            .collect()
+    };
+    assert_eq!(maps(&one).len(), 2);
+    assert_eq!(maps(&one), maps(&two));
+}
