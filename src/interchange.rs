@@ -21,7 +21,7 @@ use crate::tensor::{Float, Tensor};
 /// The `format` metadata of weights files.
 pub const WEIGHTS_FORMAT: &str = "go-n3rdet-weights-1";
 /// The `format` metadata of traces.
-pub const TRACE_FORMAT: &str = "go-n3rdet-trace-1";
+pub const TRACE_FORMAT: &str = "go-n3rdet-trace-2";
 
 fn named<T: Float>(name: impl Into<String>, t: &Tensor<T>) -> NamedArray {
     NamedArray {
@@ -84,10 +84,11 @@ pub fn trace_tensors<T: Float>(
 ) -> Result<Vec<NamedArray>> {
     let (det, store) = Detector::new::<T>(config, seed);
     // the pass of training step 0 (schedules inside the model, such as the gate's warm-up, at their start)
-    let ctx = Ctx::new(&store, true).at_step(0);
+    let ctx = Ctx::new(&store, true).at_step(0).recording_draws();
     let out = det.forward(&ctx, batch);
     let total = out.total_loss();
     total.backward();
+    let draws = ctx.draws.map(|d| d.values.into_inner()).unwrap_or_default();
     let mut arrays = vec![
         named("input.images", &batch.images),
         named("input.colors", &batch.colors),
@@ -123,6 +124,13 @@ pub fn trace_tensors<T: Float>(
                 .collect(),
         },
     ];
+    for (name, shape, data) in draws {
+        arrays.push(NamedArray {
+            name: format!("input.{name}"),
+            shape,
+            data,
+        });
+    }
     for e in store.entries() {
         arrays.push(named(format!("param.{}", e.name), &e.value));
     }

@@ -272,6 +272,9 @@ impl Detector {
                     if let Some(ro) = nb.render_rays(ctx, &maps, batch, &seen, &mut rng, true) {
                         nerf_acts.push(("nerf.ray_rgb".into(), ro.rgb.clone()));
                         nerf_acts.push(("nerf.ray_depth".into(), ro.depth.clone()));
+                        let (r, z) = (ro.mask.len(), &ro.sample_depths);
+                        let z = Tensor::from_f64s(z, &[r, z.len() / r.max(1)]);
+                        nerf_acts.push(("nerf.sample_depths".into(), z));
                         nerf_losses.insert(0, ("nvs_loss".into(), ro.rgb_loss));
                         if nb.cfg.depth_loss {
                             nerf_losses.insert(1, ("depth_loss".into(), ro.depth_loss));

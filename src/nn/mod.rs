@@ -185,6 +185,21 @@ pub struct Ctx<'a, T: Float> {
     /// The training step this pass belongs to (0-based), for schedules inside the model such as the opacity
     /// gate's warm-up; `None` outside the training loop (evaluation, traces), where they count as finished.
     pub step: Option<u64>,
+    /// The pass's random draws, recorded (traces) or replayed from a recording; `None`: drawn and forgotten.
+    pub draws: Option<Draws>,
+}
+
+/// One named random draw of a pass: name, shape, values (docs/trace-format.md, "Names, in order").
+pub type Draw = (String, Vec<usize>, Vec<f64>);
+
+/// The random draws of a forward pass (the NeRF rays, the jittered depths, DIS's uniforms), recorded in order
+/// or replayed by name, so that another implementation, or this one, can rerun the pass without our RNG.
+#[derive(Debug, Default)]
+pub struct Draws {
+    /// Replay `values` instead of drawing.
+    pub replay: bool,
+    /// The draws, in the order the pass made them.
+    pub values: RefCell<Vec<Draw>>,
 }
 
 impl<'a, T: Float> Ctx<'a, T> {
@@ -195,6 +210,52 @@ impl<'a, T: Float> Ctx<'a, T> {
             training,
             bn_stats: RefCell::new(Vec::new()),
             step: None,
+            draws: None,
+        }
+    }
+    /// The same context recording its random draws.
+    pub fn recording_draws(mut self) -> Self {
+        self.draws = Some(Draws::default());
+        self
+    }
+    /// The same context replaying `draws` (a recording) instead of drawing.
+    pub fn replaying_draws(mut self, draws: Vec<Draw>) -> Self {
+        self.draws = Some(Draws {
+            replay: true,
+            values: RefCell::new(draws),
+        });
+        self
+    }
+    /// The arrays `names` of one random draw: `live()` (recorded when recording), or the recording's when
+    /// replaying. A replay that lacks one of them is a programming error (the recording is of another pass).
+    pub fn draw(
+        &self,
+        names: &[&str],
+        live: impl FnOnce() -> Vec<(Vec<usize>, Vec<f64>)>,
+    ) -> Vec<Vec<f64>> {
+        match &self.draws {
+            Some(d) if d.replay => {
+                let v = d.values.borrow();
+                names
+                    .iter()
+                    .map(|n| {
+                        let found = v.iter().find(|(name, _, _)| name == n);
+                        found
+                            .unwrap_or_else(|| panic!("the replayed draws have no {n}"))
+                            .2
+                            .clone()
+                    })
+                    .collect()
+            }
+            Some(d) => {
+                let drawn = live();
+                let mut v = d.values.borrow_mut();
+                for (n, (shape, data)) in names.iter().zip(&drawn) {
+                    v.push((n.to_string(), shape.clone(), data.clone()));
+                }
+                drawn.into_iter().map(|(_, data)| data).collect()
+            }
+            None => live().into_iter().map(|(_, data)| data).collect(),
         }
     }
     /// The same context for training step `step` (0-based).

@@ -82,7 +82,7 @@ pub fn segment(len: usize, n: usize, j: usize) -> Range<usize> {
 }
 
 /// The gradient bytes that rank `rank` of `n` sends in one step of `b` scenes per rank over a gradient of
-/// `len` elements of `width` bytes (docs/distributed.md, "Communication model"): part j of each of its scenes'
+/// `len` elements of `width` bytes (docs/scaling.md, "Communication model"): part j of each of its scenes'
 /// gradients to every other rank j, then its own summed part to every other rank. The per-scene records add a
 /// few kB.
 pub fn gradient_bytes_sent(len: usize, n: usize, b: usize, rank: usize, width: usize) -> u64 {

@@ -621,6 +621,16 @@ fn initial_state<T: Float>(
                     format!("checkpoint is {}, the run asks for {}", ck.dtype, T::NAME),
                 ));
             }
+            let (theirs, ours) = (ck.config.train.batch_size, opts.config.train.batch_size);
+            if theirs != ours {
+                return Err(Error::at(
+                    path,
+                    format!(
+                        "the run trains {theirs} scene(s) per step and this command asks for {ours}: resume with \
+                         --batch-size {theirs} (another batch is another training)"
+                    ),
+                ));
+            }
             let opt = ck.optimizer(AdamWConfig::from_train(&ck.config.train), path)?;
             if root {
                 truncate_log(log_path, ck.state.step)?;

@@ -224,6 +224,11 @@ fn two_ranks_train_like_one_process_and_a_stopped_run_resumes_in_one() {
     assert_eq!(ranks, vec![2, 2]);
     shared.stop_after = None;
     shared.resume = true;
+    // resuming at another batch size is refused, naming the run's
+    let mut other = shared.clone();
+    other.config.train.batch_size = 1;
+    let e = train::<f32>(&other, &mut |_| {}).unwrap_err().to_string();
+    assert!(e.contains("--batch-size 2"), "{e}");
     let resumed = train::<f32>(&shared, &mut |_| {}).unwrap();
     assert_same_run(&one.checkpoint, &resumed.checkpoint);
     assert_eq!(

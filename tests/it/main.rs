@@ -34,6 +34,7 @@ mod peom;
 mod preview_golden;
 mod torch_golden;
 mod torch_nerf;
+mod trace_inputs;
 mod train_optim;
 mod train_run;
 mod tuning;

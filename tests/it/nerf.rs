@@ -103,7 +103,8 @@ fn inverse_cdf_samples_follow_the_weights() {
     let w = [0.1, 0.4, 0.0, 0.3, 0.2, 0.0];
     let n = 40_000;
     let mut rng = SeededRng::new(7);
-    let zs = inverse_cdf(&z, &w, 6, n, Some(&mut rng));
+    let u: Vec<f64> = (0..n).map(|_| rng.uniform()).collect();
+    let zs = inverse_cdf(&z, &w, 6, n, Some(&u));
     assert!(zs.windows(2).all(|p| p[0] <= p[1]), "sorted");
     let mut hist = [0usize; 5];
     for &v in &zs {

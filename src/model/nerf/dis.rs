@@ -9,7 +9,6 @@
 //! - `render_from`: the importance depths alone or their union with the uniform ones ([`importance_depths`]).
 
 use crate::config::{NerfConfig, RenderFrom};
-use crate::tensor::SeededRng;
 
 /// ε of ρ^v = 1 / (mean kNN distance + ε).
 pub const PROXIMITY_EPS: f64 = 1e-6;
@@ -168,15 +167,10 @@ pub fn mix_densities(
 
 /// Inverse-CDF sampling (docs/reference.md, "DIS as released"): per ray, weights `w` over the `n`
 /// sample depths `z` (bins [z_0 … z_{n−1}, z_{n−1}]), pdf = w / (Σ w + 1e−5), cdf = [0, cumsum]; `m` values
-/// u ~ U[0, 1) (or linspace when `rng` is None), idx = searchsorted(cdf, u, right), and the depth interpolated
-/// linearly inside the bin (denominators below 1e−5 replaced by 1). Returned sorted per ray.
-pub fn inverse_cdf(
-    z: &[f64],
-    w: &[f64],
-    n: usize,
-    m: usize,
-    mut rng: Option<&mut SeededRng>,
-) -> Vec<f64> {
+/// u ~ U[0, 1) given per ray in `u` (R·m, ray-major; linspace when None), idx = searchsorted(cdf, u, right), and
+/// the depth interpolated linearly inside the bin (denominators below 1e−5 replaced by 1). Returned sorted per
+/// ray.
+pub fn inverse_cdf(z: &[f64], w: &[f64], n: usize, m: usize, u: Option<&[f64]>) -> Vec<f64> {
     let rays = z.len() / n;
     let mut out = Vec::with_capacity(rays * m);
     for r in 0..rays {
@@ -195,8 +189,8 @@ pub fn inverse_cdf(
             .collect();
         let mut zs: Vec<f64> = (0..m)
             .map(|k| {
-                let u = match rng.as_deref_mut() {
-                    Some(g) => g.uniform(),
+                let u = match u {
+                    Some(u) => u[r * m + k],
                     None => k as f64 / (m.max(2) - 1) as f64,
                 };
                 let idx = cdf.partition_point(|&c| c <= u); // searchsorted right
@@ -215,7 +209,8 @@ pub fn inverse_cdf(
 
 /// DIS after the coarse pass: from the coarse ray density `rho_m` (R·S, no gradient) at the uniform depths
 /// `z_u` (R·S), the voxel-proximity density of each sample (Eqs. 12–14) over `voxel_pts`, the mixture (Eqs.
-/// 15–16), `n_importance` inverse-CDF depths (Eqs. 17–18; jittered with `jitter`, linspace without), and what
+/// 15–16), `n_importance` inverse-CDF depths (Eqs. 17–18; at the uniforms `u`, R·n_importance, linspace
+/// without), and what
 /// `render_from` asks for: those alone (`importance`) or merged with the uniform ones and sorted (`union`).
 pub fn importance_depths(
     cfg: &NerfConfig,
@@ -223,7 +218,7 @@ pub fn importance_depths(
     voxel_pts: &[[f64; 3]],
     rays: &[([f64; 3], [f64; 3])],
     z_u: &[f64],
-    jitter: Option<&mut SeededRng>,
+    u: Option<&[f64]>,
 ) -> Vec<f64> {
     let (r, nu) = (rays.len(), cfg.n_uniform);
     let grid = BucketGrid::new(voxel_pts, 0.25);
@@ -235,7 +230,7 @@ pub fn importance_depths(
         })
         .collect();
     let w = mix_densities(rho_m, &rho_v, nu, cfg.dis_alpha, cfg.dis_beta);
-    let zi = inverse_cdf(z_u, &w, nu, cfg.n_importance, jitter);
+    let zi = inverse_cdf(z_u, &w, nu, cfg.n_importance, u);
     match cfg.render_from {
         RenderFrom::Importance => zi,
         RenderFrom::Union => {

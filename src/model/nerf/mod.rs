@@ -79,6 +79,8 @@ pub struct RayOutput<T: Float> {
     pub depth: Tensor<T>,
     /// Rays that count in the losses.
     pub mask: Vec<bool>,
+    /// The sample depths the rays were rendered at, (R, S) row-major.
+    pub sample_depths: Vec<f64>,
 }
 
 /// A whole target view rendered without gradient, beside its ground truth.
@@ -312,30 +314,44 @@ impl NerfBranch {
             return None;
         }
         let k = self.cfg.n_rays.min(all.len());
-        let picked: Vec<(usize, usize)> = rng
-            .choose_distinct(all.len(), k)
-            .into_iter()
-            .map(|i| all[i])
+        let names = [
+            "nerf.ray_origin",
+            "nerf.ray_dir",
+            "nerf.ray_rgb",
+            "nerf.ray_depth",
+        ];
+        let drawn = ctx.draw(&names, || {
+            let picked: Vec<(usize, usize)> = rng
+                .choose_distinct(all.len(), k)
+                .into_iter()
+                .map(|i| all[i])
+                .collect();
+            let of =
+                |f: &dyn Fn(&crate::data::pipeline::TargetRays, usize) -> Vec<f64>| -> Vec<f64> {
+                    picked
+                        .iter()
+                        .flat_map(|&(t, i)| f(&batch.targets[t], i))
+                        .collect()
+                };
+            let wide = |v: [f32; 3]| v.map(|x| x as f64).to_vec();
+            vec![
+                (vec![k, 3], of(&|tr, _| wide(tr.origin))),
+                (vec![k, 3], of(&|tr, i| wide(tr.dirs[i]))),
+                (vec![k, 3], of(&|tr, i| wide(tr.rgb[i]))),
+                (vec![k], of(&|tr, i| vec![tr.depth[i] as f64])),
+            ]
+        });
+        let xyz = |v: &[f64]| [v[0], v[1], v[2]];
+        let rays: Vec<([f64; 3], [f64; 3])> = drawn[0]
+            .chunks_exact(3)
+            .zip(drawn[1].chunks_exact(3))
+            .map(|(o, d)| (xyz(o), xyz(d)))
             .collect();
-        let rays: Vec<([f64; 3], [f64; 3])> = picked
-            .iter()
-            .map(|&(t, i)| {
-                let tr = &batch.targets[t];
-                (tr.origin.map(|x| x as f64), tr.dirs[i].map(|x| x as f64))
-            })
-            .collect();
-        let gt_rgb: Vec<f64> = picked
-            .iter()
-            .flat_map(|&(t, i)| batch.targets[t].rgb[i].map(|x| x as f64))
-            .collect();
-        let gt_depth: Vec<f64> = picked
-            .iter()
-            .map(|&(t, i)| batch.targets[t].depth[i] as f64)
-            .collect();
+        let (gt_rgb, gt_depth) = (&drawn[2], &drawn[3]);
         let z = self.sample_depths(ctx, maps, batch, voxel_pts, &rays, training.then_some(rng));
         let gt = RayTargets {
-            rgb: &gt_rgb,
-            depth: &gt_depth,
+            rgb: gt_rgb,
+            depth: gt_depth,
         };
         Some(self.render_at(ctx, maps, batch, &rays, &z, gt))
     }
@@ -420,7 +436,18 @@ impl NerfBranch {
         let cfg = &self.cfg;
         let r = rays.len();
         let nu = cfg.n_uniform;
-        let z_u = stratified_depths(r, nu, cfg.near, cfg.far, jitter.as_deref_mut());
+        // test time (no jitter) is deterministic: nothing is drawn
+        let z_u = match jitter.as_deref_mut() {
+            Some(g) => ctx
+                .draw(&["nerf.uniform_depths"], || {
+                    vec![(
+                        vec![r, nu],
+                        stratified_depths(r, nu, cfg.near, cfg.far, Some(g)),
+                    )]
+                })
+                .remove(0),
+            None => stratified_depths(r, nu, cfg.near, cfg.far, None),
+        };
         match cfg.sampler {
             Sampler::Uniform => z_u,
             Sampler::Dis => {
@@ -429,7 +456,14 @@ impl NerfBranch {
                     let (_, sigma, _) = self.shade(ctx, maps, batch, rays, &z_u);
                     sigma.to_f64_vec()
                 });
-                dis::importance_depths(cfg, &rho_m, voxel_pts, rays, &z_u, jitter)
+                let m = cfg.n_importance;
+                let u = jitter.map(|g| {
+                    ctx.draw(&["nerf.dis_u"], || {
+                        vec![(vec![r, m], (0..r * m).map(|_| g.uniform()).collect())]
+                    })
+                    .remove(0)
+                });
+                dis::importance_depths(cfg, &rho_m, voxel_pts, rays, &z_u, u.as_deref())
             }
         }
     }
@@ -459,6 +493,7 @@ impl NerfBranch {
             rgb: out.rgb,
             depth: out.depth,
             mask,
+            sample_depths: z.to_vec(),
         }
     }
 }
