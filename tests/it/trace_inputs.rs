@@ -8,13 +8,15 @@ use go_n3rdet::nn::{Ctx, Draw};
 
 use crate::common::tiny_scene_batch;
 
-/// Losses and gradients (bits) of one training pass of `tiny` over `batch`, with the context `ctx_of` makes,
-/// and the draws it recorded.
+/// What a pass gives: its losses and gradients as bits, and its draws.
+type Pass = (Vec<(String, u64)>, Vec<Vec<u64>>, Vec<Draw>);
+
+/// One training pass of `tiny` over `batch`, recording its draws or replaying `replay`.
 fn pass(
     cfg: &Config,
     batch: &go_n3rdet::data::pipeline::ViewBatch,
     replay: Option<Vec<Draw>>,
-) -> (Vec<(String, u64)>, Vec<Vec<u64>>, Vec<Draw>) {
+) -> Pass {
     let (det, store) = Detector::new::<f64>(cfg, 3);
     let ctx = Ctx::new(&store, true).at_step(0);
     let ctx = match replay {
