@@ -8,8 +8,6 @@ use std::path::Path;
 use std::sync::{Arc, Barrier, Mutex};
 
 use go_n3rdet::config::Config;
-use go_n3rdet::data::Layout;
-use go_n3rdet::data::synth::{SynthOptions, generate};
 use go_n3rdet::model::detector::Detector;
 use go_n3rdet::nn::{Ctx, layers::apply_running_stats};
 use go_n3rdet::train::batch::{ordered_mean, segment};
@@ -148,16 +146,7 @@ fn the_ordered_mean_is_the_left_fold_in_scene_order_at_every_rank_count() {
 }
 
 fn make_data(dir: &Path) {
-    let o = SynthOptions {
-        scenes: 3,
-        views: 6,
-        seed: 9,
-        width: 64,
-        height: 48,
-        layout: Layout::Scannet,
-        splits: vec!["train".into()],
-    };
-    generate(dir, &o, &|_, _| {}).unwrap();
+    crate::common::train_rooms(dir, 3, 6, 9);
 }
 
 fn assert_same_run(a: &Path, b: &Path) {

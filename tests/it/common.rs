@@ -72,3 +72,18 @@ pub fn formula(name: &str, n: usize, scale: f64, offset: f64) -> Vec<f64> {
 pub fn input<T: go_n3rdet::Float>(name: &str, shape: &[usize]) -> Tensor<T> {
     Tensor::from_f64s(&formula(name, shape.iter().product(), 1.0, 0.0), shape)
 }
+
+/// `scenes` generated rooms of `views` views at 64x48 with `seed`, all in the train split of `dir` (ScanNet
+/// layout): the data of the training tests.
+pub fn train_rooms(dir: &std::path::Path, scenes: usize, views: usize, seed: u64) {
+    let o = go_n3rdet::data::synth::SynthOptions {
+        scenes,
+        views,
+        seed,
+        width: 64,
+        height: 48,
+        layout: go_n3rdet::data::Layout::Scannet,
+        splits: vec!["train".into()],
+    };
+    go_n3rdet::data::synth::generate(dir, &o, &|_, _| {}).unwrap();
+}

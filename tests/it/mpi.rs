@@ -8,23 +8,12 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-use go_n3rdet::data::Layout;
-use go_n3rdet::data::synth::{SynthOptions, generate};
 use go_n3rdet::train::checkpoint;
 
 const BIN: &str = env!("CARGO_BIN_EXE_go-n3rdet");
 
 fn make_data(dir: &Path) {
-    let o = SynthOptions {
-        scenes: 3,
-        views: 6,
-        seed: 13,
-        width: 64,
-        height: 48,
-        layout: Layout::Scannet,
-        splits: vec!["train".into()],
-    };
-    generate(dir, &o, &|_, _| {}).unwrap();
+    crate::common::train_rooms(dir, 3, 6, 13);
 }
 
 /// `go-n3rdet --threads 1 train` of `tiny` at B = 2 on `data` into `out`, with `extra` flags.

@@ -7,21 +7,11 @@ use std::sync::Arc;
 
 use go_n3rdet::config::Config;
 use go_n3rdet::data::Layout;
-use go_n3rdet::data::synth::{SynthOptions, generate};
 use go_n3rdet::train::checkpoint;
 use go_n3rdet::train::trainer::{Event, Length, TrainOptions, train};
 
 fn make_data(dir: &Path, scenes: usize, views: usize) {
-    let o = SynthOptions {
-        scenes,
-        views,
-        seed: 5,
-        width: 64,
-        height: 48,
-        layout: Layout::Scannet,
-        splits: vec!["train".into()],
-    };
-    generate(dir, &o, &|_, _| {}).unwrap();
+    crate::common::train_rooms(dir, scenes, views, 5);
 }
 
 fn options(data: &Path, out: &Path, cfg: Config, steps: u64) -> TrainOptions {
