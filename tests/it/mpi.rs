@@ -2,7 +2,8 @@
 //! ranks of one thread train `tiny` at B = 2 bit for bit as one process of one thread, and evaluate to the same
 //! table; a rank killed mid-run
 //! ends the job within seconds with its last checkpoint intact, and one process resumes it bit for bit; ranks
-//! started with different configs refuse to train, naming both.
+//! started with different configs refuse to train, naming both; a truncated image stops the ranks before step 1,
+//! named; an ablation dealt out to two ranks gives the table of one process.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
@@ -335,4 +336,30 @@ fn an_ablation_on_two_ranks_writes_the_table_of_one_process() {
     };
     assert_eq!(maps(&one).len(), 2);
     assert_eq!(maps(&one), maps(&two));
+}
+
+#[test]
+fn bad_data_stops_every_rank_before_step_1_naming_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    make_data(&data);
+    let bad = data.join("posed_images/scene0001_00/00003.png");
+    let bytes = std::fs::read(&bad).unwrap();
+    std::fs::write(&bad, &bytes[..bytes.len() / 2]).unwrap();
+    let out_dir = dir.path().join("run");
+    let child = mpirun()
+        .args(["-np", "2", BIN])
+        .args(train_args(&data, &out_dir, 2, &[]))
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let out = finish(child, Duration::from_secs(120), "ranks on bad data");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains(&bad.display().to_string()) && err.contains("truncated"),
+        "{err}"
+    );
+    assert!(checkpoint::list(&out_dir.join("checkpoints")).is_empty());
 }
