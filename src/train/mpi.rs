@@ -27,7 +27,13 @@ pub fn launched_by_mpi() -> bool {
 pub fn library() -> String {
     mpi::environment::library_version()
         .ok()
-        .and_then(|v| v.lines().next().map(|l| l.trim().to_string()))
+        // the C string's terminator may come along
+        .and_then(|v| {
+            v.lines().next().map(|l| {
+                l.trim_matches(|c: char| c == '\0' || c.is_whitespace())
+                    .to_string()
+            })
+        })
         .unwrap_or_else(|| "unknown MPI library".into())
 }
 
