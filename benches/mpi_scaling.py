@@ -41,9 +41,11 @@ def gradient_bytes_sent(length, n, b, rank, width):
 
 # Inputs of the projection (docs/scaling.md, "Projection"): trainable parameters (`go-n3rdet config NAME`) and
 # the seconds of one scene's training step on a node like this machine (2 threads).
+# small: this script's 1 x 2 threads step of 2 scenes, halved (2026-12-25); r50: `paper_scale -- train --config
+# go-n3rdet-r50` (2026-12-25); r101: `paper_scale -- train` (docs/benchmarks.md).
 PRESETS = {
-    "small": (4_192_944, 0.64),
-    "go-n3rdet-r50": (102_934_912, 90.0),
+    "small": (4_192_944, 0.79),
+    "go-n3rdet-r50": (102_934_912, 91.0),
     "go-n3rdet-r101": (121_874_816, 132.0),
 }
 # (name, bandwidth in bytes/s reached by MPI, latency per message in s)
@@ -55,16 +57,18 @@ def exchange_seconds(p, n, b, bandwidth, latency, width=4):
     return 2 * (n - 1) * latency + gradient_bytes_sent(p, n, b, 0, width) / bandwidth
 
 
-def project():
+def project(speedup):
+    print(f"node = this machine's 2 cores x {speedup:g} in compute speed\n")
     print("| preset | P (trainable) | step of 1 scene | network | " + " | ".join(f"{n} nodes" for n in (8, 32, 128)) + " |")
     print("|---|---|---|---|" + "---|" * 3)
     for name, (p, step) in PRESETS.items():
+        step /= speedup
         for net, bw, lat in NETWORKS:
             cells = []
             for n in (8, 32, 128):
                 t = exchange_seconds(p, n, 1, bw, lat)
                 cells.append(f"{step + t:.3g} s, {step / (step + t):.1%}")
-            print(f"| {name} | {p / 1e6:.1f} M | {step:g} s | {net} | " + " | ".join(cells) + " |")
+            print(f"| {name} | {p / 1e6:.1f} M | {step:.3g} s | {net} | " + " | ".join(cells) + " |")
 
 
 def run(cmd, out):
@@ -81,9 +85,10 @@ def main():
     ap.add_argument("--steps", type=int, default=12)
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--project", action="store_true", help="print the projection table and stop")
+    ap.add_argument("--node-speedup", type=float, default=1.0, help="projection: a node computes this much faster")
     a = ap.parse_args()
     if a.project:
-        project()
+        project(a.node_speedup)
         return
     info = subprocess.run([a.bin, "info"], capture_output=True, text=True, check=True).stdout
     if "built with the mpi feature" not in info:
