@@ -119,7 +119,7 @@ fn decode<T: Float>(bytes: &[u8]) -> Vec<T> {
 }
 
 /// The batch's mean gradient on every rank: Σ_s g_s over the B = ranks × `local.len()` scenes in scene order
-/// (rank r holds scenes r·b .. (r+1)·b), added left to right, then divided by B when B > 1. Built from an
+/// (rank r holds scenes r·b .. (r+1)·b), added left to right, then divided by B (exact for B = 1). Built from an
 /// all-to-all (rank j receives part j of every scene's gradient and sums it in that order) and an all-gather of
 /// the parts, so the sum is the same at every rank count.
 pub fn ordered_mean<T: Float>(comm: &dyn Collective, local: &[Vec<T>], len: usize) -> Vec<T> {
@@ -145,12 +145,10 @@ pub fn ordered_mean<T: Float>(comm: &dyn Collective, local: &[Vec<T>], len: usiz
             }
         }
     }
+    // x / 1 is x exactly, so one scene's gradient passes unchanged
     let mut mine = acc.unwrap_or_default();
-    let batch = n * b;
-    if batch > 1 {
-        let d = T::from_usize(batch);
-        mine.iter_mut().for_each(|x| *x /= d);
-    }
+    let d = T::from_usize(n * b);
+    mine.iter_mut().for_each(|x| *x /= d);
     let mut bytes = Vec::new();
     encode(&mine, &mut bytes);
     comm.all_gather(&bytes)
@@ -261,7 +259,7 @@ fn mean_losses(records: &[SceneRecord]) -> Vec<(String, f64)> {
         }
     }
     sums.into_iter()
-        .map(|(n, s, c)| (n, if c > 1 { s / c as f64 } else { s }))
+        .map(|(n, s, c)| (n, s / c as f64))
         .collect()
 }
 

@@ -484,7 +484,10 @@ fn scenes_per_rank(batch: usize, comm: &dyn Collective) -> Result<usize> {
 
 /// Rank 0's deadline decides for every rank, so that they stop at the same step.
 fn deadline_passed(opts: &TrainOptions, comm: &dyn Collective) -> bool {
-    let passed = opts.deadline.is_some_and(|d| Instant::now() >= d);
+    let Some(deadline) = opts.deadline else {
+        return false; // no exchange per step for runs without a deadline
+    };
+    let passed = Instant::now() >= deadline;
     if comm.size() == 1 {
         return passed;
     }
