@@ -82,7 +82,31 @@ pub fn trace_tensors<T: Float>(
     seed: u64,
     batch: &ViewBatch,
 ) -> Result<Vec<NamedArray>> {
-    let (det, store) = Detector::new::<T>(config, seed);
+    trace_tensors_with::<T>(config, seed, batch, None)
+}
+
+/// [`trace_tensors`] with the parameters of `weights` (a trained checkpoint's store, say) in place of the seeded
+/// initialisation, for every entry of the model that `weights` has with the same shape; the others keep their
+/// seeded values.
+pub fn trace_tensors_with<T: Float>(
+    config: &Config,
+    seed: u64,
+    batch: &ViewBatch,
+    weights: Option<&ParamStore<T>>,
+) -> Result<Vec<NamedArray>> {
+    let (det, mut store) = Detector::new::<T>(config, seed);
+    if let Some(w) = weights {
+        let names: Vec<(String, Vec<usize>)> = store
+            .entries()
+            .iter()
+            .map(|e| (e.name.clone(), e.value.shape().to_vec()))
+            .collect();
+        for (name, shape) in names {
+            if w.contains(&name) && w.get(&name).shape() == shape.as_slice() {
+                store.set(&name, w.get(&name).detach())?;
+            }
+        }
+    }
     // the pass of training step 0 (schedules inside the model, such as the gate's warm-up, at their start)
     let ctx = Ctx::new(&store, true).at_step(0).recording_draws();
     let out = det.forward(&ctx, batch);
@@ -152,10 +176,20 @@ pub fn trace_tensors<T: Float>(
 /// `go-n3rdet trace`: generates a scene from `seed`, runs one pass with parameters initialised from `seed`, and
 /// writes the trace (in the run's element type) atomically. Returns the number of tensors.
 pub fn write_trace<T: Float>(config: &Config, seed: u64, path: &Path) -> Result<usize> {
+    write_trace_with::<T>(config, seed, path, None)
+}
+
+/// [`write_trace`] starting from the parameters of `weights` ([`trace_tensors_with`]).
+pub fn write_trace_with<T: Float>(
+    config: &Config,
+    seed: u64,
+    path: &Path,
+    weights: Option<&ParamStore<T>>,
+) -> Result<usize> {
     let dir = tempfile_dir()?;
     let scene = trace_scene(config, seed, &dir)?;
     let batch = prepare(&scene, &config.data, seed, true)?;
-    let arrays = trace_tensors::<T>(config, seed, &batch)?;
+    let arrays = trace_tensors_with::<T>(config, seed, &batch, weights)?;
     let _ = std::fs::remove_dir_all(&dir);
     let meta = HashMap::from([
         ("format".to_string(), TRACE_FORMAT.to_string()),
@@ -163,6 +197,10 @@ pub fn write_trace<T: Float>(config: &Config, seed: u64, path: &Path) -> Result<
         ("seed".to_string(), seed.to_string()),
         ("dtype".to_string(), T::NAME.to_string()),
         ("scene".to_string(), scene.name.clone()),
+        (
+            "image_hw".to_string(),
+            format!("{} {}", batch.image_hw.0, batch.image_hw.1),
+        ),
         (
             "order".to_string(),
             arrays
@@ -202,6 +240,8 @@ pub struct TensorDiff {
     pub shape_a: Vec<usize>,
     /// Shape in B.
     pub shape_b: Vec<usize>,
+    /// The absolute tolerance it was held to.
+    pub atol: f64,
     /// Max |a − b|.
     pub max_abs: f64,
     /// Max |a − b| / |b| over elements with b ≠ 0.
@@ -251,6 +291,28 @@ fn ulp_index(x: f64, f32_type: bool) -> i128 {
 /// when |a − b| > `atol` + `rtol`·|b| (NumPy's `allclose`). The order is A's recorded data flow (inputs,
 /// parameters, activations, losses, gradients), or by name prefix in that order for files without one.
 pub fn compare_traces(a: &Path, b: &Path, rtol: f64, atol: f64) -> Result<TraceComparison> {
+    compare_traces_with(a, b, rtol, atol, &[])
+}
+
+/// The absolute tolerance of tensor `name`: that of the longest prefix in `atol_for` it starts with, else
+/// `atol`.
+pub fn atol_of(name: &str, atol: f64, atol_for: &[(String, f64)]) -> f64 {
+    atol_for
+        .iter()
+        .filter(|(p, _)| name.starts_with(p.as_str()))
+        .max_by_key(|(p, _)| p.len())
+        .map_or(atol, |(_, t)| *t)
+}
+
+/// [`compare_traces`] with an absolute tolerance per group of tensors: `atol_for` holds (name prefix, atol)
+/// pairs ([`atol_of`]), for groups whose values cross zero (docs/trace-format.md, "Checking another backend").
+pub fn compare_traces_with(
+    a: &Path,
+    b: &Path,
+    rtol: f64,
+    atol: f64,
+    atol_for: &[(String, f64)],
+) -> Result<TraceComparison> {
     let (ta, ma) = crate::nn::weights::read_safetensors(a)?;
     let (tb, mb) = crate::nn::weights::read_safetensors(b)?;
     let dtype = |m: &HashMap<String, String>| m.get("dtype").cloned().unwrap_or_else(|| "?".into());
@@ -281,10 +343,12 @@ pub fn compare_traces(a: &Path, b: &Path, rtol: f64, atol: f64) -> Result<TraceC
             only_in_a.push(name.clone());
             continue;
         };
+        let atol = atol_of(name, atol, atol_for);
         let mut d = TensorDiff {
             name: name.clone(),
             shape_a: x.shape.clone(),
             shape_b: y.shape.clone(),
+            atol,
             max_abs: 0.0,
             max_rel: 0.0,
             outside: 0.0,

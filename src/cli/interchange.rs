@@ -8,7 +8,9 @@ use go_n3rdet::SeededRng;
 use go_n3rdet::config::Config;
 use go_n3rdet::data::io::write_atomic;
 use go_n3rdet::error::{Error, Result};
-use go_n3rdet::interchange::{compare_traces, export_weights, import_weights, write_trace};
+use go_n3rdet::interchange::{
+    compare_traces_with, export_weights, import_weights, write_trace_with,
+};
 use go_n3rdet::nn::weights::FileDtype;
 use go_n3rdet::train::checkpoint::{self, RunState};
 use go_n3rdet::train::optim::{AdamW, AdamWConfig};
@@ -46,9 +48,9 @@ pub struct ImportArgs {
 /// Flags of `trace`.
 #[derive(Args)]
 pub struct TraceArgs {
-    /// Preset or TOML file.
-    #[arg(long, default_value = "tiny")]
-    config: String,
+    /// Preset or TOML file [default: tiny, or the checkpoint's config with `--checkpoint`].
+    #[arg(long)]
+    config: Option<String>,
     /// Seed of the scene, the view choice and the initialisation.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -58,6 +60,13 @@ pub struct TraceArgs {
     /// Element type.
     #[arg(long, value_enum, default_value = "f32")]
     dtype: DtypeArg,
+    /// Apply an `ablate` row's switches to the config first (docs/decisions.md, "Ablation rows").
+    #[arg(long)]
+    row: Option<String>,
+    /// Start from a checkpoint's parameters instead of the seeded initialisation (every tensor the model has
+    /// under the same name and shape); its config is used unless `--config` is given.
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
 }
 
 /// Flags of `compare`.
@@ -73,9 +82,27 @@ pub struct CompareArgs {
     /// Absolute tolerance.
     #[arg(long, default_value_t = 1e-8)]
     atol: f64,
+    /// The absolute tolerance of one group of tensors, PREFIX=ATOL (repeatable; the longest matching prefix
+    /// wins), e.g. `--atol-for grad.=1e-10`.
+    #[arg(long, value_parser = parse_atol_for)]
+    atol_for: Vec<(String, f64)>,
     /// Also write the comparison as JSON.
     #[arg(long)]
     json: Option<PathBuf>,
+}
+
+/// `PREFIX=ATOL` of `--atol-for`.
+fn parse_atol_for(s: &str) -> std::result::Result<(String, f64), String> {
+    let (p, v) = s
+        .split_once('=')
+        .ok_or_else(|| format!("'{s}' is not PREFIX=ATOL"))?;
+    let v: f64 = v
+        .parse()
+        .map_err(|_| format!("'{v}' in '{s}' is not a number"))?;
+    if v.is_nan() || v < 0.0 {
+        return Err(format!("the tolerance in '{s}' must be at least 0"));
+    }
+    Ok((p.to_string(), v))
 }
 
 /// `go-n3rdet export`: the checkpoint's tensors under mmdet3d / NeRF-Det names.
@@ -112,11 +139,28 @@ pub fn cmd_import(a: ImportArgs) -> Result<()> {
 
 /// `go-n3rdet trace`: one training pass on a generated scene, every named tensor written.
 pub fn cmd_trace(a: TraceArgs) -> Result<()> {
-    let cfg = Config::load(&a.config)?;
-    let n = match a.dtype {
-        DtypeArg::F32 => write_trace::<f32>(&cfg, a.seed, &a.out)?,
-        DtypeArg::F64 => write_trace::<f64>(&cfg, a.seed, &a.out)?,
+    match a.dtype {
+        DtypeArg::F32 => trace_as::<f32>(&a),
+        DtypeArg::F64 => trace_as::<f64>(&a),
+    }
+}
+
+/// `trace` in element type `T`: the config (a checkpoint's, or `--config`), the row, the weights.
+fn trace_as<T: go_n3rdet::tensor::Float>(a: &TraceArgs) -> Result<()> {
+    let ck = a
+        .checkpoint
+        .as_ref()
+        .map(|p| checkpoint::load::<T>(p))
+        .transpose()?;
+    let mut cfg = match (&a.config, &ck) {
+        (Some(c), _) => Config::load(c)?,
+        (None, Some(ck)) => ck.config.clone(),
+        (None, None) => Config::load("tiny")?,
     };
+    if let Some(row) = &a.row {
+        cfg = go_n3rdet::ablate::row_config(&cfg, row)?;
+    }
+    let n = write_trace_with::<T>(&cfg, a.seed, &a.out, ck.as_ref().map(|c| &c.store))?;
     say!("wrote {n} tensors to {}", a.out.display());
     Ok(())
 }
@@ -125,7 +169,7 @@ pub fn cmd_trace(a: TraceArgs) -> Result<()> {
 /// tolerance.
 pub fn cmd_compare(a: CompareArgs) -> Result<()> {
     let (rtol, atol) = (a.rtol, a.atol);
-    let c = compare_traces(&a.a, &a.b, rtol, atol)?;
+    let c = compare_traces_with(&a.a, &a.b, rtol, atol, &a.atol_for)?;
     say!(
         "A = {} ({}), B = {} ({}); outside means |a - b| > {atol:e} + {rtol:e}·|b|",
         a.a.display(),
@@ -133,6 +177,9 @@ pub fn cmd_compare(a: CompareArgs) -> Result<()> {
         a.b.display(),
         c.dtypes.1
     );
+    for (p, t) in &a.atol_for {
+        say!("  with atol {t:e} for the tensors named {p}*");
+    }
     say!(
         "{:<48} {:>18} {:>10} {:>10} {:>9} {:>10}",
         "tensor",
