@@ -3,6 +3,10 @@
 //! (single-tensor path)
 //! operation for operation, so trajectories match PyTorch's.
 
+use std::sync::Mutex;
+
+use rayon::prelude::*;
+
 use crate::config::TrainConfig;
 use crate::nn::ParamStore;
 use crate::tensor::{Float, Tensor};
@@ -104,23 +108,40 @@ impl<T: Float> AdamW<T> {
             let (w1, b2t, w2) = (c(1.0 - b1), c(b2), c(1.0 - b2));
             let (bc2s, eps) = (c(bc2_sqrt), c(self.cfg.eps));
             let g = g.data();
-            let mut data = p.to_vec();
-            for i in 0..data.len() {
-                let gi = g[i];
-                // param.mul_(1 - lr * wd); exp_avg.lerp_(grad, 1 - b1); exp_avg_sq.mul_(b2).addcmul_(g, g, 1 - b2)
-                data[i] *= decay;
-                mo.m[i] = mo.m[i] + w1 * (gi - mo.m[i]);
-                mo.v[i] = mo.v[i] * b2t + w2 * gi * gi;
-                // denom = exp_avg_sq.sqrt() / sqrt(bc2) + eps; param.addcdiv_(exp_avg, denom, -step_size)
-                let denom = mo.v[i].sqrt() / bc2s + eps;
-                data[i] -= step_size * (mo.m[i] / denom);
-            }
+            // elementwise, so chunks run in parallel with the bits of the sequential loop, in one pass over
+            // each chunk: exp_avg.lerp_(grad, 1 - b1); exp_avg_sq.mul_(b2).addcmul_(g, g, 1 - b2);
+            // param.mul_(1 - lr * wd); denom = exp_avg_sq.sqrt() / sqrt(bc2) + eps;
+            // param.addcdiv_(exp_avg, denom, -step_size). Each chunk's moments are its own (an uncontended lock).
+            let moments: Vec<Mutex<(&mut [T], &mut [T])>> =
+                mo.m.chunks_mut(ADAMW_CHUNK)
+                    .zip(mo.v.chunks_mut(ADAMW_CHUNK))
+                    .map(Mutex::new)
+                    .collect();
+            let old = p.data();
+            let data = crate::kernels::alloc::par_filled(old.len(), ADAMW_CHUNK, |c, out| {
+                let mut guard = moments[c].lock().expect("no AdamW chunk panics");
+                let (m, v) = &mut *guard;
+                let range = c * ADAMW_CHUNK..c * ADAMW_CHUNK + out.len();
+                // zipped slices, so that the loop has no bounds checks and vectorises
+                let params = out.iter_mut().zip(&old[range.clone()]);
+                for (((d, &p0), &gi), (m, v)) in
+                    params.zip(&g[range]).zip(m.iter_mut().zip(v.iter_mut()))
+                {
+                    *m = *m + w1 * (gi - *m);
+                    *v = *v * b2t + w2 * gi * gi;
+                    let denom = v.sqrt() / bc2s + eps;
+                    *d = p0 * decay - step_size * (*m / denom);
+                }
+            });
             store
                 .set(&mo.name, Tensor::from_vec(data, p.shape()))
                 .expect("same shape");
         }
     }
 }
+
+/// Elements per parallel chunk of the AdamW update (256 KB of f32).
+const ADAMW_CHUNK: usize = 1 << 16;
 
 /// `torch.nn.utils.clip_grad_norm_`: the global L2 norm of all gradients (accumulated in f64 in store order, so
 /// it is the same at every thread count); when it exceeds `max_norm` every gradient is scaled by
@@ -132,9 +153,9 @@ pub fn clip_grad_norm<T: Float>(store: &ParamStore<T>, max_norm: f64) -> f64 {
         .filter(|e| e.trainable)
         .filter_map(|e| e.value.grad())
         .collect();
-    // torch: norm of the per-tensor norms
+    // torch: norm of the per-tensor norms (each tensor's sum in order; the tensors in parallel)
     let norms: Vec<f64> = grads
-        .iter()
+        .par_iter()
         .map(|g| {
             g.data()
                 .iter()
