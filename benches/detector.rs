@@ -3,6 +3,9 @@
 //! IndoorImVoxelNeck at 40x40x16) and the paper presets' pieces (ResNet-50 on 8x3x360x480, a 256 -> 128 neck at
 //! 40x40x16), to compare with PyTorch (`benches/pytorch_baseline.py --compare` prints the table).
 //!
+//! `train_step_small` and `train_step_r50_reduced` time a whole training step (forward, backward, clipping,
+//! AdamW) against the PyTorch port (`interop/pytorch/bench_step.py --compare` prints the table).
+//!
 //! Run: `cargo bench --bench detector`, or one piece: `cargo bench --bench detector -- resnet50`. With
 //! `GO_N3RDET_OP_PROFILE=1` each bench first prints its wall time per op (`autograd::profile`).
 
@@ -130,6 +133,28 @@ fn print_op_profile(name: &str, step: impl Fn()) {
     println!("\n{name}: wall time per op over {PROFILED_STEPS} steps\n\n{table}");
 }
 
+/// With `GO_N3RDET_OP_PROFILE` set: the seconds per step of forward, backward, clipping and AdamW, over
+/// [`PROFILED_STEPS`] steps of `phases` (which returns the four for one step).
+fn print_phases(name: &str, phases: impl Fn() -> [f64; 4]) {
+    if !go_n3rdet::kernels::tuning::op_profile_requested() {
+        return;
+    }
+    let mut sum = [0.0; 4];
+    for _ in 0..PROFILED_STEPS {
+        for (s, p) in sum.iter_mut().zip(phases()) {
+            *s += p;
+        }
+    }
+    let n = PROFILED_STEPS as f64;
+    println!(
+        "\n{name}: seconds per step: forward {:.3}, backward {:.3}, clip {:.3}, AdamW {:.3}\n",
+        sum[0] / n,
+        sum[1] / n,
+        sum[2] / n,
+        sum[3] / n
+    );
+}
+
 fn sum_of_means(outs: &[Tensor<f32>]) -> Tensor<f32> {
     outs.iter()
         .fold(Tensor::zeros(&[]), |a: Tensor<f32>, t| a.add(&t.mean_all()))
@@ -153,5 +178,79 @@ fn bench_pieces(c: &mut Criterion) {
     bench_neck(c, "neck3d_256to128_fwd_bwd_40x40x16", 256, 128);
 }
 
-criterion_group!(benches, bench_steps, bench_pieces);
+/// The configs of the whole-step comparison with the PyTorch port (`interop/pytorch/bench_step.py`): `small` and
+/// the reduced `go-n3rdet-r50`.
+const STEP_CONFIGS: [(&str, &str); 2] = [
+    ("small", "small"),
+    ("r50_reduced", "interop/pytorch/configs/r50-reduced.toml"),
+];
+
+/// One whole training step, forward + backward + gradient clipping + AdamW, on the pass that `go-n3rdet trace
+/// --config C --seed 0` records (the same generated room, views and draws), so that the port times the same
+/// work from that trace (`interop/pytorch/bench_step.py`).
+fn bench_train_step(c: &mut Criterion) {
+    use go_n3rdet::train::optim::{AdamW, AdamWConfig, clip_grad_norm};
+    let mut g = group(c);
+    for (name, path) in STEP_CONFIGS {
+        let (setup, profiled) = (OnceCell::new(), OnceCell::new());
+        g.bench_function(format!("train_step_{name}"), |b| {
+            let (_d, batch, det, store, opt) = setup.get_or_init(|| {
+                let root = concat!(env!("CARGO_MANIFEST_DIR"), "/");
+                let cfg = Config::load(&if path.ends_with(".toml") {
+                    format!("{root}{path}")
+                } else {
+                    path.to_string()
+                })
+                .unwrap();
+                let d = tempfile::tempdir().unwrap();
+                let scene = go_n3rdet::interchange::trace_scene(&cfg, 0, d.path()).unwrap();
+                let batch = prepare(&scene, &cfg.data, 0, true).unwrap();
+                let (det, store) = Detector::new::<f32>(&cfg, 0);
+                let opt = AdamW::new(AdamWConfig::from_train(&cfg.train), &store);
+                (
+                    d,
+                    batch,
+                    det,
+                    std::cell::RefCell::new(store),
+                    std::cell::RefCell::new(opt),
+                )
+            });
+            let step = || {
+                let mut store = store.borrow_mut();
+                {
+                    let ctx = Ctx::new(&store, true).at_step(0);
+                    det.forward(&ctx, batch).total_loss().backward();
+                }
+                clip_grad_norm(&store, det.cfg.train.grad_clip);
+                opt.borrow_mut().step(&mut store, det.cfg.train.lr);
+                store.zero_grad();
+            };
+            profiled.get_or_init(|| {
+                print_op_profile(name, step);
+                print_phases(name, || {
+                    let mut store = store.borrow_mut();
+                    let t0 = std::time::Instant::now();
+                    let total = {
+                        let ctx = Ctx::new(&store, true).at_step(0);
+                        det.forward(&ctx, batch).total_loss()
+                    };
+                    let t1 = std::time::Instant::now();
+                    total.backward();
+                    drop(total);
+                    let t2 = std::time::Instant::now();
+                    clip_grad_norm(&store, det.cfg.train.grad_clip);
+                    let t3 = std::time::Instant::now();
+                    opt.borrow_mut().step(&mut store, det.cfg.train.lr);
+                    store.zero_grad();
+                    let t4 = std::time::Instant::now();
+                    [t1 - t0, t2 - t1, t3 - t2, t4 - t3].map(|d| d.as_secs_f64())
+                });
+            });
+            b.iter(step)
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench_steps, bench_pieces, bench_train_step);
 criterion_main!(benches);

@@ -115,18 +115,30 @@ def main():
     rows = []
     for name, desc, factory in pieces:
         step = factory()
-        o, t = [], []
-        for r in range(a.rounds if a.compare else 1):
-            if a.compare:
-                o.append(ours(name))
-                print(f"  {desc}: ours {o[-1]:.3f} s (round {r + 1})", file=sys.stderr)
-            t.append(timeit(step)[0])
-            print(f"  {desc}: PyTorch {t[-1]:.3f} s (round {r + 1})", file=sys.stderr)
-        rows.append((desc, o, t))
+        rows.append((desc, *alternate(name, desc, step, a.rounds if a.compare else 1, a.compare)))
         del step
     print(f"\nforward + backward, median seconds per step, {a.threads} threads, torch {torch.__version__}\n")
-    if a.compare:
-        print("| piece | ours (s) | PyTorch (s) | ours / PyTorch |")
+    print_rows(rows, "piece", "PyTorch", a.compare)
+
+
+def alternate(bench, desc, step, rounds, compare, label="PyTorch"):
+    """`rounds` rounds of our criterion bench `bench` (when `compare`) then the PyTorch `step`, alternated:
+    (our medians, PyTorch medians), in seconds."""
+    o, t = [], []
+    for r in range(rounds):
+        if compare:
+            o.append(ours(bench))
+            print(f"  {desc}: ours {o[-1]:.3f} s (round {r + 1})", file=sys.stderr)
+        t.append(timeit(step)[0])
+        print(f"  {desc}: {label} {t[-1]:.3f} s (round {r + 1})", file=sys.stderr)
+    return o, t
+
+
+def print_rows(rows, what, label, compare):
+    """The markdown table of (description, ours, PyTorch) rows with the ratio of the medians, or PyTorch's
+    figures alone."""
+    if compare:
+        print(f"| {what} | ours (s) | {label} (s) | ours / PyTorch |")
         print("|---|---|---|---|")
         for desc, o, t in rows:
             fmt = lambda xs: ", ".join(f"{x:.3f}" for x in xs)  # noqa: E731

@@ -32,6 +32,7 @@ mod nerf_couplings;
 mod packed_gemm;
 mod peom;
 mod preview_golden;
+mod torch_fixture;
 mod torch_golden;
 mod torch_nerf;
 mod trace_inputs;
