@@ -29,6 +29,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.join(HERE, "..", "..")
 sys.path.insert(0, os.path.join(ROOT, "benches"))
 from pytorch_baseline import alternate, print_rows  # noqa: E402
+
 CONFIGS = {"small": "small", "r50_reduced": os.path.join(HERE, "configs", "r50-reduced.toml")}
 
 
@@ -113,8 +114,10 @@ def main():
                 profile(name, step)
             rows.append((name, o, t))
             del step
-    print(f"\nwhole training step (forward + backward + clip + AdamW, f32), median seconds, {a.threads} threads, "
-          f"torch {torch.__version__}\n")
+    print(
+        f"\nwhole training step (forward + backward + clip + AdamW, f32), median seconds, {a.threads} threads, "
+        f"torch {torch.__version__}\n"
+    )
     print_rows(rows, "config", "PyTorch port", a.compare)
 
 

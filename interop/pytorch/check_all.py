@@ -24,9 +24,9 @@ from go_n3rdet_torch import run_trace
 
 RTOL = 1e-9
 # The absolute tolerance per tensor group, for the elements near zero
-# (docs/trace-format.md, "Checking another backend"): activations and losses at 1e-12; gradients at 1e-10, about 1e-9 of a gradient tensor's largest
-# entries (0.01 .. 1), because the rendered depth of a nearly empty ray has a gradient that grows as 1 / Σ w and
-# so amplifies f64 rounding into every gradient behind it.
+# (docs/trace-format.md, "Checking another backend"): activations and losses at 1e-12; gradients at 1e-10,
+# about 1e-9 of a gradient tensor's largest entries (0.01 .. 1), because the rendered depth of a nearly empty
+# ray has a gradient that grows as 1 / Σ w and so amplifies f64 rounding into every gradient behind it.
 ATOL = {"act.": 1e-12, "loss.": 1e-12, "grad.": 1e-10}
 
 
@@ -88,7 +88,11 @@ def main():
     ap.add_argument("--bin", required=True, help="the go-n3rdet binary")
     ap.add_argument("--out", required=True, help="folder for the traces and comparisons")
     ap.add_argument("--configs", default="tiny", help="comma-separated presets or TOML files")
-    ap.add_argument("--rows", default="all", help="'all', 'none' (the config alone) or comma-separated rows (the config alone is always checked)")
+    ap.add_argument(
+        "--rows",
+        default="all",
+        help="'all', 'none' (the config alone) or comma-separated rows (the config alone is always checked)",
+    )
     ap.add_argument("--checkpoint", help="trace from this checkpoint's parameters (go-n3rdet trace --checkpoint)")
     a = ap.parse_args()
     os.makedirs(a.out, exist_ok=True)

@@ -48,7 +48,9 @@ def budget(binary, config, d):
     tag = os.path.basename(config).replace(".toml", "")
     p64, p32, ref = (os.path.join(d, f"{tag}.{s}.safetensors") for s in ("f64", "f32", "torch"))
     for dt, p in (("f64", p64), ("f32", p32)):
-        subprocess.run([binary, "trace", "--config", config, "--dtype", dt, "--out", p], check=True, capture_output=True)
+        subprocess.run(
+            [binary, "trace", "--config", config, "--dtype", dt, "--out", p], check=True, capture_output=True
+        )
     run_trace(p64, ref)
     a, b = load(p32), load(ref)
     rows = {}

@@ -178,6 +178,26 @@ class Port:
                 x = x.to(dtype).clone()
                 x.requires_grad_(self.trainable(name, bb))
             self.p[name] = x
+        self.tv = self.torchvision_resnet() if bb.get("width", 1.0) == 1.0 else None
+
+    def torchvision_resnet(self):
+        """torchvision's own ResNet for a full-width backbone, holding the trace's backbone tensors (which it then
+        owns: `self.p["backbone.*"]` become its parameters and buffers, so gradients are collected from it)."""
+        import torchvision
+
+        depth = self.cfg["backbone"]["depth"]
+        net = getattr(torchvision.models, f"resnet{depth}")().to(self.dtype)
+        sd = {n[len("backbone.") :]: t.detach() for n, t in self.p.items() if n.startswith("backbone.")}
+        missing, unexpected = net.load_state_dict(sd, strict=False)
+        assert not unexpected and all(m.startswith("fc.") for m in missing), (missing, unexpected)
+        bb = self.cfg["backbone"]
+        for n, t in list(net.named_parameters()) + list(net.named_buffers()):
+            if n.startswith("fc."):
+                continue
+            if t.is_floating_point():
+                t.requires_grad_(self.trainable(f"backbone.{n}", bb))
+            self.p[f"backbone.{n}"] = t
+        return net
 
     # which parameters train (docs/reference.md, "Backbone"; docs/architecture.md, "The detector, stage by stage")
     @staticmethod
@@ -222,6 +242,8 @@ class Port:
         def batch_stats(stage: int) -> bool:
             return not norm_eval and stage > bb["frozen_stages"]
 
+        if self.tv is not None:
+            return self.backbone_torchvision(x, batch_stats)
         p = self.p
         h = F.conv2d(x, p["backbone.conv1.weight"], stride=2, padding=3)
         h = F.relu(self.bn("backbone.bn1", h, batch_stats(0)))
@@ -250,6 +272,23 @@ class Port:
             outs.append(h)
         return outs
 
+    def backbone_torchvision(self, x, batch_stats):
+        """C2..C5 of torchvision's ResNet, each BN in training mode (batch statistics) or eval mode by its stage."""
+        net = self.tv
+        stages = [(0, [net.bn1])] + [
+            (i + 1, [m for m in l.modules() if isinstance(m, torch.nn.BatchNorm2d)])
+            for i, l in enumerate([net.layer1, net.layer2, net.layer3, net.layer4])
+        ]
+        for stage_i, bns in stages:
+            for m in bns:
+                m.train(batch_stats(stage_i))
+        h = net.maxpool(net.relu(net.bn1(net.conv1(x))))
+        outs = []
+        for layer in (net.layer1, net.layer2, net.layer3, net.layer4):
+            h = layer(h)
+            outs.append(h)
+        return outs
+
     # ---- FPN: P2 only (docs/reference.md, "FPN") -------------------------------------------------------------
 
     def fpn_p2(self, cs, hw):
@@ -263,14 +302,14 @@ class Port:
         p2 = F.conv2d(lat[0], p["neck.fpn_convs.0.conv.weight"], p["neck.fpn_convs.0.conv.bias"], padding=1)
         return p2[:, :, : hw[0] // 4, : hw[1] // 4]
 
-    # ---- the voxel volume: mean fusion or PEOM (paper Eqs. 4-9; docs/decisions.md, "PEOM in the released code", "PEOM position frame")
+    # ---- the voxel volume: mean fusion or PEOM
+    # (paper Eqs. 4-9; docs/decisions.md, "PEOM in the released code", "PEOM position frame")
 
     def volume(self, p2, P_img, origin):
         vc = self.cfg["volume"]
         n_vox, vs = vc["n_voxels"], vc["voxel_size"]
         pts = grid_points(origin.tolist(), n_vox, vs, self.dtype)
-        n = pts.shape[0]
-        V, C, hf, wf = p2.shape
+        hf, wf = p2.shape[-2:]
         P_feat = P_img.clone()
         P_feat[:, :2, :] /= FEATURE_STRIDE
         uv, z = project(P_feat, pts)
@@ -553,7 +592,9 @@ class Port:
             pts.append(pl)
             lv.append(torch.full((pl.shape[0],), l))
         pts, lv = torch.cat(pts), torch.cat(lv)
-        labels, tboxes, tctr = assign(pts, lv, 3, gt.to(torch.float64), hc["pts_assign_threshold"], hc["pts_center_threshold"])
+        labels, tboxes, tctr = assign(
+            pts, lv, 3, gt.to(torch.float64), hc["pts_assign_threshold"], hc["pts_center_threshold"]
+        )
         n0 = outs[0]["size"]
         c0 = count.to(torch.float64).reshape(1, 1, *n0)
         valid = []
@@ -709,7 +750,14 @@ def assign(pts, lv, n_levels, gt, assign_thr, center_thr):
     lo, hi = c - s / 2, c + s / 2
     x = pts.unsqueeze(1)  # (P, 1, 3)
     d = torch.stack(
-        [x[..., 0] - lo[:, 0], hi[:, 0] - x[..., 0], x[..., 1] - lo[:, 1], hi[:, 1] - x[..., 1], x[..., 2] - lo[:, 2], hi[:, 2] - x[..., 2]],
+        [
+            x[..., 0] - lo[:, 0],
+            hi[:, 0] - x[..., 0],
+            x[..., 1] - lo[:, 1],
+            hi[:, 1] - x[..., 1],
+            x[..., 2] - lo[:, 2],
+            hi[:, 2] - x[..., 2],
+        ],
         -1,
     )  # (P, B, 6)
     inside = d.min(-1).values > 0
