@@ -85,26 +85,29 @@ pub fn trace_tensors<T: Float>(
     trace_tensors_with::<T>(config, seed, batch, None)
 }
 
-/// [`trace_tensors`] with the parameters of `weights` (a trained checkpoint's store, say) in place of the seeded
-/// initialisation, for every entry of the model that `weights` has with the same shape; the others keep their
-/// seeded values.
+/// [`trace_tensors`] starting from the tensors of the weights file `weights` (a trained checkpoint, say) instead
+/// of the seeded initialisation, loaded by name ([`crate::nn::weights::load_matching`]: entries the file lacks
+/// or has in another shape, as after a row that changes a layer, keep their seeded values; they are said on
+/// stderr).
 pub fn trace_tensors_with<T: Float>(
     config: &Config,
     seed: u64,
     batch: &ViewBatch,
-    weights: Option<&ParamStore<T>>,
+    weights: Option<&Path>,
 ) -> Result<Vec<NamedArray>> {
     let (det, mut store) = Detector::new::<T>(config, seed);
     if let Some(w) = weights {
-        let names: Vec<(String, Vec<usize>)> = store
-            .entries()
-            .iter()
-            .map(|e| (e.name.clone(), e.value.shape().to_vec()))
-            .collect();
-        for (name, shape) in names {
-            if w.contains(&name) && w.get(&name).shape() == shape.as_slice() {
-                store.set(&name, w.get(&name).detach())?;
-            }
+        let r = crate::nn::weights::load_matching(&mut store, w)?;
+        let seeded = r.missing.len() + r.misshaped.len();
+        if seeded > 0 {
+            eprintln!(
+                "{}: loaded {} tensors; {seeded} keep their seeded values ({} not in the file, {} of \
+                 another shape)",
+                r.path,
+                r.loaded,
+                r.missing.len(),
+                r.misshaped.len()
+            );
         }
     }
     // the pass of training step 0 (schedules inside the model, such as the gate's warm-up, at their start)
@@ -179,12 +182,12 @@ pub fn write_trace<T: Float>(config: &Config, seed: u64, path: &Path) -> Result<
     write_trace_with::<T>(config, seed, path, None)
 }
 
-/// [`write_trace`] starting from the parameters of `weights` ([`trace_tensors_with`]).
+/// [`write_trace`] starting from the tensors of the weights file `weights` ([`trace_tensors_with`]).
 pub fn write_trace_with<T: Float>(
     config: &Config,
     seed: u64,
     path: &Path,
-    weights: Option<&ParamStore<T>>,
+    weights: Option<&Path>,
 ) -> Result<usize> {
     let dir = tempfile_dir()?;
     let scene = trace_scene(config, seed, &dir)?;

@@ -63,8 +63,8 @@ pub struct TraceArgs {
     /// Apply an `ablate` row's switches to the config first (docs/decisions.md, "Ablation rows").
     #[arg(long)]
     row: Option<String>,
-    /// Start from a checkpoint's parameters instead of the seeded initialisation (every tensor the model has
-    /// under the same name and shape); its config is used unless `--config` is given.
+    /// Start from a checkpoint's parameters instead of the seeded initialisation, loaded by name as `train
+    /// --init` does; its config is used unless `--config` is given.
     #[arg(long)]
     checkpoint: Option<PathBuf>,
 }
@@ -145,22 +145,17 @@ pub fn cmd_trace(a: TraceArgs) -> Result<()> {
     }
 }
 
-/// `trace` in element type `T`: the config (a checkpoint's, or `--config`), the row, the weights.
+/// `trace` in element type `T`: the config (`--config`, else the checkpoint's), the row, the weights.
 fn trace_as<T: go_n3rdet::tensor::Float>(a: &TraceArgs) -> Result<()> {
-    let ck = a
-        .checkpoint
-        .as_ref()
-        .map(|p| checkpoint::load::<T>(p))
-        .transpose()?;
-    let mut cfg = match (&a.config, &ck) {
+    let mut cfg = match (&a.config, &a.checkpoint) {
         (Some(c), _) => Config::load(c)?,
-        (None, Some(ck)) => ck.config.clone(),
+        (None, Some(ck)) => checkpoint::config_of(ck)?,
         (None, None) => Config::load("tiny")?,
     };
     if let Some(row) = &a.row {
         cfg = go_n3rdet::ablate::row_config(&cfg, row)?;
     }
-    let n = write_trace_with::<T>(&cfg, a.seed, &a.out, ck.as_ref().map(|c| &c.store))?;
+    let n = write_trace_with::<T>(&cfg, a.seed, &a.out, a.checkpoint.as_deref())?;
     say!("wrote {n} tensors to {}", a.out.display());
     Ok(())
 }

@@ -38,6 +38,33 @@ fn f16_to_f64(b: u16) -> f64 {
     }
 }
 
+/// The `__metadata__` of a safetensors file, reading its header only (the tensors are not read).
+pub fn read_metadata(path: &Path) -> Result<HashMap<String, String>> {
+    use std::io::Read;
+    let bad = |e: String| Error::at(path, format!("not a valid safetensors file: {e}"));
+    let mut f =
+        std::fs::File::open(path).map_err(|e| Error::at(path, format!("cannot read: {e}")))?;
+    let mut len = [0u8; 8];
+    f.read_exact(&mut len).map_err(|e| bad(e.to_string()))?;
+    let n = u64::from_le_bytes(len);
+    if n > 100_000_000 {
+        return Err(bad(format!("a header of {n} bytes")));
+    }
+    let mut header = vec![0u8; n as usize];
+    f.read_exact(&mut header).map_err(|e| bad(e.to_string()))?;
+    let json: serde_json::Value =
+        serde_json::from_slice(&header).map_err(|e| bad(e.to_string()))?;
+    Ok(json
+        .get("__metadata__")
+        .and_then(|m| m.as_object())
+        .map(|m| {
+            m.iter()
+                .filter_map(|(k, v)| Some((k.clone(), v.as_str()?.to_string())))
+                .collect()
+        })
+        .unwrap_or_default())
+}
+
 /// Reads every tensor of a safetensors file.
 pub fn read_safetensors(path: &Path) -> Result<(Vec<NamedArray>, HashMap<String, String>)> {
     let bytes = std::fs::read(path).map_err(|e| Error::at(path, format!("cannot read: {e}")))?;
@@ -233,12 +260,54 @@ pub struct InitReport {
     pub missing: Vec<String>,
     /// Tensors of the file that are not in the model (optimiser moments are not counted).
     pub unused: Vec<String>,
+    /// Entries the file has with another shape, "name (file [..], model [..])" (only [`load_matching`]
+    /// keeps going past them; they keep their seeded initialisation).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub misshaped: Vec<String>,
 }
 
 /// Loads every store entry whose name is in the safetensors file at `path` (a go-n3rdet checkpoint or an
 /// export under our names), for `train --init`. Entries the file lacks keep their value and are listed in the
 /// report; a tensor of another shape, or a file that matches no entry at all, is an error naming the file.
 pub fn load_by_name<T: Float>(store: &mut ParamStore<T>, path: &Path) -> Result<InitReport> {
+    let report = fill_matching(store, path)?;
+    if !report.misshaped.is_empty() {
+        return Err(Error::at(
+            path,
+            format!(
+                "--init: {} tensors have another shape than the model's: {}",
+                report.misshaped.len(),
+                report.misshaped.join(", ")
+            ),
+        ));
+    }
+    matched_some(report, path, "--init: ")
+}
+
+/// [`load_by_name`] where a tensor of another shape is not an error but keeps the entry's value (listed in
+/// the report's `misshaped`): for `trace --checkpoint` with a row that changes a layer's shape. A file that
+/// matches no entry at all is still an error.
+pub fn load_matching<T: Float>(store: &mut ParamStore<T>, path: &Path) -> Result<InitReport> {
+    let report = fill_matching(store, path)?;
+    matched_some(report, path, "")
+}
+
+/// The report, or an error naming the file (after `who`) when it filled no entry.
+fn matched_some(report: InitReport, path: &Path, who: &str) -> Result<InitReport> {
+    if report.loaded == 0 {
+        return Err(Error::at(
+            path,
+            format!(
+                "{who}no tensor of this file has a name of the model (expected go-n3rdet names such \
+                 as backbone.conv1.weight)"
+            ),
+        ));
+    }
+    Ok(report)
+}
+
+/// Fills every store entry that the file at `path` has under its name with its shape, and reports the rest.
+fn fill_matching<T: Float>(store: &mut ParamStore<T>, path: &Path) -> Result<InitReport> {
     let (arrays, _) = read_safetensors(path)?;
     let file_map: HashMap<&str, &NamedArray> =
         arrays.iter().map(|a| (a.name.as_str(), a)).collect();
@@ -251,33 +320,17 @@ pub fn load_by_name<T: Float>(store: &mut ParamStore<T>, path: &Path) -> Result<
         path: path.display().to_string(),
         ..InitReport::default()
     };
-    let mut misshaped = Vec::new();
     for (name, shape) in &entries {
         match file_map.get(name.as_str()) {
             Some(a) if a.shape == *shape || (shape.is_empty() && a.data.len() == 1) => {
                 store.set(name, Tensor::from_f64s(&a.data, shape))?;
                 report.loaded += 1;
             }
-            Some(a) => misshaped.push(format!("{name} (file {:?}, model {shape:?})", a.shape)),
+            Some(a) => report
+                .misshaped
+                .push(format!("{name} (file {:?}, model {shape:?})", a.shape)),
             None => report.missing.push(name.clone()),
         }
-    }
-    if !misshaped.is_empty() {
-        return Err(Error::at(
-            path,
-            format!(
-                "--init: {} tensors have another shape than the model's: {}",
-                misshaped.len(),
-                misshaped.join(", ")
-            ),
-        ));
-    }
-    if report.loaded == 0 {
-        return Err(Error::at(
-            path,
-            "--init: no tensor of this file has a name of the model (expected go-n3rdet names such as \
-             backbone.conv1.weight)",
-        ));
     }
     let known: std::collections::HashSet<&str> = entries.iter().map(|(n, _)| n.as_str()).collect();
     report.unused = arrays

@@ -124,6 +124,22 @@ fn parse_meta<V: std::str::FromStr>(
         .map_err(|_| Error::at(path, format!("checkpoint metadata '{key}' is malformed")))
 }
 
+/// The config a checkpoint was trained with, from its header alone (the tensors are not read).
+pub fn config_of(path: &Path) -> Result<Config> {
+    let meta = crate::nn::weights::read_metadata(path)?;
+    let format = meta_field(&meta, path, "format")?;
+    if format != FORMAT {
+        return Err(Error::at(
+            path,
+            format!("checkpoint format '{format}' is not {FORMAT}"),
+        ));
+    }
+    Config::from_toml(
+        meta_field(&meta, path, "config")?,
+        &format!("{} (embedded config)", path.display()),
+    )
+}
+
 /// Loads a checkpoint: rebuilds the model's store from the embedded config and fills every entry; missing or
 /// mis-shaped tensors are errors naming the file.
 pub fn load<T: Float>(path: &Path) -> Result<Checkpoint<T>> {
